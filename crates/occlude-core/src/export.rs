@@ -1,0 +1,197 @@
+//! Mesh export: binary PLY, OBJ and glTF 2.0 binary (`.glb`). `save` picks the format
+//! from the file extension.
+
+use crate::error::{Error, Result};
+use crate::mesh::Mesh;
+use std::io::Write;
+use std::path::Path;
+
+/// Export formats.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum Format {
+    /// Binary little-endian PLY with normals.
+    Ply,
+    /// Wavefront OBJ with normals.
+    Obj,
+    /// glTF 2.0 binary.
+    Glb,
+}
+
+impl Format {
+    /// From a file extension (`ply`, `obj`, `glb`), case-insensitive.
+    pub fn from_path(path: &Path) -> Result<Format> {
+        let ext = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_ascii_lowercase();
+        match ext.as_str() {
+            "ply" => Ok(Format::Ply),
+            "obj" => Ok(Format::Obj),
+            "glb" => Ok(Format::Glb),
+            _ => Err(Error::InvalidConfig(format!(
+                "unknown mesh format '{}': use .ply, .obj or .glb",
+                path.display()
+            ))),
+        }
+    }
+}
+
+/// Write a mesh to a file, format from the extension.
+pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
+    let format = Format::from_path(path)?;
+    let io = |e: std::io::Error| Error::Io { path: path.display().to_string(), message: e.to_string() };
+    let file = std::fs::File::create(path).map_err(io)?;
+    let mut w = std::io::BufWriter::new(file);
+    write(mesh, format, &mut w).map_err(io)?;
+    w.flush().map_err(io)
+}
+
+/// Write a mesh in a format.
+pub fn write(mesh: &Mesh, format: Format, w: &mut impl Write) -> std::io::Result<()> {
+    match format {
+        Format::Ply => write_ply(mesh, w),
+        Format::Obj => write_obj(mesh, w),
+        Format::Glb => write_glb(mesh, w),
+    }
+}
+
+fn write_ply(mesh: &Mesh, w: &mut impl Write) -> std::io::Result<()> {
+    write!(
+        w,
+        "ply\nformat binary_little_endian 1.0\ncomment written by occlude\nelement vertex {}\n\
+         property float x\nproperty float y\nproperty float z\n\
+         property float nx\nproperty float ny\nproperty float nz\n\
+         element face {}\nproperty list uchar int vertex_indices\nend_header\n",
+        mesh.positions.len(),
+        mesh.triangle_count()
+    )?;
+    let mut buf = Vec::with_capacity(mesh.positions.len() * 24 + mesh.triangle_count() * 13);
+    for (p, n) in mesh.positions.iter().zip(&mesh.normals) {
+        for v in [p.x, p.y, p.z, n.x, n.y, n.z] {
+            buf.extend_from_slice(&v.to_le_bytes());
+        }
+    }
+    for t in mesh.indices.chunks_exact(3) {
+        buf.push(3);
+        for &i in t {
+            buf.extend_from_slice(&(i as i32).to_le_bytes());
+        }
+    }
+    w.write_all(&buf)
+}
+
+fn write_obj(mesh: &Mesh, w: &mut impl Write) -> std::io::Result<()> {
+    writeln!(w, "# written by occlude")?;
+    for p in &mesh.positions {
+        writeln!(w, "v {} {} {}", p.x, p.y, p.z)?;
+    }
+    for n in &mesh.normals {
+        writeln!(w, "vn {} {} {}", n.x, n.y, n.z)?;
+    }
+    for t in mesh.indices.chunks_exact(3) {
+        let (a, b, c) = (t[0] + 1, t[1] + 1, t[2] + 1);
+        writeln!(w, "f {a}//{a} {b}//{b} {c}//{c}")?;
+    }
+    Ok(())
+}
+
+fn write_glb(mesh: &Mesh, w: &mut impl Write) -> std::io::Result<()> {
+    let nv = mesh.positions.len();
+    let ni = mesh.indices.len();
+    let mut bin: Vec<u8> = Vec::with_capacity(nv * 24 + ni * 4);
+    for p in &mesh.positions {
+        bin.extend_from_slice(bytemuck::bytes_of(p));
+    }
+    for n in &mesh.normals {
+        bin.extend_from_slice(bytemuck::bytes_of(n));
+    }
+    bin.extend_from_slice(bytemuck::cast_slice(&mesh.indices));
+    let (lo, hi) = mesh.bounds().unwrap_or_default();
+    let json = format!(
+        concat!(
+            r#"{{"asset":{{"version":"2.0","generator":"occlude"}},"scene":0,"scenes":[{{"nodes":[0]}}],"#,
+            r#""nodes":[{{"mesh":0}}],"meshes":[{{"primitives":[{{"attributes":{{"POSITION":0,"NORMAL":1}},"indices":2,"mode":4}}]}}],"#,
+            r#""buffers":[{{"byteLength":{bl}}}],"bufferViews":["#,
+            r#"{{"buffer":0,"byteOffset":0,"byteLength":{pl},"target":34962}},"#,
+            r#"{{"buffer":0,"byteOffset":{pl},"byteLength":{pl},"target":34962}},"#,
+            r#"{{"buffer":0,"byteOffset":{io},"byteLength":{il},"target":34963}}],"accessors":["#,
+            r#"{{"bufferView":0,"componentType":5126,"count":{nv},"type":"VEC3","min":[{lx},{ly},{lz}],"max":[{hx},{hy},{hz}]}},"#,
+            r#"{{"bufferView":1,"componentType":5126,"count":{nv},"type":"VEC3"}},"#,
+            r#"{{"bufferView":2,"componentType":5125,"count":{ni},"type":"SCALAR"}}]}}"#
+        ),
+        bl = bin.len(),
+        pl = nv * 12,
+        io = nv * 24,
+        il = ni * 4,
+        nv = nv,
+        ni = ni,
+        lx = lo.x,
+        ly = lo.y,
+        lz = lo.z,
+        hx = hi.x,
+        hy = hi.y,
+        hz = hi.z,
+    );
+    let mut json = json.into_bytes();
+    while json.len() % 4 != 0 {
+        json.push(b' ');
+    }
+    while bin.len() % 4 != 0 {
+        bin.push(0);
+    }
+    let total = 12 + 8 + json.len() + 8 + bin.len();
+    w.write_all(b"glTF")?;
+    w.write_all(&2u32.to_le_bytes())?;
+    w.write_all(&(total as u32).to_le_bytes())?;
+    w.write_all(&(json.len() as u32).to_le_bytes())?;
+    w.write_all(b"JSON")?;
+    w.write_all(&json)?;
+    w.write_all(&(bin.len() as u32).to_le_bytes())?;
+    w.write_all(b"BIN\0")?;
+    w.write_all(&bin)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3;
+
+    fn tri() -> Mesh {
+        Mesh {
+            positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],
+            normals: vec![Vec3::Z; 3],
+            indices: vec![0, 1, 2],
+        }
+    }
+
+    #[test]
+    fn ply_header_and_size() {
+        let mut buf = Vec::new();
+        write(&tri(), Format::Ply, &mut buf).unwrap();
+        let text = String::from_utf8_lossy(&buf);
+        let header_end = text.find("end_header\n").unwrap() + "end_header\n".len();
+        assert!(text.contains("element vertex 3") && text.contains("element face 1"));
+        assert_eq!(buf.len() - header_end, 3 * 24 + 13);
+    }
+
+    #[test]
+    fn glb_is_well_formed() {
+        let mut buf = Vec::new();
+        write(&tri(), Format::Glb, &mut buf).unwrap();
+        assert_eq!(&buf[0..4], b"glTF");
+        assert_eq!(u32::from_le_bytes(buf[8..12].try_into().unwrap()) as usize, buf.len());
+        let jlen = u32::from_le_bytes(buf[12..16].try_into().unwrap()) as usize;
+        let json: serde_json::Value = serde_json::from_slice(&buf[20..20 + jlen]).unwrap();
+        assert_eq!(json["accessors"][2]["count"], 3);
+        assert_eq!(buf.len() % 4, 0);
+    }
+
+    #[test]
+    fn obj_faces_are_one_based() {
+        let mut buf = Vec::new();
+        write(&tri(), Format::Obj, &mut buf).unwrap();
+        assert!(String::from_utf8(buf).unwrap().contains("f 1//1 2//2 3//3"));
+    }
+
+    #[test]
+    fn unknown_extension_is_an_error() {
+        assert!(Format::from_path(Path::new("x.stl")).is_err());
+    }
+}

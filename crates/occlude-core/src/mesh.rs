@@ -1,0 +1,428 @@
+//! Marching cubes per sector. Each sector meshes the cubes whose minimum corner lies in
+//! its bricks, reading a one-voxel apron (+1) from neighbour bricks and sectors for the
+//! cube corners and one more (−1, +2) for central-difference normals. Vertices are
+//! welded inside a sector by edge ownership (each voxel owns its +x/+y/+z edges); a
+//! vertex on a sector border is computed from the same voxels by both sectors, so the
+//! positions match bit for bit and the union is crack-free with no duplicated faces.
+
+use crate::keys::{BrickKey, SectorKey, BRICK_SIDE};
+use crate::map::{Consumer, TsdfMap};
+use crate::mc_tables::{corner_offset, edge_axis, tri_table, EDGE_CORNERS};
+use crate::voxel;
+use glam::{IVec3, Vec3};
+use rayon::prelude::*;
+use rustc_hash::FxHashMap;
+use std::time::Instant;
+
+/// An indexed triangle mesh.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct Mesh {
+    /// Vertex positions, metres (world frame).
+    pub positions: Vec<Vec3>,
+    /// Unit normals from the TSDF gradient, pointing into free space.
+    pub normals: Vec<Vec3>,
+    /// Triangles, counter-clockwise seen from free space.
+    pub indices: Vec<u32>,
+}
+
+impl Mesh {
+    /// Triangle count.
+    pub fn triangle_count(&self) -> usize {
+        self.indices.len() / 3
+    }
+    /// Append another mesh.
+    pub fn append(&mut self, other: &Mesh) {
+        let base = self.positions.len() as u32;
+        self.positions.extend_from_slice(&other.positions);
+        self.normals.extend_from_slice(&other.normals);
+        self.indices.extend(other.indices.iter().map(|i| i + base));
+    }
+    /// Merge vertices with bit-identical positions (the duplicates on sector borders).
+    pub fn welded(&self) -> Mesh {
+        let mut map: FxHashMap<[u32; 3], u32> = FxHashMap::default();
+        let mut out = Mesh::default();
+        let mut remap = Vec::with_capacity(self.positions.len());
+        for (p, n) in self.positions.iter().zip(&self.normals) {
+            let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
+            let id = *map.entry(key).or_insert_with(|| {
+                out.positions.push(*p);
+                out.normals.push(*n);
+                (out.positions.len() - 1) as u32
+            });
+            remap.push(id);
+        }
+        out.indices = self.indices.iter().map(|&i| remap[i as usize]).collect();
+        out
+    }
+    /// Bytes held by the vertex and index buffers.
+    pub fn bytes(&self) -> usize {
+        (self.positions.capacity() + self.normals.capacity()) * 12 + self.indices.capacity() * 4
+    }
+    /// Total triangle area, m².
+    pub fn area_m2(&self) -> f64 {
+        self.indices
+            .chunks_exact(3)
+            .map(|t| {
+                let (a, b, c) =
+                    (self.positions[t[0] as usize], self.positions[t[1] as usize], self.positions[t[2] as usize]);
+                0.5 * (b - a).cross(c - a).length() as f64
+            })
+            .sum()
+    }
+    /// Axis-aligned bounds (min, max); `None` for an empty mesh.
+    pub fn bounds(&self) -> Option<(Vec3, Vec3)> {
+        let first = *self.positions.first()?;
+        Some(self.positions.iter().fold((first, first), |(lo, hi), p| (lo.min(*p), hi.max(*p))))
+    }
+}
+
+/// Result of one incremental mesh update.
+#[derive(Clone, Debug, Default, PartialEq)]
+pub struct MeshUpdate {
+    /// Sectors whose mesh was rebuilt (and is non-empty), sorted.
+    pub updated: Vec<SectorKey>,
+    /// Sectors whose mesh disappeared, sorted.
+    pub removed: Vec<SectorKey>,
+    /// Wall time, ms.
+    pub ms: f64,
+}
+
+/// Per-sector meshes kept in step with the map through its mesh dirty bits.
+#[derive(Debug, Default)]
+pub struct Mesher {
+    min_weight: f32,
+    sectors: FxHashMap<SectorKey, (Mesh, u64)>,
+}
+
+const G: usize = 11; // gathered block edge: voxels −1 ..= 9 around a brick
+const NONE: f32 = f32::NAN;
+
+/// Per-thread scratch for meshing one sector.
+#[derive(Debug)]
+struct Scratch {
+    block: Vec<f32>,
+    verts: FxHashMap<u32, u32>,
+}
+
+impl Default for Scratch {
+    fn default() -> Self {
+        Scratch { block: vec![NONE; G * G * G], verts: FxHashMap::default() }
+    }
+}
+
+#[inline]
+fn gi(x: i32, y: i32, z: i32) -> usize {
+    ((x + 1) + G as i32 * ((y + 1) + G as i32 * (z + 1))) as usize
+}
+
+impl Mesher {
+    /// A mesher that ignores voxels with weight below `min_weight_for_mesh`.
+    pub fn new(min_weight_for_mesh: f32) -> Self {
+        Mesher { min_weight: min_weight_for_mesh, sectors: FxHashMap::default() }
+    }
+
+    /// Re-mesh the sectors the map marked dirty for meshing (in parallel), and drop the
+    /// meshes of sectors that became empty.
+    pub fn update(&mut self, map: &mut TsdfMap) -> MeshUpdate {
+        let t0 = Instant::now();
+        let dirty = map.take_dirty(Consumer::Mesh);
+        let min_w = self.min_weight;
+        let map_ref: &TsdfMap = map;
+        let results: Vec<(SectorKey, Mesh, u64)> = dirty
+            .par_iter()
+            .map_init(Scratch::default, |s, &key| {
+                let version = map_ref.sector(key).map_or(0, |sec| sec.version);
+                (key, mesh_sector_with(map_ref, key, min_w, s), version)
+            })
+            .collect();
+        let mut up = MeshUpdate::default();
+        for (key, mesh, version) in results {
+            if mesh.indices.is_empty() {
+                if self.sectors.remove(&key).is_some() {
+                    up.removed.push(key);
+                }
+            } else {
+                self.sectors.insert(key, (mesh, version));
+                up.updated.push(key);
+            }
+        }
+        up.ms = t0.elapsed().as_secs_f64() * 1e3;
+        up
+    }
+
+    /// Mesh of one sector, if it has triangles.
+    pub fn sector_mesh(&self, key: SectorKey) -> Option<&Mesh> {
+        self.sectors.get(&key).map(|(m, _)| m)
+    }
+    /// Map version the sector's mesh was built from.
+    pub fn sector_version(&self, key: SectorKey) -> Option<u64> {
+        self.sectors.get(&key).map(|(_, v)| *v)
+    }
+    /// Keys of sectors with triangles, sorted.
+    pub fn sector_keys(&self) -> Vec<SectorKey> {
+        let mut v: Vec<SectorKey> = self.sectors.keys().copied().collect();
+        v.sort_unstable();
+        v
+    }
+    /// All sector meshes concatenated in sector order (border vertices duplicated; see
+    /// [`Mesh::welded`]).
+    pub fn merged(&self) -> Mesh {
+        let mut out = Mesh::default();
+        for k in self.sector_keys() {
+            out.append(&self.sectors[&k].0);
+        }
+        out
+    }
+    /// Bytes held by all sector meshes.
+    pub fn bytes(&self) -> usize {
+        self.sectors.values().map(|(m, _)| m.bytes()).sum()
+    }
+    /// Total triangle count.
+    pub fn triangle_count(&self) -> usize {
+        self.sectors.values().map(|(m, _)| m.triangle_count()).sum()
+    }
+    /// Mesh every sector of the map from scratch (the batch reference for incremental
+    /// updates); the map's dirty bits are left alone.
+    pub fn mesh_all(map: &TsdfMap, min_weight_for_mesh: f32) -> Mesh {
+        let keys = map.sector_keys();
+        let parts: Vec<Mesh> = keys
+            .par_iter()
+            .map_init(Scratch::default, |s, &k| mesh_sector_with(map, k, min_weight_for_mesh, s))
+            .collect();
+        let mut out = Mesh::default();
+        for p in &parts {
+            out.append(p);
+        }
+        out
+    }
+}
+
+/// Mesh one sector (pure function of the map).
+pub fn mesh_sector(map: &TsdfMap, key: SectorKey, min_weight_for_mesh: f32) -> Mesh {
+    mesh_sector_with(map, key, min_weight_for_mesh, &mut Scratch::default())
+}
+
+fn mesh_sector_with(map: &TsdfMap, key: SectorKey, min_w: f32, s: &mut Scratch) -> Mesh {
+    let mut mesh = Mesh::default();
+    let Some(sector) = map.sector(key) else { return mesh };
+    let n = map.config().sector_bricks;
+    let vs = map.voxel_size_m();
+    let sector_origin = key.origin_brick(n).0 * BRICK_SIDE;
+    let mut bricks: Vec<BrickKey> = sector.bricks.iter().map(|&sl| map.pool.keys[sl as usize]).collect();
+    bricks.sort_unstable();
+    s.verts.clear();
+    let table = tri_table();
+    let side = (n * BRICK_SIDE + 1) as u32;
+    for bk in bricks {
+        if !gather(map, bk, min_w, &mut s.block) {
+            continue;
+        }
+        let b = &s.block;
+        let origin = bk.origin_voxel().0;
+        for z in 0..8 {
+            for y in 0..8 {
+                for x in 0..8 {
+                    let mut vals = [0.0f32; 8];
+                    let mut case = 0usize;
+                    let mut ok = true;
+                    for (c, val) in vals.iter_mut().enumerate() {
+                        let o = corner_offset(c as u8);
+                        let v = b[gi(x + o[0], y + o[1], z + o[2])];
+                        if v.is_nan() {
+                            ok = false;
+                            break;
+                        }
+                        *val = v;
+                        case |= ((v < 0.0) as usize) << c;
+                    }
+                    if !ok || case == 0 || case == 255 {
+                        continue;
+                    }
+                    let row = &table[case];
+                    let mut ids = [0u32; 3];
+                    for (i, &e) in row.iter().take_while(|&&e| e >= 0).enumerate() {
+                        let e = e as usize;
+                        let (ca, cb) = EDGE_CORNERS[e];
+                        let oa = corner_offset(ca);
+                        let owner = IVec3::new(x + oa[0], y + oa[1], z + oa[2]);
+                        let global = origin + owner;
+                        let l = (global - sector_origin).as_uvec3();
+                        let axis = edge_axis(e);
+                        let vkey = ((l.z * side + l.y) * side + l.x) * 3 + axis as u32;
+                        let next_id = mesh.positions.len() as u32;
+                        let id = *s.verts.entry(vkey).or_insert(next_id);
+                        if id == next_id {
+                            let (va, vb) = (vals[ca as usize], vals[cb as usize]);
+                            let t = (va / (va - vb)).clamp(1e-3, 1.0 - 1e-3);
+                            let mut p = global.as_vec3();
+                            p[axis] += t;
+                            mesh.positions.push(p * vs);
+                            let ob = corner_offset(cb);
+                            let ga = gradient(b, owner);
+                            let gb = gradient(b, IVec3::new(x + ob[0], y + ob[1], z + ob[2]));
+                            mesh.normals.push(ga.lerp(gb, t).normalize_or(Vec3::Z));
+                        }
+                        ids[i % 3] = id;
+                        if i % 3 == 2 {
+                            mesh.indices.extend_from_slice(&ids);
+                        }
+                    }
+                }
+            }
+        }
+    }
+    mesh
+}
+
+/// Central-difference gradient at a gathered voxel, one-sided where a neighbour is missing.
+fn gradient(b: &[f32], p: IVec3) -> Vec3 {
+    let mut g = Vec3::ZERO;
+    let c = b[gi(p.x, p.y, p.z)];
+    for axis in 0..3 {
+        let mut d = IVec3::ZERO;
+        d[axis] = 1;
+        let (q1, q0) = (p + d, p - d);
+        let v1 = b[gi(q1.x, q1.y, q1.z)];
+        let v0 = b[gi(q0.x, q0.y, q0.z)];
+        g[axis] = match (v1.is_nan(), v0.is_nan()) {
+            (false, false) => 0.5 * (v1 - v0),
+            (false, true) => v1 - c,
+            (true, false) => c - v0,
+            (true, true) => 0.0,
+        };
+    }
+    g
+}
+
+/// Fill the 11³ block around a brick (voxels −1..=9) with TSDF values, NaN where a voxel
+/// is unallocated or under the weight threshold. Returns false when the brick plus its
+/// +1 apron has no sign change, so it cannot produce triangles.
+fn gather(map: &TsdfMap, key: BrickKey, min_w: f32, block: &mut [f32]) -> bool {
+    block.fill(NONE);
+    let mut neg = false;
+    let mut pos = false;
+    for bz in -1..=1i32 {
+        for by in -1..=1i32 {
+            for bx in -1..=1i32 {
+                let nk = BrickKey(key.0 + IVec3::new(bx, by, bz));
+                let Some(vox) = map.brick(nk) else { continue };
+                // Range of local voxel coords of the neighbour that fall in −1..=9.
+                let range = |d: i32| -> (i32, i32) {
+                    match d {
+                        -1 => (7, 7),
+                        0 => (0, 7),
+                        _ => (0, 1),
+                    }
+                };
+                let (x0, x1) = range(bx);
+                let (y0, y1) = range(by);
+                let (z0, z1) = range(bz);
+                for z in z0..=z1 {
+                    for y in y0..=y1 {
+                        for x in x0..=x1 {
+                            let v = vox[(x + 8 * (y + 8 * z)) as usize];
+                            if voxel::weight(v) < min_w || v >> 16 == 0 {
+                                continue;
+                            }
+                            let t = voxel::tsdf(v);
+                            let (gx, gy, gz) = (x + 8 * bx, y + 8 * by, z + 8 * bz);
+                            block[gi(gx, gy, gz)] = t;
+                            if (0..=8).contains(&gx) && (0..=8).contains(&gy) && (0..=8).contains(&gz) {
+                                neg |= t < 0.0;
+                                pos |= t >= 0.0;
+                            }
+                        }
+                    }
+                }
+            }
+        }
+    }
+    neg && pos
+}
+
+/// Convenience: the full mesh of a map, welded across sector borders.
+pub fn extract_mesh(map: &TsdfMap, min_weight_for_mesh: f32) -> Mesh {
+    Mesher::mesh_all(map, min_weight_for_mesh).welded()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::MapConfig;
+
+    /// Write an analytic SDF straight into the map (no sensor) for mesher tests.
+    pub(crate) fn fill_sdf(map: &mut TsdfMap, lo: Vec3, hi: Vec3, trunc: f32, sdf: impl Fn(Vec3) -> f32) {
+        let vs = map.voxel_size_m();
+        let vlo = (lo / vs).floor().as_ivec3();
+        let vhi = (hi / vs).ceil().as_ivec3();
+        let blo = BrickKey::of_voxel(crate::keys::VoxelIndex(vlo)).0;
+        let bhi = BrickKey::of_voxel(crate::keys::VoxelIndex(vhi)).0;
+        for bz in blo.z..=bhi.z {
+            for by in blo.y..=bhi.y {
+                for bx in blo.x..=bhi.x {
+                    let key = BrickKey(IVec3::new(bx, by, bz));
+                    let (slot, _) = map.allocate(key);
+                    let o = key.origin_voxel().0;
+                    let vox = map.pool.brick_mut(slot);
+                    for z in 0..8 {
+                        for y in 0..8 {
+                            for x in 0..8 {
+                                let p = (o + IVec3::new(x, y, z)).as_vec3() * vs;
+                                let d = sdf(p) / trunc;
+                                vox[(x + 8 * (y + 8 * z)) as usize] = voxel::pack(d.clamp(-1.0, 1.0), 1.0);
+                            }
+                        }
+                    }
+                    map.mark_changed(key);
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn sphere_across_sector_borders_is_closed_and_manifold() {
+        let mut map = TsdfMap::new(MapConfig { voxel_size_m: 0.02, sector_bricks: 2 }).unwrap();
+        // Centre on a sector corner (sectors are 0.32 m) so the sphere spans 8 sectors.
+        let c = Vec3::splat(0.32);
+        fill_sdf(&mut map, c - 0.3, c + 0.3, 0.08, |p| (p - c).length() - 0.2);
+        let mesh = extract_mesh(&map, 0.5);
+        assert!(mesh.triangle_count() > 500);
+        let mut edges: FxHashMap<(u32, u32), i32> = FxHashMap::default();
+        for t in mesh.indices.chunks_exact(3) {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                assert_ne!(a, b, "degenerate triangle");
+                *edges.entry((a, b)).or_default() += 1;
+            }
+        }
+        for (&(a, b), &n) in &edges {
+            assert_eq!(n, 1, "half-edge {a}->{b} used {n} times");
+            assert_eq!(edges.get(&(b, a)), Some(&1), "half-edge {a}->{b} has no twin: hole or flipped face");
+        }
+        // Euler characteristic of a sphere.
+        let v = mesh.positions.len() as i64;
+        let e = edges.len() as i64 / 2;
+        let f = mesh.triangle_count() as i64;
+        assert_eq!(v - e + f, 2);
+        for (p, n) in mesh.positions.iter().zip(&mesh.normals) {
+            assert!(((*p - c).length() - 0.2).abs() < 0.002, "vertex off the sphere");
+            assert!(n.dot((*p - c).normalize()) > 0.95, "normal points outward");
+        }
+    }
+
+    #[test]
+    fn incremental_equals_batch_and_sectors_clean() {
+        let mut map = TsdfMap::new(MapConfig { voxel_size_m: 0.02, sector_bricks: 2 }).unwrap();
+        let mut mesher = Mesher::new(0.5);
+        let c = Vec3::new(0.3, 0.2, 0.1);
+        fill_sdf(&mut map, c - 0.3, c + 0.3, 0.08, |p| (p - c).length() - 0.2);
+        mesher.update(&mut map);
+        // Change a region, re-mesh only what is dirty.
+        let c2 = Vec3::new(0.5, 0.2, 0.1);
+        fill_sdf(&mut map, c2 - 0.1, c2 + 0.1, 0.08, |p| (p - c2).length() - 0.05);
+        let up = mesher.update(&mut map);
+        assert!(!up.updated.is_empty());
+        assert_eq!(mesher.merged(), Mesher::mesh_all(&map, 0.5));
+        assert!(mesher.update(&mut map).updated.is_empty(), "nothing dirty after update");
+    }
+}
