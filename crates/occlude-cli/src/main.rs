@@ -1,1 +1,46 @@
-fn main(){}
+//! `occlude`: run the reconstruction pipeline on the built-in demo scene or on a
+//! dataset, render synthetic datasets, and evaluate meshes against ground truth.
+
+mod demo;
+mod report;
+mod reconstruct;
+mod simulate;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser, Debug)]
+#[command(name = "occlude", version, about = "Real-time TSDF reconstruction: depth frames and point clouds in, a live mesh out.")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand, Debug)]
+enum Command {
+    /// Reconstruct the built-in synthetic room from a simulated stereo walk-through and
+    /// compare with its ground truth. Needs nothing outside the repository.
+    Demo(demo::DemoArgs),
+    /// Reconstruct a dataset folder (7-Scenes, Replica, ICL-NUIM or TUM layout).
+    Reconstruct(reconstruct::ReconstructArgs),
+    /// Render a dataset folder (Replica layout) of noise-free depth from a ground-truth mesh.
+    Simulate(simulate::SimulateArgs),
+    /// Measure a mesh file against a ground-truth mesh and the views of a dataset folder.
+    Eval(simulate::EvalArgs),
+}
+
+fn main() {
+    let cli = Cli::parse();
+    let result = match cli.command {
+        Command::Demo(a) => demo::run(a),
+        Command::Reconstruct(a) => reconstruct::run(a),
+        Command::Simulate(a) => simulate::run(a),
+        Command::Eval(a) => simulate::eval(a),
+    };
+    if let Err(e) = result {
+        eprintln!("error: {e}");
+        for cause in e.chain().skip(1) {
+            eprintln!("  caused by: {cause}");
+        }
+        std::process::exit(1);
+    }
+}

@@ -1,1 +1,12 @@
+//! Occlude simulation and evaluation: ground-truth worlds (analytic solids and triangle
+//! meshes), simulated depth cameras, stereo rigs and ray sensors, trajectories, readers
+//! for public RGB-D dataset layouts, and accuracy/completeness metrics.
 
+pub mod bvh;
+pub mod datasets;
+pub mod eval;
+pub mod mesh_io;
+pub mod rng;
+pub mod scene;
+pub mod sensor;
+pub mod trajectory;

@@ -1,0 +1,98 @@
+//! `occlude demo`: the built-in synthetic room, scanned by a simulated stereo rig on a
+//! walk-through, fused and meshed frame by frame, then measured against ground truth.
+
+use crate::report::{progress, RunReport};
+use anyhow::{Context, Result};
+use clap::{Args, ValueEnum};
+use glam::Vec3;
+use occlude_core::{export, FusionConfig, MapConfig, Reconstruction};
+use occlude_sim::eval::{evaluate, Coverage};
+use occlude_sim::scene::ShapeScene;
+use occlude_sim::sensor::{DepthCamera, NoiseModel, StereoRig};
+use occlude_sim::trajectory::walk;
+use std::path::PathBuf;
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum Noise {
+    /// Exact depth.
+    None,
+    /// Kinect-like axial noise and 1 % dropouts.
+    Kinect,
+}
+
+#[derive(Args, Debug)]
+pub struct DemoArgs {
+    /// Folder for the mesh (PLY and GLB) and the JSON report.
+    #[arg(long, default_value = "occlude-demo")]
+    pub out: PathBuf,
+    /// Voxel edge length in metres.
+    #[arg(long, default_value_t = 0.02)]
+    pub voxel_size: f32,
+    /// Length of the walk-through in seconds (30 stereo frames per second).
+    #[arg(long, default_value_t = 3.0)]
+    pub seconds: f32,
+    /// Depth noise of the simulated cameras.
+    #[arg(long, value_enum, default_value_t = Noise::Kinect)]
+    pub noise: Noise,
+    /// Render at 1/K of 640×480 (faster on small machines).
+    #[arg(long, default_value_t = 1)]
+    pub downscale: u32,
+    /// Also write the report to this file.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+}
+
+pub fn run(a: DemoArgs) -> Result<()> {
+    std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let scene = ShapeScene::room();
+    let mut camera = DepthCamera::kinect();
+    camera.intrinsics = camera.intrinsics.downscaled(a.downscale.max(1));
+    camera.noise = match a.noise {
+        Noise::None => NoiseModel::None,
+        Noise::Kinect => NoiseModel::Kinect { dropout: 0.01 },
+    };
+    let rig = StereoRig::new(camera);
+    let waypoints = [
+        Vec3::new(-1.8, 0.0, -0.6),
+        Vec3::new(-0.2, 0.0, -1.5),
+        Vec3::new(1.9, 0.0, -0.3),
+        Vec3::new(1.6, 0.0, 1.7),
+        Vec3::new(-0.4, 0.0, 0.2),
+        Vec3::new(-2.2, 0.0, 0.9),
+    ];
+    let path = walk(&waypoints, 0.8, 30.0, 1.6, 0.35, a.seconds);
+    let fusion = FusionConfig { max_depth_m: 4.0, ..Default::default() };
+    let mut recon = Reconstruction::new(MapConfig::with_voxel_size(a.voxel_size), fusion)?;
+    let mut coverage = Coverage::new(&scene, 200_000, 7);
+    println!(
+        "occlude demo: synthetic room 6 × 2.7 × 5 m, stereo rig {}×{} at 30 Hz, {} s walk, {:.0} mm voxels",
+        camera.intrinsics.width,
+        camera.intrinsics.height,
+        a.seconds,
+        a.voxel_size * 1e3
+    );
+    let pb = progress(path.len() as u64, "scanning");
+    for (i, tp) in path.iter().enumerate() {
+        for (eye, pose) in rig.eye_poses(&tp.pose).into_iter().enumerate() {
+            let (frame, clean) = camera.capture(&scene, pose, tp.t_s, eye as u32, (i * 2 + eye) as u64);
+            recon.integrate(&frame)?;
+            coverage.observe(&camera.intrinsics, &pose, &clean, fusion.max_depth_m, 0.01);
+        }
+        recon.update_mesh();
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    let mesh = recon.mesh();
+    let metrics = evaluate(&mesh, &scene, &coverage, a.voxel_size);
+    let mut report = RunReport::new("demo", &recon, &mesh, Some(metrics));
+    let ply = a.out.join("demo.ply");
+    export::save(&mesh, &ply)?;
+    export::save(&mesh, &a.out.join("demo.glb"))?;
+    report.mesh_file = Some(format!("{} (and demo.glb)", ply.display()));
+    report.print_table();
+    report.write_json(&a.out.join("report.json"))?;
+    if let Some(r) = &a.report {
+        report.write_json(r)?;
+    }
+    Ok(())
+}

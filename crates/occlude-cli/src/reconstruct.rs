@@ -1,0 +1,129 @@
+//! `occlude reconstruct`: fuse a dataset folder and write the mesh and a report.
+
+use crate::report::{progress, RunReport};
+use anyhow::{bail, Context, Result};
+use clap::Args;
+use occlude_core::{export, DepthData, FusionConfig, MapConfig, Reconstruction, Weighting};
+use occlude_sim::datasets::{Dataset, DatasetFormat};
+use occlude_sim::eval::{evaluate, Coverage, MeshScene};
+use occlude_sim::mesh_io::TriMesh;
+use std::path::{Path, PathBuf};
+
+#[derive(Args, Debug)]
+pub struct ReconstructArgs {
+    /// Dataset layout: 7scenes, replica, icl or tum.
+    #[arg(long)]
+    pub format: DatasetFormat,
+    /// Dataset folder (replica: the folder holding cam_params.json and the scene folder).
+    #[arg(long)]
+    pub input: PathBuf,
+    /// Voxel edge length in metres.
+    #[arg(long, default_value_t = 0.02)]
+    pub voxel_size: f32,
+    /// Output mesh; format from the extension (.ply, .obj, .glb).
+    #[arg(long)]
+    pub out: PathBuf,
+    /// Use only the first N frames (after --stride).
+    #[arg(long)]
+    pub frames: Option<usize>,
+    /// Use every K-th frame.
+    #[arg(long, default_value_t = 1)]
+    pub stride: usize,
+    /// Write a JSON report here.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Truncation distance in voxels.
+    #[arg(long, default_value_t = 4.0)]
+    pub truncation_voxels: f32,
+    /// Depths beyond this many metres are ignored.
+    #[arg(long, default_value_t = 5.0)]
+    pub max_depth: f32,
+    /// Weight observations by 1/z² instead of equally.
+    #[arg(long)]
+    pub depth_weighting: bool,
+    /// Re-mesh dirty sectors after every N frames (0: only at the end).
+    #[arg(long, default_value_t = 1)]
+    pub mesh_every: usize,
+    /// Ground-truth mesh for accuracy and completeness. For replica, `*_mesh.ply` in
+    /// the input folder is used when present.
+    #[arg(long)]
+    pub gt_mesh: Option<PathBuf>,
+}
+
+fn find_gt(format: DatasetFormat, input: &Path) -> Option<PathBuf> {
+    if format != DatasetFormat::Replica {
+        return None;
+    }
+    std::fs::read_dir(input).ok()?.flatten().map(|e| e.path()).find(|p| {
+        p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.ends_with("_mesh.ply"))
+    })
+}
+
+pub fn run(a: ReconstructArgs) -> Result<()> {
+    if a.stride == 0 {
+        bail!("--stride must be at least 1");
+    }
+    let ds = Dataset::open(a.format, &a.input).with_context(|| format!("opening {} dataset {}", a.format, a.input.display()))?;
+    let indices: Vec<usize> =
+        (0..ds.frames.len()).step_by(a.stride).take(a.frames.unwrap_or(usize::MAX)).collect();
+    if indices.is_empty() {
+        bail!("no frames found in {}", a.input.display());
+    }
+    let fusion = FusionConfig {
+        truncation_voxels: a.truncation_voxels,
+        max_depth_m: a.max_depth,
+        weighting: if a.depth_weighting { Weighting::InverseDepthSquared } else { Weighting::Constant },
+        ..Default::default()
+    };
+    let mut recon = Reconstruction::new(MapConfig::with_voxel_size(a.voxel_size), fusion)?;
+    let gt_path = a.gt_mesh.clone().or_else(|| find_gt(a.format, &a.input));
+    let gt = match &gt_path {
+        Some(p) => Some(MeshScene::new(TriMesh::load(p).with_context(|| format!("loading ground truth {}", p.display()))?)),
+        None => None,
+    };
+    let mut coverage = gt.as_ref().map(|s| Coverage::new(s, 200_000, 7));
+    println!(
+        "occlude reconstruct: {} frames of {} ({}×{}), {:.0} mm voxels{}",
+        indices.len(),
+        a.input.display(),
+        ds.intrinsics.width,
+        ds.intrinsics.height,
+        a.voxel_size * 1e3,
+        gt_path.as_ref().map(|p| format!(", ground truth {}", p.display())).unwrap_or_default()
+    );
+    let pb = progress(indices.len() as u64, "fusing");
+    let mut metres = Vec::new();
+    for (n, &i) in indices.iter().enumerate() {
+        let frame = ds.load_frame(i)?;
+        match recon.integrate(&frame) {
+            Ok(_) => {}
+            Err(occlude_core::Error::NoValidDepth { .. }) => {
+                pb.println(format!("  frame {i}: no valid depth, skipped"));
+            }
+            Err(e) => return Err(e).with_context(|| format!("frame {i}")),
+        }
+        if let Some(c) = coverage.as_mut() {
+            metres.clear();
+            metres.extend((0..frame.depth.len()).map(|j| frame.depth.metres(j)));
+            if let DepthData::F32(_) | DepthData::U16 { .. } = frame.depth {
+                c.observe(&frame.intrinsics, &frame.world_from_camera, &metres, a.max_depth, 0.01);
+            }
+        }
+        if a.mesh_every > 0 && (n + 1) % a.mesh_every == 0 {
+            recon.update_mesh();
+        }
+        pb.inc(1);
+    }
+    pb.finish_and_clear();
+    recon.update_mesh();
+    let mesh = recon.mesh();
+    let metrics = gt.as_ref().zip(coverage.as_ref()).map(|(s, c)| evaluate(&mesh, s, c, a.voxel_size));
+    let mut report = RunReport::new("reconstruct", &recon, &mesh, metrics);
+    export::save(&mesh, &a.out)?;
+    report.mesh_file = Some(a.out.display().to_string());
+    report.print_table();
+    if let Some(r) = &a.report {
+        report.write_json(r)?;
+    }
+    Ok(())
+}

@@ -1,0 +1,123 @@
+//! The run summary shared by `demo` and `reconstruct`: a JSON report and a table.
+
+use occlude_core::stats::Percentiles;
+use occlude_core::{MemoryReport, Mesh, Reconstruction};
+use occlude_sim::eval::SurfaceMetrics;
+use serde::Serialize;
+use std::collections::BTreeMap;
+
+/// Everything a run reports.
+#[derive(Debug, Serialize)]
+pub struct RunReport {
+    pub command: String,
+    pub frames: usize,
+    pub voxel_size_m: f32,
+    pub truncation_m: f32,
+    pub threads: usize,
+    pub timings_ms: BTreeMap<String, Percentiles>,
+    pub memory_bytes: MemoryReport,
+    pub bricks: usize,
+    pub sectors: usize,
+    pub vertices: usize,
+    pub triangles: usize,
+    pub surface_area_m2: f64,
+    pub voxel_bytes_per_m2: f64,
+    pub invalid_samples: usize,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub accuracy_mean_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub accuracy_p90_m: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub completeness: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub precision: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub fscore: Option<f64>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub threshold_m: Option<f64>,
+    pub mesh_file: Option<String>,
+}
+
+impl RunReport {
+    pub fn new(command: &str, recon: &Reconstruction, mesh: &Mesh, metrics: Option<SurfaceMetrics>) -> Self {
+        let area = mesh.area_m2();
+        let mem = recon.memory();
+        let mut timings_ms = BTreeMap::new();
+        for (stage, p) in recon.times.summary() {
+            timings_ms.insert(stage, p);
+        }
+        RunReport {
+            command: command.to_string(),
+            frames: recon.frames,
+            voxel_size_m: recon.map.voxel_size_m(),
+            truncation_m: recon.integrator.config().truncation_m(recon.map.config()),
+            threads: rayon::current_num_threads(),
+            timings_ms,
+            memory_bytes: mem,
+            bricks: recon.map.brick_count(),
+            sectors: recon.map.sector_keys().len(),
+            vertices: mesh.positions.len(),
+            triangles: mesh.triangle_count(),
+            surface_area_m2: area,
+            voxel_bytes_per_m2: if area > 0.0 { mem.live_voxels_bytes as f64 / area } else { 0.0 },
+            invalid_samples: recon.invalid_samples,
+            accuracy_mean_m: metrics.map(|m| m.accuracy_mean_m),
+            accuracy_p90_m: metrics.map(|m| m.accuracy_p90_m),
+            completeness: metrics.map(|m| m.completeness),
+            precision: metrics.map(|m| m.precision),
+            fscore: metrics.map(|m| m.fscore),
+            threshold_m: metrics.map(|m| m.threshold_m),
+            mesh_file: None,
+        }
+    }
+
+    pub fn print_table(&self) {
+        let mb = |b: usize| b as f64 / (1024.0 * 1024.0);
+        println!();
+        println!("  {:<28} {:>10} {:>10} {:>10} {:>10}", "stage (ms)", "p50", "p95", "p99", "max");
+        for (stage, p) in &self.timings_ms {
+            println!("  {:<28} {:>10.2} {:>10.2} {:>10.2} {:>10.2}", stage, p.p50, p.p95, p.p99, p.max);
+        }
+        println!();
+        let row = |k: &str, v: String| println!("  {k:<28} {v}");
+        row("frames", self.frames.to_string());
+        row("voxel / truncation", format!("{:.3} m / {:.3} m", self.voxel_size_m, self.truncation_m));
+        row("threads", self.threads.to_string());
+        row("bricks / sectors", format!("{} / {}", self.bricks, self.sectors));
+        row("vertices / triangles", format!("{} / {}", self.vertices, self.triangles));
+        row("surface area", format!("{:.2} m²", self.surface_area_m2));
+        row(
+            "memory voxels (live)",
+            format!("{:.1} MiB ({:.1} MiB live, {:.0} B/m²)", mb(self.memory_bytes.voxels_bytes), mb(self.memory_bytes.live_voxels_bytes), self.voxel_bytes_per_m2),
+        );
+        row("memory mesh / overhead", format!("{:.1} MiB / {:.1} MiB", mb(self.memory_bytes.mesh_bytes), mb(self.memory_bytes.overhead_bytes)));
+        row("invalid samples skipped", self.invalid_samples.to_string());
+        if let (Some(a), Some(p90), Some(c), Some(f), Some(t)) =
+            (self.accuracy_mean_m, self.accuracy_p90_m, self.completeness, self.fscore, self.threshold_m)
+        {
+            row("accuracy mean / p90", format!("{:.2} mm / {:.2} mm", a * 1e3, p90 * 1e3));
+            row("completeness / F-score", format!("{:.1} % / {:.1} % (threshold {:.0} mm)", c * 100.0, f * 100.0, t * 1e3));
+        }
+        if let Some(f) = &self.mesh_file {
+            row("mesh written", f.clone());
+        }
+        println!();
+    }
+
+    pub fn write_json(&self, path: &std::path::Path) -> anyhow::Result<()> {
+        use anyhow::Context;
+        let s = serde_json::to_string_pretty(self)?;
+        std::fs::write(path, s).with_context(|| format!("writing report {}", path.display()))
+    }
+}
+
+pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
+    let pb = indicatif::ProgressBar::new(len);
+    pb.set_style(
+        indicatif::ProgressStyle::with_template("  {msg:<12} [{bar:40}] {pos}/{len} frames  {elapsed_precise} eta {eta}")
+            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+            .progress_chars("=> "),
+    );
+    pb.set_message(what.to_string());
+    pb
+}

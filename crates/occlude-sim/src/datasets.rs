@@ -1,0 +1,1407 @@
+//! Readers for public RGB-D datasets, yielding [`DepthFrame`]s with their reference poses.
+//!
+//! [`Dataset::open`] only parses the small text files (intrinsics, poses, file lists) and
+//! checks that they are well formed; depth images are decoded one at a time by
+//! [`Dataset::load_frame`]. Layouts:
+//!
+//! - **7scenes** (`"7scenes"`): `frame-NNNNNN.depth.png` (16-bit, millimetres),
+//!   `frame-NNNNNN.pose.txt` (4×4 row-major `world_from_camera`), `camera-intrinsics.txt`
+//!   (3×3 K), optional `frame-NNNNNN.color.{png,jpg}`. Images are 640×480; timestamps are
+//!   frame index / 30 s.
+//! - **replica** (`"replica"`, NICE-SLAM layout): `cam_params.json`
+//!   (`{"camera": {w, h, fx, fy, cx, cy, scale}}`) and one scene subfolder with `traj.txt`
+//!   (one 4×4 row-major `world_from_camera` per line) and `results/depthNNNNNN.png`
+//!   (metres = value / scale) plus optional `results/frameNNNNNN.jpg`. Frame index = pose
+//!   line index; poses without a depth image are skipped (see [`replica_poses`] for all of
+//!   them). `dir` may also be the scene folder itself, with `cam_params.json` in it or in
+//!   its parent. Timestamps are frame index / 30 s.
+//! - **icl** (`"icl"`, augmented ICL-NUIM / Redwood layout): `trajectory.log` (blocks of a
+//!   line `i j k` and 4 lines of a 4×4 `world_from_camera`), `camera_primesense.json`
+//!   (`width`, `height`, `intrinsic_matrix`: 9 numbers, column-major), `depth/NNNNN.png`
+//!   (millimetres) and optional `color/NNNNN.{jpg,png}`. Frame i is the i-th block;
+//!   blocks without a depth image are skipped. Timestamps are frame index / 30 s.
+//! - **tum** (`"tum"`, TUM RGB-D layout): `associations.txt` if present (lines
+//!   `t_rgb rgb/x.png t_depth depth/x.png`; the reverse order `t_depth depth/.. t_rgb rgb/..`
+//!   is recognised by the folder names), else `depth.txt` (`timestamp filename`);
+//!   `groundtruth.txt` (`timestamp tx ty tz qx qy qz qw`). Each depth frame takes the
+//!   ground-truth pose with the nearest timestamp; frames with none within
+//!   [`TUM_MAX_POSE_GAP_S`] are skipped. Depth is 1/5000 m per unit. Intrinsics are the
+//!   freiburg1 defaults ([`TUM_DEFAULT_INTRINSICS`]: fx 517.3, fy 516.5, cx 318.6,
+//!   cy 255.3, 640×480) unless the folder holds a `camera.json` with
+//!   `{"fx", "fy", "cx", "cy", "width", "height"}`, which then takes precedence. Lines
+//!   starting with `#` are comments in all TUM text files.
+//!
+//! Every malformed file gives a [`DatasetError`] naming the file, and the 1-based line for
+//! text files; a dataset with no usable frame is an error too.
+
+use occlude_core::{DepthData, DepthFrame, Intrinsics, Pose};
+use std::fmt;
+use std::path::{Path, PathBuf};
+use std::str::FromStr;
+
+/// Largest allowed gap between a TUM depth timestamp and its ground-truth pose, seconds.
+pub const TUM_MAX_POSE_GAP_S: f64 = 0.02;
+
+/// TUM RGB-D freiburg1 intrinsics, used when a TUM folder has no `camera.json`.
+pub const TUM_DEFAULT_INTRINSICS: Intrinsics = Intrinsics {
+    width: 640,
+    height: 480,
+    fx: 517.3,
+    fy: 516.5,
+    cx: 318.6,
+    cy: 255.3,
+};
+
+/// Frame rate assumed for datasets without timestamps (7-Scenes, Replica, ICL-NUIM).
+const NOMINAL_FPS: f64 = 30.0;
+
+/// Errors from opening a dataset or loading one of its frames.
+#[derive(Debug, thiserror::Error)]
+pub enum DatasetError {
+    /// A required file or directory does not exist.
+    #[error("{what} not found: {}", path.display())]
+    NotFound {
+        /// What was expected there ("dataset directory", "pose file", ...).
+        what: &'static str,
+        /// Path looked at.
+        path: PathBuf,
+    },
+    /// Reading a file or directory failed.
+    #[error("cannot read {}: {source}", path.display())]
+    Io {
+        /// Path involved.
+        path: PathBuf,
+        /// OS error.
+        source: std::io::Error,
+    },
+    /// A malformed line of a text file.
+    #[error("{} line {line}: {message}", path.display())]
+    Parse {
+        /// File involved.
+        path: PathBuf,
+        /// 1-based line number.
+        line: usize,
+        /// What was wrong.
+        message: String,
+    },
+    /// A file that is malformed as a whole (JSON, PNG, wrong image size, ...).
+    #[error("{}: {message}", path.display())]
+    Invalid {
+        /// File involved.
+        path: PathBuf,
+        /// What was wrong.
+        message: String,
+    },
+    /// The dataset has no frame that can be used.
+    #[error("{}: {message}", path.display())]
+    NoFrames {
+        /// Dataset directory.
+        path: PathBuf,
+        /// Why.
+        message: String,
+    },
+    /// [`Dataset::load_frame`] was asked for a frame that does not exist.
+    #[error("frame index {index} out of range (dataset has {count} frames)")]
+    FrameOutOfRange {
+        /// Requested index.
+        index: usize,
+        /// Number of frames.
+        count: usize,
+    },
+    /// An unknown name was given to [`DatasetFormat::from_str`].
+    #[error("unknown dataset format {0:?} (expected one of: 7scenes, replica, icl, tum)")]
+    UnknownFormat(String),
+}
+
+/// Result alias for this module.
+pub type Result<T, E = DatasetError> = std::result::Result<T, E>;
+
+/// Supported dataset layouts.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
+pub enum DatasetFormat {
+    /// Microsoft 7-Scenes.
+    SevenScenes,
+    /// Replica renders in the NICE-SLAM layout.
+    Replica,
+    /// Augmented ICL-NUIM (Redwood `.log` trajectory).
+    Icl,
+    /// TUM RGB-D.
+    Tum,
+}
+
+impl DatasetFormat {
+    /// All formats, in the order of their names in [`DatasetFormat::NAMES`].
+    pub const ALL: [DatasetFormat; 4] = [
+        DatasetFormat::SevenScenes,
+        DatasetFormat::Replica,
+        DatasetFormat::Icl,
+        DatasetFormat::Tum,
+    ];
+    /// Accepted names.
+    pub const NAMES: [&'static str; 4] = ["7scenes", "replica", "icl", "tum"];
+
+    /// Canonical name (as accepted by `FromStr`).
+    pub fn name(self) -> &'static str {
+        match self {
+            DatasetFormat::SevenScenes => "7scenes",
+            DatasetFormat::Replica => "replica",
+            DatasetFormat::Icl => "icl",
+            DatasetFormat::Tum => "tum",
+        }
+    }
+}
+
+impl fmt::Display for DatasetFormat {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+impl FromStr for DatasetFormat {
+    type Err = DatasetError;
+    /// Case-insensitive: "7scenes", "replica", "icl", "tum".
+    fn from_str(s: &str) -> Result<Self> {
+        let lower = s.trim().to_ascii_lowercase();
+        Self::ALL
+            .into_iter()
+            .find(|f| f.name() == lower)
+            .ok_or_else(|| DatasetError::UnknownFormat(s.to_string()))
+    }
+}
+
+/// One frame of a dataset, not yet loaded.
+#[derive(Clone, Debug, PartialEq)]
+pub struct FrameRef {
+    /// Frame number within the dataset's own numbering (file/pose index).
+    pub index: usize,
+    /// 16-bit depth PNG.
+    pub depth_path: PathBuf,
+    /// Colour image, if the dataset has one for this frame.
+    pub color_path: Option<PathBuf>,
+    /// Reference camera pose.
+    pub world_from_camera: Pose,
+    /// Capture time, seconds.
+    pub timestamp_s: f64,
+}
+
+/// An opened dataset: camera, depth scale and the list of frames.
+#[derive(Clone, Debug)]
+pub struct Dataset {
+    /// Layout it was read with.
+    pub format: DatasetFormat,
+    /// Directory it was opened from.
+    pub root: PathBuf,
+    /// Depth camera intrinsics (every depth PNG must be `width × height`).
+    pub intrinsics: Intrinsics,
+    /// Metres per depth unit.
+    pub depth_scale_m: f32,
+    /// Frames in capture order.
+    pub frames: Vec<FrameRef>,
+}
+
+impl Dataset {
+    /// Parse a dataset's metadata (see the module docs for the layouts).
+    pub fn open(format: DatasetFormat, dir: &Path) -> Result<Dataset> {
+        require_dir(dir, "dataset directory")?;
+        let ds = match format {
+            DatasetFormat::SevenScenes => open_7scenes(dir)?,
+            DatasetFormat::Replica => open_replica(dir)?,
+            DatasetFormat::Icl => open_icl(dir)?,
+            DatasetFormat::Tum => open_tum(dir)?,
+        };
+        if ds.frames.is_empty() {
+            return Err(DatasetError::NoFrames {
+                path: dir.to_path_buf(),
+                message: format!("no usable {format} frames found"),
+            });
+        }
+        Ok(ds)
+    }
+
+    /// Number of frames.
+    pub fn len(&self) -> usize {
+        self.frames.len()
+    }
+
+    /// True when there are no frames.
+    pub fn is_empty(&self) -> bool {
+        self.frames.is_empty()
+    }
+
+    /// Decode frame `i` (position in `frames`) into a depth frame with camera id 0.
+    pub fn load_frame(&self, i: usize) -> Result<DepthFrame> {
+        let f = self.frames.get(i).ok_or(DatasetError::FrameOutOfRange {
+            index: i,
+            count: self.frames.len(),
+        })?;
+        let (w, h, data) = read_depth_png(&f.depth_path)?;
+        if (w, h) != (self.intrinsics.width, self.intrinsics.height) {
+            return Err(DatasetError::Invalid {
+                path: f.depth_path.clone(),
+                message: format!(
+                    "depth image is {w}x{h}, but the camera intrinsics are {}x{}",
+                    self.intrinsics.width, self.intrinsics.height
+                ),
+            });
+        }
+        Ok(DepthFrame {
+            intrinsics: self.intrinsics,
+            depth: DepthData::U16 {
+                data,
+                scale_m: self.depth_scale_m,
+            },
+            world_from_camera: f.world_from_camera,
+            timestamp_s: f.timestamp_s,
+            camera_id: 0,
+        })
+    }
+}
+
+/// Read a 16-bit single-channel PNG: `(width, height, row-major samples)`.
+pub fn read_depth_png(path: &Path) -> Result<(u32, u32, Vec<u16>)> {
+    let invalid = |message: String| DatasetError::Invalid {
+        path: path.to_path_buf(),
+        message,
+    };
+    let bytes = std::fs::read(path).map_err(|e| io_error(path, e, "depth image"))?;
+    let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    decoder.set_transformations(png::Transformations::IDENTITY);
+    let mut reader = decoder
+        .read_info()
+        .map_err(|e| invalid(format!("not a readable PNG: {e}")))?;
+    let (color, depth) = reader.output_color_type();
+    if color != png::ColorType::Grayscale || depth != png::BitDepth::Sixteen {
+        return Err(invalid(format!(
+            "expected a 16-bit single-channel (grayscale) depth PNG, found {color:?} with {} bits per sample",
+            depth as u8
+        )));
+    }
+    let mut buf = vec![0u8; reader.output_buffer_size()];
+    let info = reader
+        .next_frame(&mut buf)
+        .map_err(|e| invalid(format!("corrupt PNG data: {e}")))?;
+    let (w, h) = (info.width, info.height);
+    let row_bytes = w as usize * 2;
+    if info.line_size < row_bytes || buf.len() < info.line_size * h as usize {
+        return Err(invalid("PNG rows are shorter than the image width".into()));
+    }
+    let mut data = Vec::with_capacity(w as usize * h as usize);
+    for row in buf.chunks_exact(info.line_size).take(h as usize) {
+        data.extend(
+            row[..row_bytes]
+                .chunks_exact(2)
+                .map(|b| u16::from_be_bytes([b[0], b[1]])),
+        );
+    }
+    Ok((w, h, data))
+}
+
+/// All poses of a Replica (NICE-SLAM) trajectory, whether or not depth renders exist for
+/// them, with the camera intrinsics: for rendering synthetic views of the mesh.
+pub fn replica_poses(dir: &Path) -> Result<(Intrinsics, Vec<Pose>)> {
+    require_dir(dir, "dataset directory")?;
+    let (intrinsics, _, scene) = replica_layout(dir)?;
+    let poses = read_pose_per_line(&scene.join("traj.txt"))?;
+    Ok((intrinsics, poses))
+}
+
+// ---------------------------------------------------------------------------------------
+// Helpers
+
+fn io_error(path: &Path, e: std::io::Error, what: &'static str) -> DatasetError {
+    if e.kind() == std::io::ErrorKind::NotFound {
+        DatasetError::NotFound {
+            what,
+            path: path.to_path_buf(),
+        }
+    } else {
+        DatasetError::Io {
+            path: path.to_path_buf(),
+            source: e,
+        }
+    }
+}
+
+fn require_dir(dir: &Path, what: &'static str) -> Result<()> {
+    if dir.is_dir() {
+        Ok(())
+    } else {
+        Err(DatasetError::NotFound {
+            what,
+            path: dir.to_path_buf(),
+        })
+    }
+}
+
+fn read_text(path: &Path, what: &'static str) -> Result<String> {
+    let bytes = std::fs::read(path).map_err(|e| io_error(path, e, what))?;
+    String::from_utf8(bytes).map_err(|_| DatasetError::Invalid {
+        path: path.to_path_buf(),
+        message: "not UTF-8 text".into(),
+    })
+}
+
+fn read_json(path: &Path, what: &'static str) -> Result<serde_json::Value> {
+    let text = read_text(path, what)?;
+    serde_json::from_str(&text).map_err(|e| DatasetError::Parse {
+        path: path.to_path_buf(),
+        line: e.line().max(1),
+        message: format!("invalid JSON: {e}"),
+    })
+}
+
+fn parse_err(path: &Path, line: usize, message: impl Into<String>) -> DatasetError {
+    DatasetError::Parse {
+        path: path.to_path_buf(),
+        line,
+        message: message.into(),
+    }
+}
+
+/// Non-empty, non-comment lines as `(1-based line number, trimmed text)`.
+fn content_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
+    text.lines()
+        .enumerate()
+        .map(|(i, l)| (i + 1, l.trim()))
+        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
+}
+
+fn parse_numbers(path: &Path, line_no: usize, line: &str) -> Result<Vec<f64>> {
+    line.split_ascii_whitespace()
+        .map(|t| {
+            t.parse::<f64>()
+                .map_err(|_| parse_err(path, line_no, format!("cannot parse {t:?} as a number")))
+        })
+        .collect()
+}
+
+fn parse_exact<const N: usize>(path: &Path, line_no: usize, line: &str) -> Result<[f64; N]> {
+    let v = parse_numbers(path, line_no, line)?;
+    <[f64; N]>::try_from(v.as_slice()).map_err(|_| {
+        parse_err(
+            path,
+            line_no,
+            format!("expected {N} numbers, found {}", v.len()),
+        )
+    })
+}
+
+fn pose_from_row_major(path: &Path, line_no: usize, m: &[f64; 16]) -> Result<Pose> {
+    Pose::from_row_major(m).map_err(|e| parse_err(path, line_no, e.to_string()))
+}
+
+/// A whole file holding one 4×4 row-major matrix (whitespace/newline separated).
+fn read_matrix_file<const N: usize>(path: &Path, what: &'static str) -> Result<([f64; N], usize)> {
+    let text = read_text(path, what)?;
+    let mut vals = Vec::with_capacity(N);
+    let mut first_line = 0;
+    let mut last_line = 1;
+    for (line_no, line) in content_lines(&text) {
+        if first_line == 0 {
+            first_line = line_no;
+        }
+        last_line = line_no;
+        for v in parse_numbers(path, line_no, line)? {
+            if vals.len() == N {
+                return Err(parse_err(
+                    path,
+                    line_no,
+                    format!("expected {N} numbers, found more"),
+                ));
+            }
+            vals.push(v);
+        }
+    }
+    let n = vals.len();
+    let arr = <[f64; N]>::try_from(vals.as_slice())
+        .map_err(|_| parse_err(path, last_line, format!("expected {N} numbers, found {n}")))?;
+    Ok((arr, first_line.max(1)))
+}
+
+fn intrinsics_checked(path: &Path, k: Intrinsics) -> Result<Intrinsics> {
+    k.validate().map_err(|e| DatasetError::Invalid {
+        path: path.to_path_buf(),
+        message: e.to_string(),
+    })?;
+    Ok(k)
+}
+
+fn first_existing(candidates: &[PathBuf]) -> Option<PathBuf> {
+    candidates.iter().find(|p| p.is_file()).cloned()
+}
+
+/// One pose per line, 16 numbers row-major (Replica `traj.txt`).
+fn read_pose_per_line(path: &Path) -> Result<Vec<Pose>> {
+    let text = read_text(path, "trajectory file")?;
+    content_lines(&text)
+        .map(|(line_no, line)| {
+            let m = parse_exact::<16>(path, line_no, line)?;
+            pose_from_row_major(path, line_no, &m)
+        })
+        .collect()
+}
+
+fn json_number(path: &Path, obj: &serde_json::Value, key: &str) -> Result<f64> {
+    obj.get(key)
+        .and_then(|v| v.as_f64())
+        .ok_or_else(|| DatasetError::Invalid {
+            path: path.to_path_buf(),
+            message: format!("missing or non-numeric \"{key}\""),
+        })
+}
+
+fn json_size(path: &Path, obj: &serde_json::Value, key: &str) -> Result<u32> {
+    let v = json_number(path, obj, key)?;
+    if v.fract() != 0.0 || !(1.0..=65535.0).contains(&v) {
+        return Err(DatasetError::Invalid {
+            path: path.to_path_buf(),
+            message: format!("\"{key}\" must be a positive integer, got {v}"),
+        });
+    }
+    Ok(v as u32)
+}
+
+// ---------------------------------------------------------------------------------------
+// 7-Scenes
+
+fn open_7scenes(dir: &Path) -> Result<Dataset> {
+    let k_path = dir.join("camera-intrinsics.txt");
+    let (k, _) = read_matrix_file::<9>(&k_path, "camera intrinsics file")?;
+    let intrinsics = intrinsics_checked(
+        &k_path,
+        Intrinsics {
+            width: 640,
+            height: 480,
+            fx: k[0] as f32,
+            fy: k[4] as f32,
+            cx: k[2] as f32,
+            cy: k[5] as f32,
+        },
+    )?;
+
+    let entries = std::fs::read_dir(dir).map_err(|e| io_error(dir, e, "dataset directory"))?;
+    let mut indices = Vec::new();
+    for entry in entries {
+        let entry = entry.map_err(|e| io_error(dir, e, "dataset directory"))?;
+        let name = entry.file_name();
+        let Some(name) = name.to_str() else { continue };
+        if let Some(num) = name
+            .strip_prefix("frame-")
+            .and_then(|r| r.strip_suffix(".depth.png"))
+        {
+            if let Ok(i) = num.parse::<usize>() {
+                indices.push((i, num.to_string()));
+            }
+        }
+    }
+    indices.sort();
+    let mut frames = Vec::with_capacity(indices.len());
+    for (index, num) in indices {
+        let pose_path = dir.join(format!("frame-{num}.pose.txt"));
+        let (m, first_line) = read_matrix_file::<16>(&pose_path, "pose file")?;
+        let world_from_camera = pose_from_row_major(&pose_path, first_line, &m)?;
+        frames.push(FrameRef {
+            index,
+            depth_path: dir.join(format!("frame-{num}.depth.png")),
+            color_path: first_existing(&[
+                dir.join(format!("frame-{num}.color.png")),
+                dir.join(format!("frame-{num}.color.jpg")),
+            ]),
+            world_from_camera,
+            timestamp_s: index as f64 / NOMINAL_FPS,
+        });
+    }
+    Ok(Dataset {
+        format: DatasetFormat::SevenScenes,
+        root: dir.to_path_buf(),
+        intrinsics,
+        depth_scale_m: 0.001,
+        frames,
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// Replica (NICE-SLAM)
+
+/// `(intrinsics, depth scale in metres per unit, scene folder)`.
+fn replica_layout(dir: &Path) -> Result<(Intrinsics, f32, PathBuf)> {
+    let scene = if dir.join("traj.txt").is_file() {
+        dir.to_path_buf()
+    } else {
+        let entries = std::fs::read_dir(dir).map_err(|e| io_error(dir, e, "dataset directory"))?;
+        let mut scenes = Vec::new();
+        for entry in entries {
+            let p = entry
+                .map_err(|e| io_error(dir, e, "dataset directory"))?
+                .path();
+            if p.is_dir() && p.join("traj.txt").is_file() {
+                scenes.push(p);
+            }
+        }
+        scenes.sort();
+        match scenes.len() {
+            0 => {
+                return Err(DatasetError::NotFound {
+                    what: "scene subfolder with traj.txt",
+                    path: dir.join("*/traj.txt"),
+                })
+            }
+            1 => scenes.remove(0),
+            _ => {
+                let names: Vec<String> = scenes.iter().map(|s| s.display().to_string()).collect();
+                return Err(DatasetError::Invalid {
+                    path: dir.to_path_buf(),
+                    message: format!(
+                        "several scene subfolders with traj.txt ({}); open one of them directly",
+                        names.join(", ")
+                    ),
+                });
+            }
+        }
+    };
+    let cam_path = if scene.as_path() != dir || dir.join("cam_params.json").is_file() {
+        dir.join("cam_params.json")
+    } else {
+        dir.parent()
+            .map(|p| p.join("cam_params.json"))
+            .unwrap_or_else(|| dir.join("cam_params.json"))
+    };
+    let json = read_json(&cam_path, "camera parameters file")?;
+    let cam = json.get("camera").ok_or_else(|| DatasetError::Invalid {
+        path: cam_path.clone(),
+        message: "missing \"camera\" object".into(),
+    })?;
+    let intrinsics = intrinsics_checked(
+        &cam_path,
+        Intrinsics {
+            width: json_size(&cam_path, cam, "w")?,
+            height: json_size(&cam_path, cam, "h")?,
+            fx: json_number(&cam_path, cam, "fx")? as f32,
+            fy: json_number(&cam_path, cam, "fy")? as f32,
+            cx: json_number(&cam_path, cam, "cx")? as f32,
+            cy: json_number(&cam_path, cam, "cy")? as f32,
+        },
+    )?;
+    let scale = json_number(&cam_path, cam, "scale")?;
+    if !(scale.is_finite() && scale > 0.0) {
+        return Err(DatasetError::Invalid {
+            path: cam_path,
+            message: format!("\"scale\" must be > 0, got {scale}"),
+        });
+    }
+    Ok((intrinsics, (1.0 / scale) as f32, scene))
+}
+
+fn open_replica(dir: &Path) -> Result<Dataset> {
+    let (intrinsics, depth_scale_m, scene) = replica_layout(dir)?;
+    let poses = read_pose_per_line(&scene.join("traj.txt"))?;
+    let results = scene.join("results");
+    require_dir(&results, "Replica results folder")?;
+    let frames = poses
+        .into_iter()
+        .enumerate()
+        .filter_map(|(index, pose)| {
+            let depth_path = results.join(format!("depth{index:06}.png"));
+            depth_path.is_file().then(|| FrameRef {
+                index,
+                color_path: first_existing(&[
+                    results.join(format!("frame{index:06}.jpg")),
+                    results.join(format!("frame{index:06}.png")),
+                ]),
+                depth_path,
+                world_from_camera: pose,
+                timestamp_s: index as f64 / NOMINAL_FPS,
+            })
+        })
+        .collect();
+    Ok(Dataset {
+        format: DatasetFormat::Replica,
+        root: dir.to_path_buf(),
+        intrinsics,
+        depth_scale_m,
+        frames,
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// ICL-NUIM (Redwood .log)
+
+/// Parse a Redwood/ICL `.log` trajectory: blocks of `i j k` then four matrix rows.
+fn read_redwood_log(path: &Path) -> Result<Vec<Pose>> {
+    let text = read_text(path, "trajectory file")?;
+    let mut lines = content_lines(&text);
+    let mut poses = Vec::new();
+    while let Some((header_line, header)) = lines.next() {
+        let ids = parse_numbers(path, header_line, header)?;
+        if ids.len() != 3 {
+            return Err(parse_err(
+                path,
+                header_line,
+                format!(
+                    "expected a block header \"i j k\" (3 numbers), found {} numbers",
+                    ids.len()
+                ),
+            ));
+        }
+        let mut m = [0.0f64; 16];
+        for r in 0..4 {
+            let (line_no, line) = lines.next().ok_or_else(|| {
+                parse_err(
+                    path,
+                    header_line,
+                    format!("block starting here ends after {r} of 4 matrix rows"),
+                )
+            })?;
+            let row = parse_exact::<4>(path, line_no, line)?;
+            m[4 * r..4 * r + 4].copy_from_slice(&row);
+        }
+        poses.push(pose_from_row_major(path, header_line + 1, &m)?);
+    }
+    Ok(poses)
+}
+
+fn open_icl(dir: &Path) -> Result<Dataset> {
+    let cam_path = dir.join("camera_primesense.json");
+    let json = read_json(&cam_path, "camera intrinsics file")?;
+    let k: Vec<f64> = json
+        .get("intrinsic_matrix")
+        .and_then(|v| v.as_array())
+        .map(|a| a.iter().filter_map(|x| x.as_f64()).collect())
+        .unwrap_or_default();
+    if k.len() != 9 {
+        return Err(DatasetError::Invalid {
+            path: cam_path,
+            message: format!(
+                "\"intrinsic_matrix\" must be an array of 9 numbers, found {}",
+                k.len()
+            ),
+        });
+    }
+    // Column-major: [fx 0 0, 0 fy 0, cx cy 1].
+    let intrinsics = intrinsics_checked(
+        &cam_path,
+        Intrinsics {
+            width: json_size(&cam_path, &json, "width")?,
+            height: json_size(&cam_path, &json, "height")?,
+            fx: k[0] as f32,
+            fy: k[4] as f32,
+            cx: k[6] as f32,
+            cy: k[7] as f32,
+        },
+    )?;
+    let poses = read_redwood_log(&dir.join("trajectory.log"))?;
+    let depth_dir = dir.join("depth");
+    require_dir(&depth_dir, "depth folder")?;
+    let color_dir = dir.join("color");
+    let frames = poses
+        .into_iter()
+        .enumerate()
+        .filter_map(|(index, pose)| {
+            let depth_path = depth_dir.join(format!("{index:05}.png"));
+            depth_path.is_file().then(|| FrameRef {
+                index,
+                color_path: first_existing(&[
+                    color_dir.join(format!("{index:05}.jpg")),
+                    color_dir.join(format!("{index:05}.png")),
+                ]),
+                depth_path,
+                world_from_camera: pose,
+                timestamp_s: index as f64 / NOMINAL_FPS,
+            })
+        })
+        .collect();
+    Ok(Dataset {
+        format: DatasetFormat::Icl,
+        root: dir.to_path_buf(),
+        intrinsics,
+        depth_scale_m: 0.001,
+        frames,
+    })
+}
+
+// ---------------------------------------------------------------------------------------
+// TUM RGB-D
+
+struct TumDepth {
+    t: f64,
+    depth: String,
+    rgb: Option<String>,
+}
+
+fn parse_timestamp(path: &Path, line_no: usize, tok: &str) -> Result<f64> {
+    tok.parse::<f64>()
+        .ok()
+        .filter(|t| t.is_finite())
+        .ok_or_else(|| parse_err(path, line_no, format!("cannot parse timestamp {tok:?}")))
+}
+
+fn read_tum_depth_list(dir: &Path) -> Result<Vec<TumDepth>> {
+    let assoc = dir.join("associations.txt");
+    let mut out = Vec::new();
+    if assoc.is_file() {
+        let text = read_text(&assoc, "associations file")?;
+        for (line_no, line) in content_lines(&text) {
+            let toks: Vec<&str> = line.split_ascii_whitespace().collect();
+            if toks.len() != 4 {
+                return Err(parse_err(
+                    &assoc,
+                    line_no,
+                    format!(
+                        "expected \"t_rgb rgb_file t_depth depth_file\" (4 fields), found {}",
+                        toks.len()
+                    ),
+                ));
+            }
+            // associate.py writes the first file given first; accept either order.
+            let depth_first = toks[1].starts_with("depth") || toks[3].starts_with("rgb");
+            let (td, d, r) = if depth_first {
+                (toks[0], toks[1], toks[3])
+            } else {
+                (toks[2], toks[3], toks[1])
+            };
+            out.push(TumDepth {
+                t: parse_timestamp(&assoc, line_no, td)?,
+                depth: d.to_string(),
+                rgb: Some(r.to_string()),
+            });
+        }
+    } else {
+        let list = dir.join("depth.txt");
+        let text = read_text(&list, "depth list (depth.txt or associations.txt)")?;
+        for (line_no, line) in content_lines(&text) {
+            let toks: Vec<&str> = line.split_ascii_whitespace().collect();
+            if toks.len() != 2 {
+                return Err(parse_err(
+                    &list,
+                    line_no,
+                    format!(
+                        "expected \"timestamp filename\" (2 fields), found {}",
+                        toks.len()
+                    ),
+                ));
+            }
+            out.push(TumDepth {
+                t: parse_timestamp(&list, line_no, toks[0])?,
+                depth: toks[1].to_string(),
+                rgb: None,
+            });
+        }
+    }
+    Ok(out)
+}
+
+fn read_tum_groundtruth(path: &Path) -> Result<Vec<(f64, Pose)>> {
+    let text = read_text(path, "ground-truth trajectory")?;
+    let mut out: Vec<(f64, Pose)> = Vec::new();
+    for (line_no, line) in content_lines(&text) {
+        let [t, tx, ty, tz, qx, qy, qz, qw] = parse_exact::<8>(path, line_no, line)?;
+        if !t.is_finite() {
+            return Err(parse_err(path, line_no, "timestamp is not finite"));
+        }
+        let n = (qx * qx + qy * qy + qz * qz + qw * qw).sqrt();
+        if !(n.is_finite() && (n - 1.0).abs() < 0.01) {
+            return Err(parse_err(
+                path,
+                line_no,
+                format!("quaternion is not unit length (|q| = {n})"),
+            ));
+        }
+        let (x, y, z, w) = (qx / n, qy / n, qz / n, qw / n);
+        let m = [
+            1.0 - 2.0 * (y * y + z * z),
+            2.0 * (x * y - z * w),
+            2.0 * (x * z + y * w),
+            tx,
+            2.0 * (x * y + z * w),
+            1.0 - 2.0 * (x * x + z * z),
+            2.0 * (y * z - x * w),
+            ty,
+            2.0 * (x * z - y * w),
+            2.0 * (y * z + x * w),
+            1.0 - 2.0 * (x * x + y * y),
+            tz,
+            0.0,
+            0.0,
+            0.0,
+            1.0,
+        ];
+        out.push((t, pose_from_row_major(path, line_no, &m)?));
+    }
+    out.sort_by(|a, b| a.0.total_cmp(&b.0));
+    Ok(out)
+}
+
+fn nearest_pose(gt: &[(f64, Pose)], t: f64) -> Option<(f64, Pose)> {
+    let i = gt.partition_point(|(tg, _)| *tg < t);
+    [i.checked_sub(1), Some(i)]
+        .into_iter()
+        .flatten()
+        .filter_map(|j| gt.get(j))
+        .map(|(tg, p)| ((tg - t).abs(), *p))
+        .min_by(|a, b| a.0.total_cmp(&b.0))
+}
+
+fn open_tum(dir: &Path) -> Result<Dataset> {
+    let cam_path = dir.join("camera.json");
+    let intrinsics = if cam_path.is_file() {
+        let json = read_json(&cam_path, "camera intrinsics file")?;
+        intrinsics_checked(
+            &cam_path,
+            Intrinsics {
+                width: json_size(&cam_path, &json, "width")?,
+                height: json_size(&cam_path, &json, "height")?,
+                fx: json_number(&cam_path, &json, "fx")? as f32,
+                fy: json_number(&cam_path, &json, "fy")? as f32,
+                cx: json_number(&cam_path, &json, "cx")? as f32,
+                cy: json_number(&cam_path, &json, "cy")? as f32,
+            },
+        )?
+    } else {
+        TUM_DEFAULT_INTRINSICS
+    };
+    let depth_list = read_tum_depth_list(dir)?;
+    let gt = read_tum_groundtruth(&dir.join("groundtruth.txt"))?;
+    let mut frames = Vec::with_capacity(depth_list.len());
+    for (index, d) in depth_list.into_iter().enumerate() {
+        let Some((gap, pose)) = nearest_pose(&gt, d.t) else {
+            continue;
+        };
+        if gap > TUM_MAX_POSE_GAP_S {
+            continue;
+        }
+        frames.push(FrameRef {
+            index,
+            depth_path: dir.join(&d.depth),
+            color_path: d.rgb.map(|r| dir.join(r)),
+            world_from_camera: pose,
+            timestamp_s: d.t,
+        });
+    }
+    if frames.is_empty() {
+        return Err(DatasetError::NoFrames {
+            path: dir.to_path_buf(),
+            message: format!(
+                "no depth frame has a ground-truth pose within {TUM_MAX_POSE_GAP_S} s"
+            ),
+        });
+    }
+    Ok(Dataset {
+        format: DatasetFormat::Tum,
+        root: dir.to_path_buf(),
+        intrinsics,
+        depth_scale_m: 1.0 / 5000.0,
+        frames,
+    })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use glam::Vec3;
+
+    fn data_dir() -> Option<PathBuf> {
+        let d = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data"));
+        if d.is_dir() {
+            Some(d)
+        } else {
+            println!("skipping: ../shared/data missing");
+            None
+        }
+    }
+
+    /// A fresh, empty temporary directory.
+    fn temp_dir(tag: &str) -> PathBuf {
+        let p = std::env::temp_dir().join(format!("occlude-ds-{tag}-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&p);
+        std::fs::create_dir_all(&p).expect("create temp dir");
+        p
+    }
+
+    fn write(path: &Path, text: &str) {
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).expect("mkdir");
+        }
+        std::fs::write(path, text).expect("write");
+    }
+
+    fn write_png16(
+        path: &Path,
+        w: u32,
+        h: u32,
+        value: u16,
+        color: png::ColorType,
+        depth: png::BitDepth,
+    ) {
+        if let Some(parent) = path.parent() {
+            std::fs::create_dir_all(parent).expect("mkdir");
+        }
+        let file = std::fs::File::create(path).expect("create png");
+        let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w, h);
+        enc.set_color(color);
+        enc.set_depth(depth);
+        let mut writer = enc.write_header().expect("png header");
+        let bpp = match (color, depth) {
+            (png::ColorType::Grayscale, png::BitDepth::Sixteen) => 2,
+            (png::ColorType::Grayscale, png::BitDepth::Eight) => 1,
+            (png::ColorType::Rgb, png::BitDepth::Eight) => 3,
+            _ => unreachable!(),
+        };
+        let mut data = Vec::with_capacity((w * h) as usize * bpp);
+        for i in 0..w * h {
+            if bpp == 2 {
+                data.extend_from_slice(&(value + (i % 7) as u16).to_be_bytes());
+            } else {
+                data.extend_from_slice(&vec![1u8; bpp]);
+            }
+        }
+        writer.write_image_data(&data).expect("png data");
+    }
+
+    const IDENTITY_ROWS: &str = "1 0 0 0\n0 1 0 0\n0 0 1 0\n0 0 0 1\n";
+
+    #[test]
+    fn format_names() {
+        for (f, n) in DatasetFormat::ALL.iter().zip(DatasetFormat::NAMES) {
+            assert_eq!(n.parse::<DatasetFormat>().expect("name"), *f);
+            assert_eq!(f.to_string(), n);
+        }
+        assert_eq!(
+            "TUM".parse::<DatasetFormat>().expect("case"),
+            DatasetFormat::Tum
+        );
+        let e = "scannet"
+            .parse::<DatasetFormat>()
+            .expect_err("unknown")
+            .to_string();
+        assert!(e.contains("scannet") && e.contains("7scenes"), "{e}");
+    }
+
+    #[test]
+    fn real_7scenes() {
+        let Some(d) = data_dir() else { return };
+        let ds = Dataset::open(DatasetFormat::SevenScenes, &d.join("7scenes-redkitchen"))
+            .expect("7scenes");
+        assert_eq!(ds.len(), 300);
+        assert_eq!(
+            (ds.intrinsics.fx, ds.intrinsics.cx, ds.intrinsics.cy),
+            (585.0, 320.0, 240.0)
+        );
+        assert_eq!(ds.frames[10].index, 10);
+        assert!((ds.frames[30].timestamp_s - 1.0).abs() < 1e-12);
+        assert!(ds.frames[0]
+            .color_path
+            .as_ref()
+            .is_some_and(|p| p.is_file()));
+        let t = ds.frames[0].world_from_camera.translation;
+        assert!(
+            (t - Vec3::new(-0.340_456_34, 0.016_469_818, 0.296_569_17)).length() < 1e-6,
+            "{t}"
+        );
+        let f = ds.load_frame(0).expect("frame 0");
+        f.validate().expect("valid frame");
+        let DepthData::U16 { data, scale_m } = &f.depth else {
+            panic!("expected u16 depth")
+        };
+        assert_eq!(*scale_m, 0.001);
+        let valid: Vec<f32> = data
+            .iter()
+            .filter(|&&v| v > 0)
+            .map(|&v| v as f32 * scale_m)
+            .collect();
+        assert!(valid.len() > data.len() / 2);
+        let mean = valid.iter().sum::<f32>() / valid.len() as f32;
+        assert!(mean > 0.5 && mean < 4.0, "mean depth {mean}");
+        assert!(matches!(
+            ds.load_frame(300),
+            Err(DatasetError::FrameOutOfRange {
+                index: 300,
+                count: 300
+            })
+        ));
+    }
+
+    #[test]
+    fn real_replica() {
+        let Some(d) = data_dir() else { return };
+        let dir = d.join("replica-office0");
+        let ds = Dataset::open(DatasetFormat::Replica, &dir).expect("replica");
+        assert_eq!(ds.len(), 4);
+        assert_eq!(
+            (ds.intrinsics.width, ds.intrinsics.height, ds.intrinsics.fx),
+            (1200, 680, 600.0)
+        );
+        assert!((ds.depth_scale_m - 1.0 / 6553.5).abs() < 1e-9);
+        let (k, poses) = replica_poses(&dir).expect("poses");
+        assert_eq!(poses.len(), 2000);
+        assert_eq!(k, ds.intrinsics);
+        assert_eq!(poses[3], ds.frames[3].world_from_camera);
+        let f = ds.load_frame(3).expect("frame");
+        f.validate().expect("valid");
+        let valid = (0..f.depth.len())
+            .filter(|&i| f.depth.metres(i) > 0.0)
+            .count();
+        assert!(valid > f.depth.len() * 9 / 10);
+        // The scene folder itself works too.
+        let ds2 = Dataset::open(DatasetFormat::Replica, &dir.join("office0")).expect("scene dir");
+        assert_eq!(ds2.frames, ds.frames);
+    }
+
+    #[test]
+    fn real_icl() {
+        let Some(d) = data_dir() else { return };
+        let ds = Dataset::open(DatasetFormat::Icl, &d.join("icl-nuim-livingroom1")).expect("icl");
+        assert_eq!(ds.len(), 5);
+        assert_eq!(
+            (
+                ds.intrinsics.fx,
+                ds.intrinsics.fy,
+                ds.intrinsics.cx,
+                ds.intrinsics.cy
+            ),
+            (525.0, 525.0, 319.5, 239.5)
+        );
+        let t = ds.frames[1].world_from_camera.translation;
+        assert!(
+            (t - Vec3::new(-0.310_358_72, 0.596_309_4, 2.126_036_1)).length() < 1e-5,
+            "{t}"
+        );
+        for i in 0..ds.len() {
+            ds.load_frame(i)
+                .expect("icl frame")
+                .validate()
+                .expect("valid");
+        }
+    }
+
+    #[test]
+    fn tum_synthetic_layout() {
+        let dir = temp_dir("tum");
+        write(&dir.join("depth.txt"), "# depth maps\n# file\n# timestamp filename\n1.000 depth/1.000.png\n1.100 depth/1.100.png\n2.000 depth/2.000.png\n");
+        // Rotation of 90° about z: q = (0, 0, sin45, cos45).
+        let s = std::f64::consts::FRAC_1_SQRT_2;
+        write(
+            &dir.join("groundtruth.txt"),
+            &format!("# ground truth\n# timestamp tx ty tz qx qy qz qw\n0.99 1 2 3 0 0 {s} {s}\n1.105 4 5 6 0 0 0 1\n1.5 0 0 0 0 0 0 1\n"),
+        );
+        for name in ["1.000", "1.100", "2.000"] {
+            write_png16(
+                &dir.join(format!("depth/{name}.png")),
+                640,
+                480,
+                5000,
+                png::ColorType::Grayscale,
+                png::BitDepth::Sixteen,
+            );
+        }
+        let ds = Dataset::open(DatasetFormat::Tum, &dir).expect("tum");
+        assert_eq!(ds.intrinsics, TUM_DEFAULT_INTRINSICS);
+        assert_eq!(ds.len(), 2, "frame at t=2.0 has no pose within 0.02 s");
+        assert_eq!(ds.frames[0].timestamp_s, 1.0);
+        let p = ds.frames[0].world_from_camera;
+        assert!((p.translation - Vec3::new(1.0, 2.0, 3.0)).length() < 1e-6);
+        assert!(
+            (p.rotation * Vec3::X - Vec3::Y).length() < 1e-5,
+            "90° about z"
+        );
+        assert_eq!(
+            ds.frames[1].world_from_camera.translation,
+            Vec3::new(4.0, 5.0, 6.0)
+        );
+        let f = ds.load_frame(0).expect("frame");
+        assert!((f.depth.metres(0) - 1.0).abs() < 1e-6);
+
+        // associations.txt takes precedence; camera.json overrides the intrinsics.
+        write(
+            &dir.join("associations.txt"),
+            "1.09 rgb/a.png 1.100 depth/1.100.png\n",
+        );
+        write(
+            &dir.join("camera.json"),
+            r#"{"fx": 500, "fy": 501, "cx": 320, "cy": 240, "width": 640, "height": 480}"#,
+        );
+        let ds = Dataset::open(DatasetFormat::Tum, &dir).expect("tum assoc");
+        assert_eq!(ds.len(), 1);
+        assert_eq!(ds.intrinsics.fy, 501.0);
+        assert_eq!(ds.frames[0].color_path, Some(dir.join("rgb/a.png")));
+        assert_eq!(ds.frames[0].depth_path, dir.join("depth/1.100.png"));
+
+        // Malformed lines name file and line.
+        write(
+            &dir.join("groundtruth.txt"),
+            "# c\n1.0 0 0 0 0 0 0 1\n1.1 0 0 0 0 0 1\n",
+        );
+        let e = Dataset::open(DatasetFormat::Tum, &dir)
+            .expect_err("short gt line")
+            .to_string();
+        assert!(
+            e.contains("groundtruth.txt line 3") && e.contains("expected 8 numbers, found 7"),
+            "{e}"
+        );
+        write(&dir.join("groundtruth.txt"), "1.0 0 0 0 0 0 0 2\n");
+        let e = Dataset::open(DatasetFormat::Tum, &dir)
+            .expect_err("bad quaternion")
+            .to_string();
+        assert!(
+            e.contains("groundtruth.txt line 1") && e.contains("quaternion"),
+            "{e}"
+        );
+        write(&dir.join("associations.txt"), "1.09 rgb/a.png 1.100\n");
+        let e = Dataset::open(DatasetFormat::Tum, &dir)
+            .expect_err("assoc")
+            .to_string();
+        assert!(e.contains("associations.txt line 1"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn replica_errors() {
+        let dir = temp_dir("replica");
+        let e = Dataset::open(DatasetFormat::Replica, &dir)
+            .expect_err("empty")
+            .to_string();
+        assert!(e.contains("traj.txt"), "{e}");
+        let scene = dir.join("room0");
+        let good = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n";
+        write(
+            &scene.join("traj.txt"),
+            &format!("{}1 0 0 0 0 1 0 0 0 0 1 0 0 0 0\n", good.repeat(6)),
+        );
+        let e = Dataset::open(DatasetFormat::Replica, &dir)
+            .expect_err("no cam")
+            .to_string();
+        assert!(
+            e.contains("not found") && e.contains("cam_params.json"),
+            "{e}"
+        );
+        write(
+            &dir.join("cam_params.json"),
+            "{\"camera\": {\"w\": 8, \"h\": 6, \"fx\": 5, \"fy\": 5,\n \"cx\": 3.5, \"cy\": 2.5}}",
+        );
+        let e = Dataset::open(DatasetFormat::Replica, &dir)
+            .expect_err("no scale")
+            .to_string();
+        assert!(e.contains("cam_params.json") && e.contains("scale"), "{e}");
+        write(&dir.join("cam_params.json"), "{\"camera\": {\"w\": 8, \"h\": 6, \"fx\": 5, \"fy\": 5,\n \"cx\": 3.5, \"cy\": 2.5, }}");
+        let e = Dataset::open(DatasetFormat::Replica, &dir)
+            .expect_err("bad json")
+            .to_string();
+        assert!(e.contains("cam_params.json line 2"), "{e}");
+        write(
+            &dir.join("cam_params.json"),
+            r#"{"camera": {"w": 8, "h": 6, "fx": 5, "fy": 5, "cx": 3.5, "cy": 2.5, "scale": 1000}}"#,
+        );
+        let e = Dataset::open(DatasetFormat::Replica, &dir)
+            .expect_err("short line")
+            .to_string();
+        assert!(
+            e.contains("traj.txt line 7: expected 16 numbers, found 15"),
+            "{e}"
+        );
+        write(
+            &scene.join("traj.txt"),
+            &format!("{good}2 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n{}", good.repeat(4)),
+        );
+        let e = Dataset::open(DatasetFormat::Replica, &dir)
+            .expect_err("non-rigid")
+            .to_string();
+        assert!(
+            e.contains("traj.txt line 2") && e.contains("orthonormal"),
+            "{e}"
+        );
+        write(&scene.join("traj.txt"), &good.repeat(6));
+        let e = Dataset::open(DatasetFormat::Replica, &dir)
+            .expect_err("no results")
+            .to_string();
+        assert!(e.contains("results"), "{e}");
+        std::fs::create_dir_all(scene.join("results")).expect("mkdir");
+        let e = Dataset::open(DatasetFormat::Replica, &dir)
+            .expect_err("no frames")
+            .to_string();
+        assert!(e.contains("no usable replica frames"), "{e}");
+        let (_, poses) = replica_poses(&dir).expect("poses without renders");
+        assert_eq!(poses.len(), 6);
+
+        // PNG checks: wrong size, wrong bit depth, wrong channels, garbage.
+        let png = scene.join("results/depth000002.png");
+        write_png16(
+            &png,
+            8,
+            6,
+            1000,
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+        );
+        let ds = Dataset::open(DatasetFormat::Replica, &dir).expect("one frame");
+        assert_eq!(ds.frames.len(), 1);
+        assert_eq!(ds.frames[0].index, 2);
+        let f = ds.load_frame(0).expect("load");
+        let DepthData::U16 { data, .. } = &f.depth else {
+            panic!("u16")
+        };
+        assert_eq!(
+            &data[..3],
+            &[1000, 1001, 1002],
+            "big-endian samples decoded"
+        );
+        write_png16(
+            &png,
+            9,
+            6,
+            1000,
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+        );
+        let e = ds.load_frame(0).expect_err("size").to_string();
+        assert!(
+            e.contains("depth000002.png") && e.contains("9x6") && e.contains("8x6"),
+            "{e}"
+        );
+        write_png16(
+            &png,
+            8,
+            6,
+            0,
+            png::ColorType::Grayscale,
+            png::BitDepth::Eight,
+        );
+        let e = ds.load_frame(0).expect_err("8-bit").to_string();
+        assert!(e.contains("depth000002.png") && e.contains("16-bit"), "{e}");
+        write_png16(&png, 8, 6, 0, png::ColorType::Rgb, png::BitDepth::Eight);
+        let e = ds.load_frame(0).expect_err("rgb").to_string();
+        assert!(e.contains("depth000002.png") && e.contains("Rgb"), "{e}");
+        write(&png, "not a png");
+        let e = ds.load_frame(0).expect_err("garbage").to_string();
+        assert!(e.contains("depth000002.png"), "{e}");
+        std::fs::remove_file(&png).expect("rm");
+        let e = ds.load_frame(0).expect_err("missing").to_string();
+        assert!(
+            e.contains("not found") && e.contains("depth000002.png"),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn seven_scenes_and_icl_errors() {
+        let dir = temp_dir("7s");
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir.join("nope"))
+            .expect_err("no dir")
+            .to_string();
+        assert!(
+            e.contains("dataset directory not found") && e.contains("nope"),
+            "{e}"
+        );
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir)
+            .expect_err("no K")
+            .to_string();
+        assert!(e.contains("camera-intrinsics.txt"), "{e}");
+        write(
+            &dir.join("camera-intrinsics.txt"),
+            "585 0 320\n0 585 240\n0 0\n",
+        );
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir)
+            .expect_err("short K")
+            .to_string();
+        assert!(
+            e.contains("camera-intrinsics.txt line 3: expected 9 numbers, found 8"),
+            "{e}"
+        );
+        write(
+            &dir.join("camera-intrinsics.txt"),
+            "585 0 320\n0 585 240\n0 0 1\n",
+        );
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir)
+            .expect_err("no frames")
+            .to_string();
+        assert!(e.contains("no usable 7scenes frames"), "{e}");
+        write_png16(
+            &dir.join("frame-000000.depth.png"),
+            4,
+            4,
+            1,
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+        );
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir)
+            .expect_err("no pose")
+            .to_string();
+        assert!(
+            e.contains("pose file not found") && e.contains("frame-000000.pose.txt"),
+            "{e}"
+        );
+        write(
+            &dir.join("frame-000000.pose.txt"),
+            "1 0 0 0\n0 1 0 0\n0 0 1 zero\n0 0 0 1\n",
+        );
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir)
+            .expect_err("bad token")
+            .to_string();
+        assert!(
+            e.contains("frame-000000.pose.txt line 3") && e.contains("\"zero\""),
+            "{e}"
+        );
+        write(&dir.join("frame-000000.pose.txt"), IDENTITY_ROWS);
+        let ds = Dataset::open(DatasetFormat::SevenScenes, &dir).expect("opens");
+        let e = ds
+            .load_frame(0)
+            .expect_err("4x4 png vs 640x480")
+            .to_string();
+        assert!(e.contains("4x4") && e.contains("640x480"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+
+        let dir = temp_dir("icl");
+        write(
+            &dir.join("camera_primesense.json"),
+            r#"{"width": 640, "height": 480, "intrinsic_matrix": [525, 0, 0, 0, 525, 0, 319.5, 239.5, 1]}"#,
+        );
+        write(
+            &dir.join("trajectory.log"),
+            &format!("0 0 1\n{IDENTITY_ROWS}1 1 2\n1 0 0 0\n0 1 0 0\n"),
+        );
+        let e = Dataset::open(DatasetFormat::Icl, &dir)
+            .expect_err("truncated log")
+            .to_string();
+        assert!(
+            e.contains("trajectory.log line 6") && e.contains("2 of 4"),
+            "{e}"
+        );
+        write(
+            &dir.join("trajectory.log"),
+            &format!("0 0 1\n{IDENTITY_ROWS}1 1\n{IDENTITY_ROWS}"),
+        );
+        let e = Dataset::open(DatasetFormat::Icl, &dir)
+            .expect_err("bad header")
+            .to_string();
+        assert!(e.contains("trajectory.log line 6"), "{e}");
+        write(
+            &dir.join("trajectory.log"),
+            &format!("0 0 1\n{IDENTITY_ROWS}"),
+        );
+        let e = Dataset::open(DatasetFormat::Icl, &dir)
+            .expect_err("no depth dir")
+            .to_string();
+        assert!(e.contains("depth folder not found"), "{e}");
+        write_png16(
+            &dir.join("depth/00000.png"),
+            640,
+            480,
+            1500,
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+        );
+        let ds = Dataset::open(DatasetFormat::Icl, &dir).expect("icl opens");
+        assert!((ds.load_frame(0).expect("frame").depth.metres(0) - 1.5).abs() < 1e-6);
+        write(
+            &dir.join("camera_primesense.json"),
+            r#"{"width": 640, "height": 480, "intrinsic_matrix": [525, 0, 0]}"#,
+        );
+        let e = Dataset::open(DatasetFormat::Icl, &dir)
+            .expect_err("short K")
+            .to_string();
+        assert!(
+            e.contains("camera_primesense.json") && e.contains("9 numbers"),
+            "{e}"
+        );
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+}
