@@ -3,7 +3,7 @@
 use crate::report::{progress, RunReport};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use occlude_core::{export, DepthData, FusionConfig, MapConfig, Reconstruction, Weighting};
+use occlude_core::{export, FusionConfig, MapConfig, Reconstruction, Weighting};
 use occlude_sim::datasets::{Dataset, DatasetFormat};
 use occlude_sim::eval::{evaluate, Coverage, MeshScene};
 use occlude_sim::mesh_io::TriMesh;
@@ -105,9 +105,7 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
         if let Some(c) = coverage.as_mut() {
             metres.clear();
             metres.extend((0..frame.depth.len()).map(|j| frame.depth.metres(j)));
-            if let DepthData::F32(_) | DepthData::U16 { .. } = frame.depth {
-                c.observe(&frame.intrinsics, &frame.world_from_camera, &metres, a.max_depth, 0.01);
-            }
+            c.observe(&frame.intrinsics, &frame.world_from_camera, &metres, a.max_depth, 0.01);
         }
         if a.mesh_every > 0 && (n + 1) % a.mesh_every == 0 {
             recon.update_mesh();

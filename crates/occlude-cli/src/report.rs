@@ -15,6 +15,8 @@ pub struct RunReport {
     pub truncation_m: f32,
     pub threads: usize,
     pub timings_ms: BTreeMap<String, Percentiles>,
+    /// Every sample, per stage, in order (for plots).
+    pub samples_ms: BTreeMap<String, Vec<f64>>,
     pub memory_bytes: MemoryReport,
     pub bricks: usize,
     pub sectors: usize,
@@ -43,7 +45,9 @@ impl RunReport {
         let area = mesh.area_m2();
         let mem = recon.memory();
         let mut timings_ms = BTreeMap::new();
+        let mut samples_ms = BTreeMap::new();
         for (stage, p) in recon.times.summary() {
+            samples_ms.insert(stage.clone(), recon.times.samples(&stage).to_vec());
             timings_ms.insert(stage, p);
         }
         RunReport {
@@ -53,6 +57,7 @@ impl RunReport {
             truncation_m: recon.integrator.config().truncation_m(recon.map.config()),
             threads: rayon::current_num_threads(),
             timings_ms,
+            samples_ms,
             memory_bytes: mem,
             bricks: recon.map.brick_count(),
             sectors: recon.map.sector_keys().len(),

@@ -5,9 +5,9 @@
 
 use crate::config::{FusionConfig, Weighting};
 use crate::error::{Error, Result};
-use crate::keys::{BrickKey, VoxelIndex, BRICK_SIDE, BRICK_VOXELS};
+use crate::keys::{BrickKey, BRICK_SIDE, BRICK_VOXELS};
 use crate::map::TsdfMap;
-use crate::types::{DepthFrame, PointCloud};
+use crate::types::{DepthData, DepthFrame, PointCloud};
 use crate::voxel;
 use glam::{IVec3, Mat3, Vec3};
 use rayon::prelude::*;
@@ -83,25 +83,23 @@ impl Integrator {
 
     /// Fuse one depth frame. Input is validated first; on error the map is unchanged.
     pub fn integrate_depth(&mut self, map: &mut TsdfMap, frame: &DepthFrame) -> Result<IntegrateStats> {
+        let t0 = Instant::now();
         frame.validate()?;
         let cfg = self.config;
         let k = frame.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
-        // Convert to metres once, masking invalid samples with 0.
+        // Convert to metres once, masking invalid samples with 0 (NaN fails both tests).
+        let (lo, hi) = (cfg.min_depth_m, cfg.max_depth_m);
+        let keep = |d: f32| if d >= lo && d <= hi { d } else { 0.0 };
         self.depth_m.clear();
-        self.depth_m.extend((0..w * h).map(|i| {
-            let d = frame.depth.metres(i);
-            if d >= cfg.min_depth_m && d <= cfg.max_depth_m {
-                d
-            } else {
-                0.0
-            }
-        }));
+        match &frame.depth {
+            DepthData::U16 { data, scale_m } => self.depth_m.extend(data.iter().map(|&v| keep(v as f32 * scale_m))),
+            DepthData::F32(data) => self.depth_m.extend(data.iter().map(|&d| keep(d))),
+        }
         let valid = self.depth_m.iter().filter(|&&d| d > 0.0).count();
         if valid == 0 {
             return Err(Error::NoValidDepth { pixels: w * h });
         }
-        let t0 = Instant::now();
         let vs = map.voxel_size_m();
         let trunc = cfg.truncation_m(map.config());
         let pose = frame.world_from_camera;
@@ -114,13 +112,18 @@ impl Integrator {
         let per = rows.len().div_ceil(chunks).max(1);
         let depth = &self.depth_m;
         let band_step = 0.5 * map.config().brick_size_m();
+        let inv_vs = 1.0 / vs;
         self.row_keys.par_iter_mut().enumerate().for_each(|(ci, out)| {
             out.clear();
-            let mut last = None;
+            // A small direct-mapped cache of recent keys drops most duplicates (nearby
+            // pixels hit the same bricks) before they reach the shared set.
+            let mut recent = [u64::MAX; 64];
             let mut push = |key: BrickKey, out: &mut Vec<BrickKey>| {
-                if last != Some(key) {
+                let packed = key.packed();
+                let slot = &mut recent[(packed.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 58) as usize];
+                if *slot != packed {
+                    *slot = packed;
                     out.push(key);
-                    last = Some(key);
                 }
             };
             for &v in rows.iter().skip(ci * per).take(per) {
@@ -136,7 +139,7 @@ impl Integrator {
                     for i in 0..=n {
                         let z = z0 + (z1 - z0) * (i as f32 / n as f32);
                         let p = pose.translation + ray_w * z;
-                        push(BrickKey::of_voxel(VoxelIndex::nearest(p, vs)), out);
+                        push(brick_of_point(p, inv_vs), out);
                     }
                 }
             }
@@ -161,7 +164,7 @@ impl Integrator {
                     let z1 = d - trunc;
                     let mut z = cfg.min_depth_m;
                     while z < z1 {
-                        let key = BrickKey::of_voxel(VoxelIndex::nearest(pose.translation + ray_w * z, vs));
+                        let key = brick_of_point(pose.translation + ray_w * z, inv_vs);
                         if map.slot(key).is_some() && self.band.insert(key) {
                             self.sorted.push(key);
                         }
@@ -331,6 +334,21 @@ impl Integrator {
     }
 }
 
+/// Floor without a libm call (baseline x86-64 has no SSE4.1 `roundss`).
+#[inline(always)]
+fn fast_floor(x: f32) -> i32 {
+    let i = x as i32;
+    i - (x < i as f32) as i32
+}
+
+/// Brick holding the voxel nearest to a world point (voxel centres at integer multiples
+/// of the voxel size, so the voxel grid is offset by half a voxel).
+#[inline]
+fn brick_of_point(p: Vec3, inv_voxel: f32) -> BrickKey {
+    let q = (p * inv_voxel + 0.5) * (1.0 / BRICK_SIDE as f32);
+    BrickKey(IVec3::new(fast_floor(q.x), fast_floor(q.y), fast_floor(q.z)))
+}
+
 #[inline]
 fn observation_weight(z: f32, weighting: Weighting) -> f32 {
     match weighting {
@@ -386,44 +404,77 @@ fn integrate_brick(
     let inv_trunc = 1.0 / trunc;
     let carve = cfg.carve_weight > 0.0;
     let (wmax, hmax) = (p.width as f32 - 0.5, p.height as f32 - 0.5);
+    // Homogeneous pixel coordinates (u·z, v·z, z) are linear in the voxel position, so
+    // stepping one voxel along x adds a constant: one division per voxel remains.
+    let lin = |q: Vec3| Vec3::new(p.fx * q.x + p.cx * q.z, p.fy * q.y + p.cy * q.z, q.z);
+    let (hx, hy, hz) = (lin(ax), lin(ay), lin(az));
+    let h0 = lin(pc0);
+    let constant_weight = matches!(cfg.weighting, Weighting::Constant);
     let mut changed = false;
+    let (mut zs, mut us, mut vs_) = ([0.0f32; 8], [0.0f32; 8], [0.0f32; 8]);
+    let mut ds = [0.0f32; 8];
     for z in 0..8 {
         for y in 0..8 {
-            let mut q = pc0 + az * z as f32 + ay * y as f32;
-            let row = &mut vox[8 * y + 64 * z..][..8];
-            for cell in row.iter_mut() {
-                let cur = q;
-                q += ax;
-                if cur.z <= cfg.min_depth_m {
-                    continue;
-                }
-                let inv_z = 1.0 / cur.z;
-                let u = p.fx * cur.x * inv_z + p.cx;
-                let v = p.fy * cur.y * inv_z + p.cy;
-                if !(u >= -0.5 && v >= -0.5 && u < wmax && v < hmax) {
-                    continue;
-                }
-                let d = depth[(v + 0.5) as usize * p.width + (u + 0.5) as usize];
-                if d <= 0.0 {
-                    continue;
-                }
-                let sdf = d - cur.z;
-                if sdf < -trunc {
-                    continue;
-                }
-                let w = observation_weight(d, cfg.weighting);
-                let new = if sdf > trunc && carve {
-                    if *cell == 0 {
-                        continue;
-                    }
-                    voxel::carve(*cell, cfg.carve_weight * w)
+            let h = h0 + hz * z as f32 + hy * y as f32;
+            // Project the row of 8 voxels in straight-line code the compiler vectorises.
+            for i in 0..8 {
+                let c = h + hx * i as f32;
+                zs[i] = c.z;
+                let inv = 1.0 / c.z;
+                us[i] = c.x * inv;
+                vs_[i] = c.y * inv;
+            }
+            for i in 0..8 {
+                let (u, v) = (us[i], vs_[i]);
+                ds[i] = if zs[i] > cfg.min_depth_m && u >= -0.5 && v >= -0.5 && u < wmax && v < hmax {
+                    depth[(v + 0.5) as usize * p.width + (u + 0.5) as usize]
                 } else {
-                    voxel::fuse(*cell, (sdf * inv_trunc).min(1.0), w, cfg.max_weight)
+                    0.0
                 };
-                changed |= new != *cell;
-                *cell = new;
+            }
+            let row = &mut vox[8 * y + 64 * z..][..8];
+            if carve {
+                changed |= fuse_row_carving(row, &ds, &zs, trunc, cfg);
+                continue;
+            }
+            // Branch-free update: every voxel computes its fused value and keeps it only
+            // when it saw valid depth within the band (mispredicted branches on the
+            // band test used to cost more than the arithmetic).
+            for i in 0..8 {
+                let (d, old) = (ds[i], row[i]);
+                let sdf = d - zs[i];
+                let w = if constant_weight { 1.0 } else { observation_weight(d, cfg.weighting) };
+                let fused = voxel::fuse(old, (sdf * inv_trunc).min(1.0), w, cfg.max_weight);
+                let keep = d > 0.0 && sdf >= -trunc;
+                let new = if keep { fused } else { old };
+                changed |= new != old;
+                row[i] = new;
             }
         }
+    }
+    changed
+}
+
+/// Row update with space carving: free-space voxels lose weight instead of being fused.
+fn fuse_row_carving(row: &mut [u32], ds: &[f32; 8], zs: &[f32; 8], trunc: f32, cfg: &FusionConfig) -> bool {
+    let mut changed = false;
+    for (i, cell) in row.iter_mut().enumerate() {
+        let d = ds[i];
+        let sdf = d - zs[i];
+        if d <= 0.0 || sdf < -trunc {
+            continue;
+        }
+        let w = observation_weight(d, cfg.weighting);
+        let new = if sdf > trunc {
+            if *cell == 0 {
+                continue;
+            }
+            voxel::carve(*cell, cfg.carve_weight * w)
+        } else {
+            voxel::fuse(*cell, sdf / trunc, w, cfg.max_weight)
+        };
+        changed |= new != *cell;
+        *cell = new;
     }
     changed
 }

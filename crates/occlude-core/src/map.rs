@@ -210,6 +210,22 @@ impl TsdfMap {
         self.sectors.retain(|_, s| !(s.bricks.is_empty() && s.dirty == 0));
         out
     }
+    /// Sectors dirty for a consumer, sorted, without clearing anything.
+    pub fn dirty(&self, consumer: Consumer) -> Vec<SectorKey> {
+        let bit = consumer as u8;
+        let mut out: Vec<SectorKey> = self.sectors.iter().filter(|(_, s)| s.dirty & bit != 0).map(|(k, _)| *k).collect();
+        out.sort_unstable();
+        out
+    }
+    /// Clear one consumer's dirty bit of one sector (after it consumed the sector).
+    pub fn clear_dirty(&mut self, key: SectorKey, consumer: Consumer) {
+        if let Some(s) = self.sectors.get_mut(&key) {
+            s.dirty &= !(consumer as u8);
+            if s.bricks.is_empty() && s.dirty == 0 {
+                self.sectors.remove(&key);
+            }
+        }
+    }
     /// Sector bookkeeping.
     pub fn sector(&self, key: SectorKey) -> Option<&Sector> {
         self.sectors.get(&key)

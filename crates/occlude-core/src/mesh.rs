@@ -126,6 +126,23 @@ impl Mesher {
     pub fn update(&mut self, map: &mut TsdfMap) -> MeshUpdate {
         let t0 = Instant::now();
         let dirty = map.take_dirty(Consumer::Mesh);
+        self.remesh(map, dirty, t0)
+    }
+
+    /// Re-mesh only the given sectors (a scheduler's pick under a budget), clearing their
+    /// mesh dirty bits; other dirty sectors stay dirty.
+    pub fn update_sectors(&mut self, map: &mut TsdfMap, keys: &[SectorKey]) -> MeshUpdate {
+        let t0 = Instant::now();
+        let mut keys = keys.to_vec();
+        keys.sort_unstable();
+        keys.dedup();
+        for &k in &keys {
+            map.clear_dirty(k, Consumer::Mesh);
+        }
+        self.remesh(map, keys, t0)
+    }
+
+    fn remesh(&mut self, map: &TsdfMap, dirty: Vec<SectorKey>, t0: Instant) -> MeshUpdate {
         let min_w = self.min_weight;
         let map_ref: &TsdfMap = map;
         let results: Vec<(SectorKey, Mesh, u64)> = dirty

@@ -31,7 +31,8 @@ pub struct Reconstruction {
     pub integrator: Integrator,
     /// Per-sector meshes.
     pub mesher: Mesher,
-    /// Stage timings: `fusion` (allocate + integrate), `meshing` (incremental update).
+    /// Stage timings: `fusion` (= `fusion.allocate` + `fusion.integrate`), `meshing`
+    /// (incremental update of dirty sectors).
     pub times: StageTimes,
     /// Frames (or clouds) integrated.
     pub frames: usize,
@@ -65,6 +66,8 @@ impl Reconstruction {
     }
     fn record(&mut self, s: &IntegrateStats) {
         self.times.record("fusion", s.allocate_ms + s.integrate_ms);
+        self.times.record("fusion.allocate", s.allocate_ms);
+        self.times.record("fusion.integrate", s.integrate_ms);
         self.frames += 1;
         self.invalid_samples += s.invalid;
     }

@@ -7,11 +7,18 @@ pub const TSDF_SCALE: f32 = 32767.0;
 /// Weight fixed-point scale (8.8).
 pub const WEIGHT_SCALE: f32 = 256.0;
 
+/// Round to nearest by a truncating cast: `f32::round` is a libm call on baseline
+/// x86-64 (no SSE4.1), which dominated the fusion kernel.
+#[inline(always)]
+fn round_i32(x: f32) -> i32 {
+    (x + 0.5f32.copysign(x)) as i32
+}
+
 /// Pack a TSDF in [-1, 1] and a weight in [0, 255.99].
 #[inline]
 pub fn pack(tsdf: f32, weight: f32) -> u32 {
-    let t = (tsdf.clamp(-1.0, 1.0) * TSDF_SCALE).round() as i16 as u16 as u32;
-    let w = (weight * WEIGHT_SCALE).round().clamp(0.0, 65535.0) as u32;
+    let t = round_i32(tsdf.clamp(-1.0, 1.0) * TSDF_SCALE) as i16 as u16 as u32;
+    let w = round_i32((weight * WEIGHT_SCALE).clamp(0.0, 65535.0)) as u32;
     t | (w << 16)
 }
 
@@ -28,13 +35,17 @@ pub fn weight(v: u32) -> f32 {
 }
 
 /// Weighted running average of one observation into a voxel, with a weight cap.
+/// Works in the packed fixed-point units to keep the kernel's inner loop short.
 #[inline]
 pub fn fuse(v: u32, obs_tsdf: f32, obs_weight: f32, max_weight: f32) -> u32 {
-    let w0 = weight(v);
-    let t0 = tsdf(v);
-    let w1 = w0 + obs_weight;
-    let t1 = t0 + (obs_tsdf - t0) * (obs_weight / w1);
-    pack(t1, w1.min(max_weight))
+    let w0 = (v >> 16) as f32;
+    let t0 = (v as u16 as i16) as f32;
+    let wo = obs_weight * WEIGHT_SCALE;
+    let w1 = w0 + wo;
+    let t1 = t0 + (obs_tsdf * TSDF_SCALE - t0) * (wo / w1);
+    let t = round_i32(t1.clamp(-TSDF_SCALE, TSDF_SCALE)) as i16 as u16 as u32;
+    let w = round_i32(w1.min(max_weight * WEIGHT_SCALE)) as u32;
+    t | (w << 16)
 }
 
 /// Remove `amount` of weight (space carving); a voxel that reaches zero is cleared.
