@@ -81,8 +81,13 @@ impl Integrator {
         &self.config
     }
 
-    /// Fuse one depth frame. Input is validated first; on error the map is unchanged.
-    pub fn integrate_depth(&mut self, map: &mut TsdfMap, frame: &DepthFrame) -> Result<IntegrateStats> {
+    /// Validate a depth frame, mask its depth and allocate its truncation band (plus, with
+    /// carving, the existing bricks along free-space rays) without integrating anything.
+    /// Afterwards [`Integrator::visited_keys`] lists the bricks the kernel would visit and
+    /// [`Integrator::masked_depth_m`] holds the masked depth image; a GPU backend uploads
+    /// both and runs the same kernel there. The returned stats have `integrate_ms` and
+    /// `bricks_changed` zero. On error the map is unchanged.
+    pub fn allocate_depth(&mut self, map: &mut TsdfMap, frame: &DepthFrame) -> Result<IntegrateStats> {
         let t0 = Instant::now();
         frame.validate()?;
         let cfg = self.config;
@@ -187,6 +192,37 @@ impl Integrator {
         }
         self.visit.resize(map.pool.capacity(), false);
         let allocate_ms = t0.elapsed().as_secs_f64() * 1e3;
+        Ok(IntegrateStats {
+            valid,
+            invalid: w * h - valid,
+            bricks_allocated: allocated,
+            bricks_visited: self.sorted.len(),
+            bricks_changed: 0,
+            allocate_ms,
+            integrate_ms: 0.0,
+        })
+    }
+
+    /// Bricks visited by the last [`Integrator::allocate_depth`] (or `integrate_depth`)
+    /// call: the sorted truncation band, then carving-only bricks.
+    pub fn visited_keys(&self) -> &[BrickKey] {
+        &self.sorted
+    }
+
+    /// The last depth frame in metres after masking (0 = invalid or out of range).
+    pub fn masked_depth_m(&self) -> &[f32] {
+        &self.depth_m
+    }
+
+    /// Fuse one depth frame. Input is validated first; on error the map is unchanged.
+    pub fn integrate_depth(&mut self, map: &mut TsdfMap, frame: &DepthFrame) -> Result<IntegrateStats> {
+        let IntegrateStats { valid, bricks_allocated: allocated, allocate_ms, .. } = self.allocate_depth(map, frame)?;
+        let cfg = self.config;
+        let k = frame.intrinsics;
+        let (w, h) = (k.width as usize, k.height as usize);
+        let vs = map.voxel_size_m();
+        let trunc = cfg.truncation_m(map.config());
+        let pose = frame.world_from_camera;
 
         let t1 = Instant::now();
         let cam = pose.inverse();

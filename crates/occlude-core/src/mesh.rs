@@ -101,12 +101,13 @@ const NONE: f32 = f32::NAN;
 #[derive(Debug)]
 struct Scratch {
     block: Vec<f32>,
+    flags: Vec<u8>,
     verts: FxHashMap<u32, u32>,
 }
 
 impl Default for Scratch {
     fn default() -> Self {
-        Scratch { block: vec![NONE; G * G * G], verts: FxHashMap::default() }
+        Scratch { block: vec![NONE; G * G * G], flags: vec![0; 9 * 9 * 9], verts: FxHashMap::default() }
     }
 }
 
@@ -231,29 +232,33 @@ fn mesh_sector_with(map: &TsdfMap, key: SectorKey, min_w: f32, s: &mut Scratch) 
     let table = tri_table();
     let side = (n * BRICK_SIDE + 1) as u32;
     for bk in bricks {
-        if !gather(map, bk, min_w, &mut s.block) {
+        if !gather(map, bk, min_w, &mut s.block, &mut s.flags) {
             continue;
         }
         let b = &s.block;
+        let f = &s.flags;
         let origin = bk.origin_voxel().0;
+        // Corner offsets into the 9³ flag grid, in corner order.
+        const FO: [usize; 8] = [0, 1, 9, 10, 81, 82, 90, 91];
         for z in 0..8 {
             for y in 0..8 {
                 for x in 0..8 {
-                    let mut vals = [0.0f32; 8];
+                    let base = x as usize + 9 * (y as usize + 9 * z as usize);
+                    // flags: bit 0 = inside (tsdf < 0), bit 1 = valid.
+                    let mut all = FLAG_VALID;
                     let mut case = 0usize;
-                    let mut ok = true;
+                    for (c, &o) in FO.iter().enumerate() {
+                        let fl = f[base + o];
+                        all &= fl;
+                        case |= ((fl & FLAG_INSIDE) as usize) << c;
+                    }
+                    if all == 0 || case == 0 || case == 255 {
+                        continue;
+                    }
+                    let mut vals = [0.0f32; 8];
                     for (c, val) in vals.iter_mut().enumerate() {
                         let o = corner_offset(c as u8);
-                        let v = b[gi(x + o[0], y + o[1], z + o[2])];
-                        if v.is_nan() {
-                            ok = false;
-                            break;
-                        }
-                        *val = v;
-                        case |= ((v < 0.0) as usize) << c;
-                    }
-                    if !ok || case == 0 || case == 255 {
-                        continue;
+                        *val = b[gi(x + o[0], y + o[1], z + o[2])];
                     }
                     let row = &table[case];
                     let mut ids = [0u32; 3];
@@ -312,50 +317,59 @@ fn gradient(b: &[f32], p: IVec3) -> Vec3 {
 }
 
 /// Fill the 11³ block around a brick (voxels −1..=9) with TSDF values, NaN where a voxel
-/// is unallocated or under the weight threshold. Returns false when the brick plus its
-/// +1 apron has no sign change, so it cannot produce triangles.
-fn gather(map: &TsdfMap, key: BrickKey, min_w: f32, block: &mut [f32]) -> bool {
+/// is unallocated or under the weight threshold, and the 9³ corner flags (inside, valid)
+/// for the cubes. Returns false when the brick plus its +1 apron has no sign change, so
+/// it cannot produce triangles.
+fn gather(map: &TsdfMap, key: BrickKey, min_w: f32, block: &mut [f32], flags: &mut [u8]) -> bool {
     block.fill(NONE);
-    let mut neg = false;
-    let mut pos = false;
+    // Integer weight test on the packed word: at least one observation's worth.
+    let min_raw = ((min_w * voxel::WEIGHT_SCALE).ceil() as u32).max(1);
+    let range = |d: i32| -> (i32, i32) {
+        match d {
+            -1 => (7, 7),
+            0 => (0, 7),
+            _ => (0, 1),
+        }
+    };
     for bz in -1..=1i32 {
         for by in -1..=1i32 {
             for bx in -1..=1i32 {
                 let nk = BrickKey(key.0 + IVec3::new(bx, by, bz));
                 let Some(vox) = map.brick(nk) else { continue };
-                // Range of local voxel coords of the neighbour that fall in −1..=9.
-                let range = |d: i32| -> (i32, i32) {
-                    match d {
-                        -1 => (7, 7),
-                        0 => (0, 7),
-                        _ => (0, 1),
-                    }
-                };
+                // Local voxel coords of the neighbour that fall in −1..=9.
                 let (x0, x1) = range(bx);
                 let (y0, y1) = range(by);
                 let (z0, z1) = range(bz);
                 for z in z0..=z1 {
                     for y in y0..=y1 {
-                        for x in x0..=x1 {
-                            let v = vox[(x + 8 * (y + 8 * z)) as usize];
-                            if voxel::weight(v) < min_w || v >> 16 == 0 {
-                                continue;
-                            }
-                            let t = voxel::tsdf(v);
-                            let (gx, gy, gz) = (x + 8 * bx, y + 8 * by, z + 8 * bz);
-                            block[gi(gx, gy, gz)] = t;
-                            if (0..=8).contains(&gx) && (0..=8).contains(&gy) && (0..=8).contains(&gz) {
-                                neg |= t < 0.0;
-                                pos |= t >= 0.0;
-                            }
+                        let src = &vox[(8 * (y + 8 * z) + x0) as usize..=(8 * (y + 8 * z) + x1) as usize];
+                        let d0 = gi(x0 + 8 * bx, y + 8 * by, z + 8 * bz);
+                        for (dst, &v) in block[d0..d0 + src.len()].iter_mut().zip(src) {
+                            *dst = if (v >> 16) >= min_raw { voxel::tsdf(v) } else { NONE };
                         }
                     }
                 }
             }
         }
     }
-    neg && pos
+    let (mut mn, mut mx) = (f32::INFINITY, f32::NEG_INFINITY);
+    for z in 0..9 {
+        for y in 0..9 {
+            let row = &block[gi(0, y, z)..gi(0, y, z) + 9];
+            let out = &mut flags[9 * (y as usize + 9 * z as usize)..][..9];
+            for (fl, &v) in out.iter_mut().zip(row) {
+                // f32::min/max ignore NaN, so invalid voxels drop out of the range.
+                mn = mn.min(v);
+                mx = mx.max(v);
+                *fl = if v.is_nan() { 0 } else { FLAG_VALID | (v < 0.0) as u8 };
+            }
+        }
+    }
+    mn < 0.0 && mx >= 0.0
 }
+
+const FLAG_INSIDE: u8 = 1;
+const FLAG_VALID: u8 = 2;
 
 /// Convenience: the full mesh of a map, welded across sector borders.
 pub fn extract_mesh(map: &TsdfMap, min_weight_for_mesh: f32) -> Mesh {

@@ -1,0 +1,127 @@
+//! Engine configuration: map and fusion configs plus scheduling, back-pressure,
+//! activation range and memory budgets. Units are in the names; defaults are documented.
+
+use crate::error::{EngineError, Result};
+use occlude_core::{FusionConfig, MapConfig};
+use std::path::PathBuf;
+
+/// What happens when sensors submit frames faster than `tick` fuses them.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
+pub enum BackPressure {
+    /// Keep at most `per_camera` queued frames per camera; a newer frame replaces the
+    /// oldest queued frame of the same camera (counted as dropped). The default, with
+    /// `per_camera = 2`.
+    CoalescePerCamera {
+        /// Frames kept per camera (≥ 1).
+        per_camera: usize,
+    },
+    /// One queue of at most `capacity` frames; when full, the oldest frame of any camera
+    /// is dropped (counted).
+    DropOldest {
+        /// Queue length (≥ 1).
+        capacity: usize,
+    },
+}
+
+/// Engine configuration.
+#[derive(Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct EngineConfig {
+    /// Map geometry (voxel size, sector size).
+    pub map: MapConfig,
+    /// Fusion parameters.
+    pub fusion: FusionConfig,
+    /// Queue policy. Default `CoalescePerCamera { per_camera: 2 }`.
+    pub back_pressure: BackPressure,
+    /// Sectors within this distance of some camera (centre to sector box) stay active;
+    /// metres. Default 8.0. Must exceed `fusion.max_depth_m`.
+    pub active_range_m: f32,
+    /// A sector is evicted only beyond `active_range_m + range_hysteresis_m` from every
+    /// camera, so sectors on the boundary do not bounce; metres. Default 1.0.
+    pub range_hysteresis_m: f32,
+    /// Sectors nearer than this to a camera that sees them are meshed first; metres.
+    /// Default 3.0.
+    pub near_range_m: f32,
+    /// Hard budget for engine-held RAM (map voxels incl. free pool slots, map
+    /// bookkeeping, meshes, compressed cache); bytes. Default 1 GiB.
+    pub ram_budget_bytes: usize,
+    /// Budget for device memory (GPU backends); bytes. Default 1 GiB. The CPU backend
+    /// holds none.
+    pub gpu_budget_bytes: usize,
+    /// Compressed (RAM tier) sectors above this many bytes spill to the disk store,
+    /// oldest first; bytes. Default 64 MiB. Counted inside `ram_budget_bytes`.
+    pub ram_cache_bytes: usize,
+    /// Disk store file (redb). `None`: a private temporary file, deleted on drop.
+    pub store_path: Option<PathBuf>,
+    /// At most this many out-of-range sectors are evicted (and proactively restored)
+    /// per tick; budget evictions are not limited. Default 16.
+    pub max_residency_moves_per_tick: usize,
+    /// Smoothing factor of the meshing cost model (EWMA), in (0, 1]. Default 0.25.
+    pub cost_ewma_alpha: f64,
+    /// Initial meshing cost guess, ms per brick on one thread. Default 0.02.
+    pub initial_mesh_ms_per_brick: f64,
+    /// Fraction of the tick budget kept free as a safety margin. Default 0.05.
+    pub budget_margin: f64,
+}
+
+impl Default for EngineConfig {
+    fn default() -> Self {
+        EngineConfig {
+            map: MapConfig::default(),
+            fusion: FusionConfig::default(),
+            back_pressure: BackPressure::CoalescePerCamera { per_camera: 2 },
+            active_range_m: 8.0,
+            range_hysteresis_m: 1.0,
+            near_range_m: 3.0,
+            ram_budget_bytes: 1 << 30,
+            gpu_budget_bytes: 1 << 30,
+            ram_cache_bytes: 64 << 20,
+            store_path: None,
+            max_residency_moves_per_tick: 16,
+            cost_ewma_alpha: 0.25,
+            initial_mesh_ms_per_brick: 0.02,
+            budget_margin: 0.05,
+        }
+    }
+}
+
+impl EngineConfig {
+    /// Check ranges (also validates the map and fusion configs).
+    pub fn validate(&self) -> Result<()> {
+        self.map.validate()?;
+        self.fusion.validate()?;
+        let bad = |m: String| Err(EngineError::InvalidConfig(m));
+        match self.back_pressure {
+            BackPressure::CoalescePerCamera { per_camera: 0 } => return bad("per_camera must be >= 1".into()),
+            BackPressure::DropOldest { capacity: 0 } => return bad("queue capacity must be >= 1".into()),
+            _ => {}
+        }
+        if !(self.active_range_m.is_finite() && self.active_range_m > self.fusion.max_depth_m) {
+            return bad(format!(
+                "active_range_m ({}) must be finite and exceed fusion.max_depth_m ({})",
+                self.active_range_m, self.fusion.max_depth_m
+            ));
+        }
+        if !(self.range_hysteresis_m.is_finite() && self.range_hysteresis_m >= 0.0) {
+            return bad(format!("range_hysteresis_m must be >= 0, got {}", self.range_hysteresis_m));
+        }
+        if !(self.near_range_m.is_finite() && self.near_range_m >= 0.0) {
+            return bad(format!("near_range_m must be >= 0, got {}", self.near_range_m));
+        }
+        if !(self.cost_ewma_alpha > 0.0 && self.cost_ewma_alpha <= 1.0) {
+            return bad(format!("cost_ewma_alpha must be in (0, 1], got {}", self.cost_ewma_alpha));
+        }
+        if !(self.initial_mesh_ms_per_brick.is_finite() && self.initial_mesh_ms_per_brick > 0.0) {
+            return bad(format!("initial_mesh_ms_per_brick must be > 0, got {}", self.initial_mesh_ms_per_brick));
+        }
+        if !(0.0..0.9).contains(&self.budget_margin) {
+            return bad(format!("budget_margin must be in [0, 0.9), got {}", self.budget_margin));
+        }
+        if self.ram_cache_bytes > self.ram_budget_bytes {
+            return bad(format!(
+                "ram_cache_bytes ({}) must not exceed ram_budget_bytes ({})",
+                self.ram_cache_bytes, self.ram_budget_bytes
+            ));
+        }
+        Ok(())
+    }
+}

@@ -1,0 +1,264 @@
+// Marching cubes on the GPU, mirroring occlude_core::mesh (same generated case table, same
+// corner and edge conventions, same interpolation clamp, same one-sided gradients).
+// Three kernels over the bricks of the dirty sectors of one update:
+//   count: one workgroup per brick (8×8 threads × 8 z), triangles per brick;
+//   scan:  one thread per sector, exclusive prefix sum of its bricks' counts and the
+//          sector total (read back for all sectors in one copy);
+//   emit:  dispatched per sector into that sector's pooled vertex/index buffers; each
+//          brick writes at its scanned offset plus a workgroup prefix of its threads, so
+//          the output order is deterministic. Writes past the sector buffer's capacity
+//          are dropped; the host sees total > capacity and re-emits into a larger buffer
+//          before the sector is ever drawn.
+// Vertices are not welded on the GPU: each triangle has its own three vertices (24-byte
+// position + normal) and the index buffer is the identity; `GpuReconstruction::mesh`
+// welds on readback (border and interior duplicates are bit-identical, as on the CPU).
+
+struct MeshParams {
+    voxel_size_m: f32,
+    min_weight: f32,
+    brick_count: u32,
+    sector_count: u32,
+}
+
+struct MeshBrick {
+    slot: u32,
+    key_x: i32,
+    key_y: i32,
+    key_z: i32,
+}
+
+struct SectorParams {
+    capacity_tris: u32,
+    first_brick: u32,
+    brick_count: u32,
+    sector_index: u32,
+}
+
+@group(0) @binding(0) var<uniform> P: MeshParams;
+@group(0) @binding(1) var<storage, read> voxels: array<u32>;
+// 27 slots per brick slot: neighbour (dx, dy, dz) ∈ {-1,0,1}³ at (dx+1) + 3(dy+1) + 9(dz+1);
+// 0xffffffff where the neighbour brick is not allocated.
+@group(0) @binding(2) var<storage, read> neighbours: array<u32>;
+@group(0) @binding(3) var<storage, read> bricks: array<MeshBrick>;
+// Per brick: [2b] triangle count, [2b+1] offset inside its sector.
+@group(0) @binding(4) var<storage, read_write> brick_scan: array<u32>;
+// Per sector: (first brick, brick count).
+@group(0) @binding(5) var<storage, read> sector_ranges: array<vec2<u32>>;
+@group(0) @binding(6) var<storage, read_write> sector_counts: array<u32>;
+// 256 rows × 16 edge indices (-1 terminated), then 12 × (corner a, corner b).
+@group(0) @binding(7) var<storage, read> tables: array<i32>;
+
+@group(1) @binding(0) var<uniform> S: SectorParams;
+@group(1) @binding(1) var<storage, read_write> out_vertices: array<f32>;
+@group(1) @binding(2) var<storage, read_write> out_indices: array<u32>;
+
+const MISSING: f32 = 8.0;
+const NO_SLOT: u32 = 0xffffffffu;
+
+var<workgroup> wg_counts: array<u32, 64>;
+var<workgroup> wg_base: array<u32, 64>;
+
+// TSDF of a voxel at brick-local coordinates p ∈ [-1, 9]³, MISSING when unallocated or
+// under the weight threshold (mesh::gather).
+fn fetch(slot: u32, p: vec3<i32>) -> f32 {
+    let bo = (p + vec3<i32>(8)) / 8 - vec3<i32>(1);
+    let l = p - bo * 8;
+    let ni = u32((bo.x + 1) + 3 * ((bo.y + 1) + 3 * (bo.z + 1)));
+    let s = neighbours[slot * 27u + ni];
+    if s == NO_SLOT {
+        return MISSING;
+    }
+    let v = voxels[s * 512u + u32(l.x + 8 * (l.y + 8 * l.z))];
+    if voxel_weight(v) < P.min_weight || (v >> 16u) == 0u {
+        return MISSING;
+    }
+    return voxel_tsdf(v);
+}
+
+fn corner(c: u32) -> vec3<i32> {
+    return vec3<i32>(i32(c & 1u), i32((c >> 1u) & 1u), i32((c >> 2u) & 1u));
+}
+
+fn row_triangles(case_index: u32) -> u32 {
+    var n = 0u;
+    for (var i = 0u; i < 16u; i++) {
+        if tables[case_index * 16u + i] < 0 {
+            break;
+        }
+        n += 1u;
+    }
+    return n / 3u;
+}
+
+// Case index of the cube at p, or 0 when a corner is missing (no triangles).
+fn cube_case(slot: u32, p: vec3<i32>, vals: ptr<function, array<f32, 8>>) -> u32 {
+    var case_index = 0u;
+    for (var c = 0u; c < 8u; c++) {
+        let v = fetch(slot, p + corner(c));
+        if v > 2.0 {
+            return 0u;
+        }
+        (*vals)[c] = v;
+        if v < 0.0 {
+            case_index |= 1u << c;
+        }
+    }
+    if case_index == 255u {
+        return 0u;
+    }
+    return case_index;
+}
+
+fn gradient(slot: u32, p: vec3<i32>) -> vec3<f32> {
+    var g = vec3<f32>(0.0);
+    let c = fetch(slot, p);
+    for (var axis = 0; axis < 3; axis++) {
+        var d = vec3<i32>(0);
+        d[axis] = 1;
+        let v1 = fetch(slot, p + d);
+        let v0 = fetch(slot, p - d);
+        let m1 = v1 > 2.0;
+        let m0 = v0 > 2.0;
+        var gv = 0.0;
+        if !m1 && !m0 {
+            gv = 0.5 * (v1 - v0);
+        } else if !m1 {
+            gv = v1 - c;
+        } else if !m0 {
+            gv = c - v0;
+        }
+        g[axis] = gv;
+    }
+    return g;
+}
+
+fn brick_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
+    return wid.x + wid.y * nwg.x;
+}
+
+fn column_triangles(slot: u32, x: i32, y: i32) -> u32 {
+    var n = 0u;
+    var vals: array<f32, 8>;
+    for (var z = 0; z < 8; z++) {
+        n += row_triangles(cube_case(slot, vec3<i32>(x, y, z), &vals));
+    }
+    return n;
+}
+
+@compute @workgroup_size(8, 8, 1)
+fn count(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+    @builtin(local_invocation_id) lid: vec3<u32>,
+) {
+    let b = brick_index(wid, nwg);
+    if b >= P.brick_count {
+        return;
+    }
+    let slot = bricks[b].slot;
+    wg_counts[li] = column_triangles(slot, i32(lid.x), i32(lid.y));
+    workgroupBarrier();
+    if li == 0u {
+        var total = 0u;
+        for (var i = 0u; i < 64u; i++) {
+            total += wg_counts[i];
+        }
+        brick_scan[2u * b] = total;
+    }
+}
+
+@compute @workgroup_size(64, 1, 1)
+fn scan(@builtin(global_invocation_id) gid: vec3<u32>) {
+    let s = gid.x;
+    if s >= P.sector_count {
+        return;
+    }
+    let r = sector_ranges[s];
+    var running = 0u;
+    for (var i = r.x; i < r.x + r.y; i++) {
+        brick_scan[2u * i + 1u] = running;
+        running += brick_scan[2u * i];
+    }
+    sector_counts[s] = running;
+}
+
+fn put_vertex(vi: u32, p: vec3<f32>, n: vec3<f32>) {
+    let o = vi * 6u;
+    out_vertices[o] = p.x;
+    out_vertices[o + 1u] = p.y;
+    out_vertices[o + 2u] = p.z;
+    out_vertices[o + 3u] = n.x;
+    out_vertices[o + 4u] = n.y;
+    out_vertices[o + 5u] = n.z;
+    out_indices[vi] = vi;
+}
+
+@compute @workgroup_size(8, 8, 1)
+fn emit(
+    @builtin(workgroup_id) wid: vec3<u32>,
+    @builtin(num_workgroups) nwg: vec3<u32>,
+    @builtin(local_invocation_index) li: u32,
+    @builtin(local_invocation_id) lid: vec3<u32>,
+) {
+    let local_b = brick_index(wid, nwg);
+    if local_b >= S.brick_count {
+        return;
+    }
+    let b = S.first_brick + local_b;
+    let br = bricks[b];
+    let slot = br.slot;
+    let x = i32(lid.x);
+    let y = i32(lid.y);
+    wg_counts[li] = column_triangles(slot, x, y);
+    workgroupBarrier();
+    if li == 0u {
+        var running = brick_scan[2u * b + 1u];
+        for (var i = 0u; i < 64u; i++) {
+            wg_base[i] = running;
+            running += wg_counts[i];
+        }
+    }
+    workgroupBarrier();
+    var tri = wg_base[li];
+    let origin = vec3<i32>(br.key_x, br.key_y, br.key_z) * 8;
+    let vs = P.voxel_size_m;
+    var vals: array<f32, 8>;
+    for (var z = 0; z < 8; z++) {
+        let p = vec3<i32>(x, y, z);
+        let case_index = cube_case(slot, p, &vals);
+        if case_index == 0u {
+            continue;
+        }
+        for (var i = 0u; i < 15u; i++) {
+            let e = tables[case_index * 16u + i];
+            if e < 0 {
+                break;
+            }
+            let ca = u32(tables[4096 + 2 * e]);
+            let cb = u32(tables[4096 + 2 * e + 1]);
+            let owner = p + corner(ca);
+            let axis = e / 4;
+            let va = vals[ca];
+            let vb = vals[cb];
+            let t = clamp(va / (va - vb), 1e-3, 1.0 - 1e-3);
+            var pos = vec3<f32>(origin + owner);
+            pos[axis] += t;
+            let ga = gradient(slot, owner);
+            let gb = gradient(slot, p + corner(cb));
+            let g = ga * (1.0 - t) + gb * t;
+            let len = sqrt(dot(g, g));
+            var n = vec3<f32>(0.0, 0.0, 1.0);
+            if len > 0.0 {
+                n = g * (1.0 / len);
+            }
+            let vi = tri * 3u + i % 3u;
+            if tri < S.capacity_tris {
+                put_vertex(vi, pos * vs, n);
+            }
+            if i % 3u == 2u {
+                tri += 1u;
+            }
+        }
+    }
+}
