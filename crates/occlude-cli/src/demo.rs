@@ -29,7 +29,7 @@ pub struct DemoArgs {
     #[arg(long, default_value_t = 0.02)]
     pub voxel_size: f32,
     /// Length of the walk-through in seconds (30 stereo frames per second).
-    #[arg(long, default_value_t = 3.0)]
+    #[arg(long, default_value_t = 6.0)]
     pub seconds: f32,
     /// Depth noise of the simulated cameras.
     #[arg(long, value_enum, default_value_t = Noise::Kinect)]
@@ -52,15 +52,26 @@ pub fn run(a: DemoArgs) -> Result<()> {
         Noise::Kinect => NoiseModel::Kinect { dropout: 0.01 },
     };
     let rig = StereoRig::new(camera);
+    // A loop around the room at eye height, looking towards its middle with a gentle
+    // sway, so a few seconds cover walls, furniture and floor.
     let waypoints = [
-        Vec3::new(-1.8, 0.0, -0.6),
-        Vec3::new(-0.2, 0.0, -1.5),
-        Vec3::new(1.9, 0.0, -0.3),
-        Vec3::new(1.6, 0.0, 1.7),
-        Vec3::new(-0.4, 0.0, 0.2),
-        Vec3::new(-2.2, 0.0, 0.9),
+        Vec3::new(-1.9, 0.0, -1.2),
+        Vec3::new(1.9, 0.0, -1.4),
+        Vec3::new(2.0, 0.0, 1.4),
+        Vec3::new(-1.9, 0.0, 1.6),
+        Vec3::new(-1.9, 0.0, -1.2),
     ];
-    let path = walk(&waypoints, 0.8, 30.0, 1.6, 0.35, a.seconds);
+    let centre = Vec3::new(0.0, 0.3, 0.0);
+    let path: Vec<_> = walk(&waypoints, 2.4, 30.0, 1.6, 0.0, a.seconds)
+        .into_iter()
+        .map(|mut tp| {
+            let sway =
+                Vec3::new((tp.t_s as f32 * 1.3).sin(), 0.3 * (tp.t_s as f32 * 0.9).sin(), (tp.t_s as f32 * 1.1).cos())
+                    * 1.8;
+            tp.pose = occlude_core::Pose::look_at(tp.pose.translation, centre + sway, Vec3::Y);
+            tp
+        })
+        .collect();
     let fusion = FusionConfig { max_depth_m: 4.0, ..Default::default() };
     let mut recon = Reconstruction::new(MapConfig::with_voxel_size(a.voxel_size), fusion)?;
     let mut coverage = Coverage::new(&scene, 200_000, 7);
@@ -89,6 +100,14 @@ pub fn run(a: DemoArgs) -> Result<()> {
     export::save(&mesh, &ply)?;
     export::save(&mesh, &a.out.join("demo.glb"))?;
     report.mesh_file = Some(format!("{} (and demo.glb)", ply.display()));
+    // A picture: ground truth on the left, the reconstruction on the right.
+    let view_k = occlude_core::Intrinsics { width: 640, height: 400, fx: 330.0, fy: 330.0, cx: 319.5, cy: 199.5 };
+    let view = occlude_core::Pose::look_at(Vec3::new(2.8, 2.5, -2.4), Vec3::new(-0.3, 0.5, 0.4), Vec3::Y);
+    let truth = crate::preview::render_scene(&scene, &|p| scene.sdf(p), &view_k, &view);
+    let ours = crate::preview::render_mesh(&mesh, &view_k, &view);
+    let png = a.out.join("preview.png");
+    crate::preview::save_png(&crate::preview::side_by_side(&truth, &ours), &png)?;
+    report.mesh_file = Some(format!("{} (and demo.glb; picture {})", ply.display(), png.display()));
     report.print_table();
     report.write_json(&a.out.join("report.json"))?;
     if let Some(r) = &a.report {

@@ -2,14 +2,19 @@
 //! dataset, render synthetic datasets, and evaluate meshes against ground truth.
 
 mod demo;
-mod report;
+mod preview;
 mod reconstruct;
+mod report;
 mod simulate;
 
 use clap::{Parser, Subcommand};
 
 #[derive(Parser, Debug)]
-#[command(name = "occlude", version, about = "Real-time TSDF reconstruction: depth frames and point clouds in, a live mesh out.")]
+#[command(
+    name = "occlude",
+    version,
+    about = "Real-time TSDF reconstruction: depth frames and point clouds in, a live mesh out."
+)]
 struct Cli {
     #[command(subcommand)]
     command: Command,

@@ -54,18 +54,20 @@ fn find_gt(format: DatasetFormat, input: &Path) -> Option<PathBuf> {
     if format != DatasetFormat::Replica {
         return None;
     }
-    std::fs::read_dir(input).ok()?.flatten().map(|e| e.path()).find(|p| {
-        p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.ends_with("_mesh.ply"))
-    })
+    std::fs::read_dir(input)
+        .ok()?
+        .flatten()
+        .map(|e| e.path())
+        .find(|p| p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.ends_with("_mesh.ply")))
 }
 
 pub fn run(a: ReconstructArgs) -> Result<()> {
     if a.stride == 0 {
         bail!("--stride must be at least 1");
     }
-    let ds = Dataset::open(a.format, &a.input).with_context(|| format!("opening {} dataset {}", a.format, a.input.display()))?;
-    let indices: Vec<usize> =
-        (0..ds.frames.len()).step_by(a.stride).take(a.frames.unwrap_or(usize::MAX)).collect();
+    let ds = Dataset::open(a.format, &a.input)
+        .with_context(|| format!("opening {} dataset {}", a.format, a.input.display()))?;
+    let indices: Vec<usize> = (0..ds.frames.len()).step_by(a.stride).take(a.frames.unwrap_or(usize::MAX)).collect();
     if indices.is_empty() {
         bail!("no frames found in {}", a.input.display());
     }
@@ -78,7 +80,9 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
     let mut recon = Reconstruction::new(MapConfig::with_voxel_size(a.voxel_size), fusion)?;
     let gt_path = a.gt_mesh.clone().or_else(|| find_gt(a.format, &a.input));
     let gt = match &gt_path {
-        Some(p) => Some(MeshScene::new(TriMesh::load(p).with_context(|| format!("loading ground truth {}", p.display()))?)),
+        Some(p) => {
+            Some(MeshScene::new(TriMesh::load(p).with_context(|| format!("loading ground truth {}", p.display()))?))
+        }
         None => None,
     };
     let mut coverage = gt.as_ref().map(|s| Coverage::new(s, 200_000, 7));

@@ -93,15 +93,26 @@ impl RunReport {
         row("surface area", format!("{:.2} m²", self.surface_area_m2));
         row(
             "memory voxels (live)",
-            format!("{:.1} MiB ({:.1} MiB live, {:.0} B/m²)", mb(self.memory_bytes.voxels_bytes), mb(self.memory_bytes.live_voxels_bytes), self.voxel_bytes_per_m2),
+            format!(
+                "{:.1} MiB ({:.1} MiB live, {:.0} B/m²)",
+                mb(self.memory_bytes.voxels_bytes),
+                mb(self.memory_bytes.live_voxels_bytes),
+                self.voxel_bytes_per_m2
+            ),
         );
-        row("memory mesh / overhead", format!("{:.1} MiB / {:.1} MiB", mb(self.memory_bytes.mesh_bytes), mb(self.memory_bytes.overhead_bytes)));
+        row(
+            "memory mesh / overhead",
+            format!("{:.1} MiB / {:.1} MiB", mb(self.memory_bytes.mesh_bytes), mb(self.memory_bytes.overhead_bytes)),
+        );
         row("invalid samples skipped", self.invalid_samples.to_string());
         if let (Some(a), Some(p90), Some(c), Some(f), Some(t)) =
             (self.accuracy_mean_m, self.accuracy_p90_m, self.completeness, self.fscore, self.threshold_m)
         {
             row("accuracy mean / p90", format!("{:.2} mm / {:.2} mm", a * 1e3, p90 * 1e3));
-            row("completeness / F-score", format!("{:.1} % / {:.1} % (threshold {:.0} mm)", c * 100.0, f * 100.0, t * 1e3));
+            row(
+                "completeness / F-score",
+                format!("{:.1} % / {:.1} % (threshold {:.0} mm)", c * 100.0, f * 100.0, t * 1e3),
+            );
         }
         if let Some(f) = &self.mesh_file {
             row("mesh written", f.clone());
@@ -119,9 +130,11 @@ impl RunReport {
 pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
     let pb = indicatif::ProgressBar::new(len);
     pb.set_style(
-        indicatif::ProgressStyle::with_template("  {msg:<12} [{bar:40}] {pos}/{len} frames  {elapsed_precise} eta {eta}")
-            .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
-            .progress_chars("=> "),
+        indicatif::ProgressStyle::with_template(
+            "  {msg:<12} [{bar:40}] {pos}/{len} frames  {elapsed_precise} eta {eta}",
+        )
+        .unwrap_or_else(|_| indicatif::ProgressStyle::default_bar())
+        .progress_chars("=> "),
     );
     pb.set_message(what.to_string());
     pb

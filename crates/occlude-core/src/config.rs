@@ -36,10 +36,7 @@ impl MapConfig {
             )));
         }
         if !(1..=32).contains(&self.sector_bricks) {
-            return Err(Error::InvalidConfig(format!(
-                "sector_bricks must be in 1..=32, got {}",
-                self.sector_bricks
-            )));
+            return Err(Error::InvalidConfig(format!("sector_bricks must be in 1..=32, got {}", self.sector_bricks)));
         }
         Ok(())
     }

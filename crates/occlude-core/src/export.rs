@@ -25,10 +25,7 @@ impl Format {
             "ply" => Ok(Format::Ply),
             "obj" => Ok(Format::Obj),
             "glb" => Ok(Format::Glb),
-            _ => Err(Error::InvalidConfig(format!(
-                "unknown mesh format '{}': use .ply, .obj or .glb",
-                path.display()
-            ))),
+            _ => Err(Error::InvalidConfig(format!("unknown mesh format '{}': use .ply, .obj or .glb", path.display()))),
         }
     }
 }
@@ -154,11 +151,7 @@ mod tests {
     use glam::Vec3;
 
     fn tri() -> Mesh {
-        Mesh {
-            positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],
-            normals: vec![Vec3::Z; 3],
-            indices: vec![0, 1, 2],
-        }
+        Mesh { positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y], normals: vec![Vec3::Z; 3], indices: vec![0, 1, 2] }
     }
 
     #[test]

@@ -241,16 +241,13 @@ impl Integrator {
         let keys = &map.pool.keys;
         let visit = &self.visit;
         let depth = &self.depth_m;
-        map.pool
-            .voxels
-            .par_chunks_mut(BRICK_VOXELS)
-            .zip(self.changed.par_iter_mut())
-            .enumerate()
-            .for_each(|(slot, (vox, changed))| {
+        map.pool.voxels.par_chunks_mut(BRICK_VOXELS).zip(self.changed.par_iter_mut()).enumerate().for_each(
+            |(slot, (vox, changed))| {
                 if visit[slot] {
                     *changed = integrate_brick(vox, keys[slot], vs, trunc, &proj, depth, &cfg);
                 }
-            });
+            },
+        );
         let mut bricks_changed = 0;
         for (slot, &c) in self.changed.iter().enumerate() {
             if c {

@@ -213,7 +213,8 @@ impl TsdfMap {
     /// Sectors dirty for a consumer, sorted, without clearing anything.
     pub fn dirty(&self, consumer: Consumer) -> Vec<SectorKey> {
         let bit = consumer as u8;
-        let mut out: Vec<SectorKey> = self.sectors.iter().filter(|(_, s)| s.dirty & bit != 0).map(|(k, _)| *k).collect();
+        let mut out: Vec<SectorKey> =
+            self.sectors.iter().filter(|(_, s)| s.dirty & bit != 0).map(|(k, _)| *k).collect();
         out.sort_unstable();
         out
     }

@@ -119,8 +119,7 @@ pub fn case_triangles(case: u8) -> Vec<[usize; 3]> {
             let q = [base, base | (1 << u), base | (1 << u) | (1 << v), base | (1 << v)];
             let mut normal = [0.0; 3];
             normal[axis] = if side == 1 { 1.0 } else { -1.0 };
-            let crossing: Vec<usize> =
-                (0..4).filter(|&i| inside(q[i]) != inside(q[(i + 1) % 4])).collect();
+            let crossing: Vec<usize> = (0..4).filter(|&i| inside(q[i]) != inside(q[(i + 1) % 4])).collect();
             let mut segs = Vec::new();
             match crossing.len() {
                 0 => {}

@@ -74,10 +74,7 @@ struct Aabb {
 }
 
 impl Aabb {
-    const EMPTY: Aabb = Aabb {
-        min: Vec3::splat(f32::INFINITY),
-        max: Vec3::splat(f32::NEG_INFINITY),
-    };
+    const EMPTY: Aabb = Aabb { min: Vec3::splat(f32::INFINITY), max: Vec3::splat(f32::NEG_INFINITY) };
     #[inline]
     fn grow(&mut self, p: Vec3) {
         self.min = self.min.min(p);
@@ -108,12 +105,7 @@ impl Bvh {
         let mut tris = Vec::with_capacity(mesh.triangles.len());
         let mut ids = Vec::with_capacity(mesh.triangles.len());
         for (i, t) in mesh.triangles.iter().enumerate() {
-            let corner = |k: usize| {
-                mesh.positions
-                    .get(t[k] as usize)
-                    .copied()
-                    .filter(|p| p.is_finite())
-            };
+            let corner = |k: usize| mesh.positions.get(t[k] as usize).copied().filter(|p| p.is_finite());
             if let (Some(a), Some(b), Some(c)) = (corner(0), corner(1), corner(2)) {
                 tris.push([a, b, c]);
                 ids.push(i as u32);
@@ -126,15 +118,9 @@ impl Bvh {
         let input = BuildInput {
             bounds: tris
                 .iter()
-                .map(|t| Aabb {
-                    min: t[0].min(t[1]).min(t[2]),
-                    max: t[0].max(t[1]).max(t[2]),
-                })
+                .map(|t| Aabb { min: t[0].min(t[1]).min(t[2]), max: t[0].max(t[1]).max(t[2]) })
                 .collect(),
-            centroids: tris
-                .iter()
-                .map(|t| (t[0] + t[1] + t[2]) * (1.0 / 3.0))
-                .collect(),
+            centroids: tris.iter().map(|t| (t[0] + t[1] + t[2]) * (1.0 / 3.0)).collect(),
         };
         let mut order: Vec<u32> = (0..n as u32).collect();
         let mut nodes = Vec::with_capacity(n);
@@ -171,12 +157,7 @@ impl Bvh {
         debug_assert!(max_depth < STACK);
         let tris = order.iter().map(|&i| tris[i as usize]).collect();
         let ids = order.iter().map(|&i| ids[i as usize]).collect();
-        Bvh {
-            nodes,
-            tris,
-            ids,
-            depth: max_depth,
-        }
+        Bvh { nodes, tris, ids, depth: max_depth }
     }
 
     /// Number of triangles indexed.
@@ -206,12 +187,7 @@ impl Bvh {
         let mut best: Option<Hit> = None;
         self.traverse_ray(origin, dir, t_max, |tri, id, t_best| {
             let (t, u, v) = intersect(tri, origin, dir, t_best)?;
-            best = Some(Hit {
-                t,
-                triangle: id,
-                u,
-                v,
-            });
+            best = Some(Hit { t, triangle: id, u, v });
             Some(t)
         });
         best
@@ -242,12 +218,7 @@ impl Bvh {
         t_max: f32,
         mut visit: impl FnMut(&[Vec3; 3], u32, f32) -> Option<f32>,
     ) {
-        if self.nodes.is_empty()
-            || t_max.is_nan()
-            || t_max <= 0.0
-            || !origin.is_finite()
-            || !dir.is_finite()
-        {
+        if self.nodes.is_empty() || t_max.is_nan() || t_max <= 0.0 || !origin.is_finite() || !dir.is_finite() {
             return;
         }
         let inv = safe_recip(dir);
@@ -347,11 +318,7 @@ impl Bvh {
                 let l = n.left_or_first as usize;
                 let dl = box_dist2(&self.nodes[l], p);
                 let dr = box_dist2(&self.nodes[l + 1], p);
-                let (near, dn, far, df) = if dl <= dr {
-                    (l, dl, l + 1, dr)
-                } else {
-                    (l + 1, dr, l, dl)
-                };
+                let (near, dn, far, df) = if dl <= dr { (l, dl, l + 1, dr) } else { (l + 1, dr, l, dl) };
                 if dn <= best_d2 {
                     if df <= best_d2 && sp < STACK {
                         stack[sp] = (far as u32, df);
@@ -363,11 +330,7 @@ impl Bvh {
             }
             loop {
                 if sp == 0 {
-                    return best.map(|(point, triangle)| Closest {
-                        dist: best_d2.sqrt(),
-                        point,
-                        triangle,
-                    });
+                    return best.map(|(point, triangle)| Closest { dist: best_d2.sqrt(), point, triangle });
                 }
                 sp -= 1;
                 let (nd, d2) = stack[sp];
@@ -382,13 +345,7 @@ impl Bvh {
 
 /// Pick a split of `order` (a node's triangles); returns the split position within the
 /// slice after partitioning it, or `None` to make a leaf.
-fn choose_split(
-    input: &BuildInput,
-    order: &mut [u32],
-    nb: &Aabb,
-    cb: &Aabb,
-    depth: usize,
-) -> Option<usize> {
+fn choose_split(input: &BuildInput, order: &mut [u32], nb: &Aabb, cb: &Aabb, depth: usize) -> Option<usize> {
     let count = order.len();
     if count <= 1 {
         return None;
@@ -405,19 +362,13 @@ fn choose_split(
         let mid = order.len() / 2;
         if extent[axis_max] > 0.0 {
             let c = &input.centroids;
-            order.select_nth_unstable_by(mid, |&a, &b| {
-                c[a as usize][axis_max].total_cmp(&c[b as usize][axis_max])
-            });
+            order.select_nth_unstable_by(mid, |&a, &b| c[a as usize][axis_max].total_cmp(&c[b as usize][axis_max]));
         }
         mid
     };
     // Centroid extents are finite and ≥ 0 (corners were checked finite).
     if depth >= MAX_SAH_DEPTH || extent[axis_max] <= 0.0 {
-        return if count <= MAX_LEAF {
-            None
-        } else {
-            Some(median(order))
-        };
+        return if count <= MAX_LEAF { None } else { Some(median(order)) };
     }
 
     // Binned SAH over all axes with a non-zero centroid extent.
@@ -440,11 +391,7 @@ fn choose_split(
         for b in (1..BINS).rev() {
             acc.union(&boxes[b]);
             n += counts[b];
-            right_cost[b] = if n > 0 {
-                acc.half_area() * n as f32
-            } else {
-                f32::INFINITY
-            };
+            right_cost[b] = if n > 0 { acc.half_area() * n as f32 } else { f32::INFINITY };
         }
         let mut acc = Aabb::EMPTY;
         let mut n = 0u32;
@@ -465,11 +412,7 @@ fn choose_split(
         }
     }
     let Some((cost, axis, split_bin)) = best else {
-        return if count <= MAX_LEAF {
-            None
-        } else {
-            Some(median(order))
-        };
+        return if count <= MAX_LEAF { None } else { Some(median(order)) };
     };
     let area = nb.half_area();
     if count <= MAX_LEAF && TRAVERSAL_COST * area + cost >= count as f32 * area {
@@ -478,12 +421,7 @@ fn choose_split(
     let scale = BINS as f32 / extent[axis];
     let (mut i, mut j) = (0usize, count);
     while i < j {
-        if bin_of(
-            input.centroids[order[i] as usize][axis],
-            cb.min[axis],
-            scale,
-        ) <= split_bin
-        {
+        if bin_of(input.centroids[order[i] as usize][axis], cb.min[axis], scale) <= split_bin {
             i += 1;
         } else {
             j -= 1;
@@ -542,14 +480,8 @@ fn slab(n: &Node, origin: Vec3, inv: Vec3, t_max: f32) -> Option<f32> {
     let ty2 = (n.max.y - origin.y) * inv.y;
     let tz1 = (n.min.z - origin.z) * inv.z;
     let tz2 = (n.max.z - origin.z) * inv.z;
-    let t_enter = fmax(
-        fmax(fmin(tx1, tx2), fmin(ty1, ty2)),
-        fmax(fmin(tz1, tz2), 0.0),
-    );
-    let t_exit = fmin(
-        fmin(fmax(tx1, tx2), fmax(ty1, ty2)),
-        fmin(fmax(tz1, tz2), t_max),
-    );
+    let t_enter = fmax(fmax(fmin(tx1, tx2), fmin(ty1, ty2)), fmax(fmin(tz1, tz2), 0.0));
+    let t_exit = fmin(fmin(fmax(tx1, tx2), fmax(ty1, ty2)), fmin(fmax(tz1, tz2), t_max));
     if t_enter <= t_exit {
         Some(t_enter)
     } else {
@@ -611,18 +543,10 @@ pub fn closest_on_triangle(p: Vec3, a: Vec3, b: Vec3, c: Vec3) -> Vec3 {
     let ac = c - a;
     let n2 = ab.cross(ac).length_squared();
     if n2.is_nan() || n2 <= 1e-12 * ab.length_squared() * ac.length_squared() {
-        let candidates = [
-            closest_on_segment(p, a, b),
-            closest_on_segment(p, b, c),
-            closest_on_segment(p, c, a),
-        ];
+        let candidates = [closest_on_segment(p, a, b), closest_on_segment(p, b, c), closest_on_segment(p, c, a)];
         return candidates
             .into_iter()
-            .min_by(|x, y| {
-                (*x - p)
-                    .length_squared()
-                    .total_cmp(&(*y - p).length_squared())
-            })
+            .min_by(|x, y| (*x - p).length_squared().total_cmp(&(*y - p).length_squared()))
             .unwrap_or(a);
     }
     // Vertex region a.
@@ -705,25 +629,11 @@ mod tests {
     }
 
     fn unit_cube() -> TriMesh {
-        let positions = (0..8)
-            .map(|i| Vec3::new((i & 1) as f32, ((i >> 1) & 1) as f32, ((i >> 2) & 1) as f32))
-            .collect();
-        let quads = [
-            [0, 1, 3, 2],
-            [4, 6, 7, 5],
-            [0, 4, 5, 1],
-            [2, 3, 7, 6],
-            [0, 2, 6, 4],
-            [1, 5, 7, 3],
-        ];
-        let triangles = quads
-            .iter()
-            .flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]])
-            .collect();
-        TriMesh {
-            positions,
-            triangles,
-        }
+        let positions =
+            (0..8).map(|i| Vec3::new((i & 1) as f32, ((i >> 1) & 1) as f32, ((i >> 2) & 1) as f32)).collect();
+        let quads = [[0, 1, 3, 2], [4, 6, 7, 5], [0, 4, 5, 1], [2, 3, 7, 6], [0, 2, 6, 4], [1, 5, 7, 3]];
+        let triangles = quads.iter().flat_map(|q| [[q[0], q[1], q[2]], [q[0], q[2], q[3]]]).collect();
+        TriMesh { positions, triangles }
     }
 
     fn random_mesh(rng: &mut XorShift, n: usize) -> TriMesh {
@@ -745,110 +655,62 @@ mod tests {
         if n.length_squared() > 0.0 {
             let n = n.normalize();
             let q = p - n * (p - a).dot(n);
-            let inside = [(a, b), (b, c), (c, a)]
-                .iter()
-                .all(|&(u, v)| (v - u).cross(q - u).dot(n) >= 0.0);
+            let inside = [(a, b), (b, c), (c, a)].iter().all(|&(u, v)| (v - u).cross(q - u).dot(n) >= 0.0);
             if inside {
                 return q;
             }
         }
-        [
-            closest_on_segment(p, a, b),
-            closest_on_segment(p, b, c),
-            closest_on_segment(p, c, a),
-        ]
-        .into_iter()
-        .min_by(|x, y| (*x - p).length().total_cmp(&(*y - p).length()))
-        .expect("three candidates")
+        [closest_on_segment(p, a, b), closest_on_segment(p, b, c), closest_on_segment(p, c, a)]
+            .into_iter()
+            .min_by(|x, y| (*x - p).length().total_cmp(&(*y - p).length()))
+            .expect("three candidates")
     }
 
     fn brute_ray(m: &TriMesh, o: Vec3, d: Vec3, t_max: f32) -> Option<f32> {
-        (0..m.triangles.len())
-            .filter_map(|i| intersect(&m.triangle(i), o, d, t_max).map(|h| h.0))
-            .reduce(f32::min)
+        (0..m.triangles.len()).filter_map(|i| intersect(&m.triangle(i), o, d, t_max).map(|h| h.0)).reduce(f32::min)
     }
 
     fn brute_closest(m: &TriMesh, p: Vec3) -> f32 {
-        (0..m.triangles.len())
-            .map(|i| (reference_closest(p, m.triangle(i)) - p).length())
-            .fold(f32::INFINITY, f32::min)
+        (0..m.triangles.len()).map(|i| (reference_closest(p, m.triangle(i)) - p).length()).fold(f32::INFINITY, f32::min)
     }
 
     #[test]
     fn cube_rays() {
         let bvh = Bvh::build(&unit_cube());
         assert_eq!(bvh.triangle_count(), 12);
-        let h = bvh
-            .raycast(Vec3::new(-1.0, 0.5, 0.5), Vec3::X, 10.0)
-            .expect("hit");
+        let h = bvh.raycast(Vec3::new(-1.0, 0.5, 0.5), Vec3::X, 10.0).expect("hit");
         assert!((h.t - 1.0).abs() < 1e-6, "{h:?}");
         // Unnormalised direction: t is in units of dir.
-        let h = bvh
-            .raycast(Vec3::new(0.3, 0.4, 3.0), Vec3::new(0.0, 0.0, -2.0), 10.0)
-            .expect("hit");
+        let h = bvh.raycast(Vec3::new(0.3, 0.4, 3.0), Vec3::new(0.0, 0.0, -2.0), 10.0).expect("hit");
         assert!((h.t - 1.0).abs() < 1e-6, "{h:?}");
         // From inside: the far face counts (no back-face culling).
-        let h = bvh
-            .raycast(Vec3::splat(0.5), Vec3::Y, 10.0)
-            .expect("inside hit");
+        let h = bvh.raycast(Vec3::splat(0.5), Vec3::Y, 10.0).expect("inside hit");
         assert!((h.t - 0.5).abs() < 1e-6);
         let p = Vec3::splat(0.5) + Vec3::Y * h.t;
         assert!((p.y - 1.0).abs() < 1e-6);
         // Diagonal through a vertex region edge.
         let d = Vec3::new(1.0, 1.0, 0.0).normalize();
-        let h = bvh
-            .raycast(Vec3::new(-1.0, -1.0, 0.5), d, 10.0)
-            .expect("edge hit");
+        let h = bvh.raycast(Vec3::new(-1.0, -1.0, 0.5), d, 10.0).expect("edge hit");
         assert!((h.t - 2f32.sqrt()).abs() < 1e-5, "{h:?}");
         // Misses: pointing away, passing beside, too short.
-        assert!(bvh
-            .raycast(Vec3::new(-1.0, 0.5, 0.5), -Vec3::X, 10.0)
-            .is_none());
-        assert!(bvh
-            .raycast(Vec3::new(-1.0, 1.5, 0.5), Vec3::X, 10.0)
-            .is_none());
-        assert!(bvh
-            .raycast(Vec3::new(-1.0, 0.5, 0.5), Vec3::X, 0.9)
-            .is_none());
+        assert!(bvh.raycast(Vec3::new(-1.0, 0.5, 0.5), -Vec3::X, 10.0).is_none());
+        assert!(bvh.raycast(Vec3::new(-1.0, 1.5, 0.5), Vec3::X, 10.0).is_none());
+        assert!(bvh.raycast(Vec3::new(-1.0, 0.5, 0.5), Vec3::X, 0.9).is_none());
         assert!(bvh.occluded(Vec3::new(-1.0, 0.5, 0.5), Vec3::X, 1.1));
         assert!(!bvh.occluded(Vec3::new(-1.0, 0.5, 0.5), Vec3::X, 0.9));
-        assert!(bvh
-            .raycast(Vec3::new(-1.0, 0.5, 0.5), Vec3::ZERO, 10.0)
-            .is_none());
-        assert!(Bvh::build(&TriMesh::default())
-            .raycast(Vec3::ZERO, Vec3::X, 1.0)
-            .is_none());
+        assert!(bvh.raycast(Vec3::new(-1.0, 0.5, 0.5), Vec3::ZERO, 10.0).is_none());
+        assert!(Bvh::build(&TriMesh::default()).raycast(Vec3::ZERO, Vec3::X, 1.0).is_none());
     }
 
     #[test]
     fn closest_on_triangle_regions() {
-        let (a, b, c) = (
-            Vec3::ZERO,
-            Vec3::new(2.0, 0.0, 0.0),
-            Vec3::new(0.0, 2.0, 0.0),
-        );
+        let (a, b, c) = (Vec3::ZERO, Vec3::new(2.0, 0.0, 0.0), Vec3::new(0.0, 2.0, 0.0));
         // Interior: straight down.
-        assert!(
-            (closest_on_triangle(Vec3::new(0.5, 0.5, 3.0), a, b, c) - Vec3::new(0.5, 0.5, 0.0))
-                .length()
-                < 1e-6
-        );
+        assert!((closest_on_triangle(Vec3::new(0.5, 0.5, 3.0), a, b, c) - Vec3::new(0.5, 0.5, 0.0)).length() < 1e-6);
         // Edge ab, edge bc, edge ca.
-        assert!(
-            (closest_on_triangle(Vec3::new(1.0, -1.0, 1.0), a, b, c) - Vec3::new(1.0, 0.0, 0.0))
-                .length()
-                < 1e-6
-        );
-        assert!(
-            (closest_on_triangle(Vec3::new(2.0, 2.0, 0.0), a, b, c) - Vec3::new(1.0, 1.0, 0.0))
-                .length()
-                < 1e-6
-        );
-        assert!(
-            (closest_on_triangle(Vec3::new(-1.0, 1.5, 0.0), a, b, c) - Vec3::new(0.0, 1.5, 0.0))
-                .length()
-                < 1e-6
-        );
+        assert!((closest_on_triangle(Vec3::new(1.0, -1.0, 1.0), a, b, c) - Vec3::new(1.0, 0.0, 0.0)).length() < 1e-6);
+        assert!((closest_on_triangle(Vec3::new(2.0, 2.0, 0.0), a, b, c) - Vec3::new(1.0, 1.0, 0.0)).length() < 1e-6);
+        assert!((closest_on_triangle(Vec3::new(-1.0, 1.5, 0.0), a, b, c) - Vec3::new(0.0, 1.5, 0.0)).length() < 1e-6);
         // Vertices.
         assert_eq!(closest_on_triangle(Vec3::new(-1.0, -1.0, 0.5), a, b, c), a);
         assert_eq!(closest_on_triangle(Vec3::new(3.0, -0.5, 0.0), a, b, c), b);
@@ -928,11 +790,7 @@ mod tests {
         assert!(hits > 50);
         for k in 0..150 {
             // Near-surface and far queries.
-            let p = if k % 2 == 0 {
-                centre + rng.v(-0.7, 0.7) * size
-            } else {
-                centre + rng.dir() * size * 3.0
-            };
+            let p = if k % 2 == 0 { centre + rng.v(-0.7, 0.7) * size } else { centre + rng.dir() * size * 3.0 };
             let want = brute_closest(&m, p);
             let (d, _) = bvh.closest_point(p, f32::INFINITY).expect("closest");
             assert!((want - d).abs() < 1e-6, "{want} vs {d}");
@@ -959,10 +817,7 @@ mod tests {
         let mut rng = XorShift(3);
         let dirs: Vec<Vec3> = (0..200_000).map(|_| rng.dir()).collect();
         let t0 = std::time::Instant::now();
-        let hits = dirs
-            .iter()
-            .filter(|&&d| bvh.raycast(centre, d, 100.0).is_some())
-            .count();
+        let hits = dirs.iter().filter(|&&d| bvh.raycast(centre, d, 100.0).is_some()).count();
         let dt = t0.elapsed().as_secs_f64();
         println!(
             "replica: {} rays in {:.1} ms ({:.2} Mrays/s, 1 thread), {hits} hits",
@@ -988,10 +843,7 @@ mod bench {
     #[test]
     #[ignore]
     fn camera_rays_replica() {
-        let d = PathBuf::from(concat!(
-            env!("CARGO_MANIFEST_DIR"),
-            "/../../../shared/data/replica-office0"
-        ));
+        let d = PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../../shared/data/replica-office0"));
         if !d.is_dir() {
             println!("skipping: ../shared/data missing");
             return;
@@ -1012,9 +864,6 @@ mod bench {
             }
         }
         let dt = t0.elapsed().as_secs_f64();
-        println!(
-            "{n} camera rays, {hits} hits, {:.2} Mrays/s on 1 thread",
-            n as f64 / dt / 1e6
-        );
+        println!("{n} camera rays, {hits} hits, {:.2} Mrays/s on 1 thread", n as f64 / dt / 1e6);
     }
 }

@@ -43,14 +43,8 @@ use std::str::FromStr;
 pub const TUM_MAX_POSE_GAP_S: f64 = 0.02;
 
 /// TUM RGB-D freiburg1 intrinsics, used when a TUM folder has no `camera.json`.
-pub const TUM_DEFAULT_INTRINSICS: Intrinsics = Intrinsics {
-    width: 640,
-    height: 480,
-    fx: 517.3,
-    fy: 516.5,
-    cx: 318.6,
-    cy: 255.3,
-};
+pub const TUM_DEFAULT_INTRINSICS: Intrinsics =
+    Intrinsics { width: 640, height: 480, fx: 517.3, fy: 516.5, cx: 318.6, cy: 255.3 };
 
 /// Frame rate assumed for datasets without timestamps (7-Scenes, Replica, ICL-NUIM).
 const NOMINAL_FPS: f64 = 30.0;
@@ -131,12 +125,8 @@ pub enum DatasetFormat {
 
 impl DatasetFormat {
     /// All formats, in the order of their names in [`DatasetFormat::NAMES`].
-    pub const ALL: [DatasetFormat; 4] = [
-        DatasetFormat::SevenScenes,
-        DatasetFormat::Replica,
-        DatasetFormat::Icl,
-        DatasetFormat::Tum,
-    ];
+    pub const ALL: [DatasetFormat; 4] =
+        [DatasetFormat::SevenScenes, DatasetFormat::Replica, DatasetFormat::Icl, DatasetFormat::Tum];
     /// Accepted names.
     pub const NAMES: [&'static str; 4] = ["7scenes", "replica", "icl", "tum"];
 
@@ -162,10 +152,7 @@ impl FromStr for DatasetFormat {
     /// Case-insensitive: "7scenes", "replica", "icl", "tum".
     fn from_str(s: &str) -> Result<Self> {
         let lower = s.trim().to_ascii_lowercase();
-        Self::ALL
-            .into_iter()
-            .find(|f| f.name() == lower)
-            .ok_or_else(|| DatasetError::UnknownFormat(s.to_string()))
+        Self::ALL.into_iter().find(|f| f.name() == lower).ok_or_else(|| DatasetError::UnknownFormat(s.to_string()))
     }
 }
 
@@ -230,10 +217,7 @@ impl Dataset {
 
     /// Decode frame `i` (position in `frames`) into a depth frame with camera id 0.
     pub fn load_frame(&self, i: usize) -> Result<DepthFrame> {
-        let f = self.frames.get(i).ok_or(DatasetError::FrameOutOfRange {
-            index: i,
-            count: self.frames.len(),
-        })?;
+        let f = self.frames.get(i).ok_or(DatasetError::FrameOutOfRange { index: i, count: self.frames.len() })?;
         let (w, h, data) = read_depth_png(&f.depth_path)?;
         if (w, h) != (self.intrinsics.width, self.intrinsics.height) {
             return Err(DatasetError::Invalid {
@@ -246,10 +230,7 @@ impl Dataset {
         }
         Ok(DepthFrame {
             intrinsics: self.intrinsics,
-            depth: DepthData::U16 {
-                data,
-                scale_m: self.depth_scale_m,
-            },
+            depth: DepthData::U16 { data, scale_m: self.depth_scale_m },
             world_from_camera: f.world_from_camera,
             timestamp_s: f.timestamp_s,
             camera_id: 0,
@@ -259,16 +240,11 @@ impl Dataset {
 
 /// Read a 16-bit single-channel PNG: `(width, height, row-major samples)`.
 pub fn read_depth_png(path: &Path) -> Result<(u32, u32, Vec<u16>)> {
-    let invalid = |message: String| DatasetError::Invalid {
-        path: path.to_path_buf(),
-        message,
-    };
+    let invalid = |message: String| DatasetError::Invalid { path: path.to_path_buf(), message };
     let bytes = std::fs::read(path).map_err(|e| io_error(path, e, "depth image"))?;
     let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
     decoder.set_transformations(png::Transformations::IDENTITY);
-    let mut reader = decoder
-        .read_info()
-        .map_err(|e| invalid(format!("not a readable PNG: {e}")))?;
+    let mut reader = decoder.read_info().map_err(|e| invalid(format!("not a readable PNG: {e}")))?;
     let (color, depth) = reader.output_color_type();
     if color != png::ColorType::Grayscale || depth != png::BitDepth::Sixteen {
         return Err(invalid(format!(
@@ -277,9 +253,7 @@ pub fn read_depth_png(path: &Path) -> Result<(u32, u32, Vec<u16>)> {
         )));
     }
     let mut buf = vec![0u8; reader.output_buffer_size()];
-    let info = reader
-        .next_frame(&mut buf)
-        .map_err(|e| invalid(format!("corrupt PNG data: {e}")))?;
+    let info = reader.next_frame(&mut buf).map_err(|e| invalid(format!("corrupt PNG data: {e}")))?;
     let (w, h) = (info.width, info.height);
     let row_bytes = w as usize * 2;
     if info.line_size < row_bytes || buf.len() < info.line_size * h as usize {
@@ -287,11 +261,7 @@ pub fn read_depth_png(path: &Path) -> Result<(u32, u32, Vec<u16>)> {
     }
     let mut data = Vec::with_capacity(w as usize * h as usize);
     for row in buf.chunks_exact(info.line_size).take(h as usize) {
-        data.extend(
-            row[..row_bytes]
-                .chunks_exact(2)
-                .map(|b| u16::from_be_bytes([b[0], b[1]])),
-        );
+        data.extend(row[..row_bytes].chunks_exact(2).map(|b| u16::from_be_bytes([b[0], b[1]])));
     }
     Ok((w, h, data))
 }
@@ -310,15 +280,9 @@ pub fn replica_poses(dir: &Path) -> Result<(Intrinsics, Vec<Pose>)> {
 
 fn io_error(path: &Path, e: std::io::Error, what: &'static str) -> DatasetError {
     if e.kind() == std::io::ErrorKind::NotFound {
-        DatasetError::NotFound {
-            what,
-            path: path.to_path_buf(),
-        }
+        DatasetError::NotFound { what, path: path.to_path_buf() }
     } else {
-        DatasetError::Io {
-            path: path.to_path_buf(),
-            source: e,
-        }
+        DatasetError::Io { path: path.to_path_buf(), source: e }
     }
 }
 
@@ -326,19 +290,14 @@ fn require_dir(dir: &Path, what: &'static str) -> Result<()> {
     if dir.is_dir() {
         Ok(())
     } else {
-        Err(DatasetError::NotFound {
-            what,
-            path: dir.to_path_buf(),
-        })
+        Err(DatasetError::NotFound { what, path: dir.to_path_buf() })
     }
 }
 
 fn read_text(path: &Path, what: &'static str) -> Result<String> {
     let bytes = std::fs::read(path).map_err(|e| io_error(path, e, what))?;
-    String::from_utf8(bytes).map_err(|_| DatasetError::Invalid {
-        path: path.to_path_buf(),
-        message: "not UTF-8 text".into(),
-    })
+    String::from_utf8(bytes)
+        .map_err(|_| DatasetError::Invalid { path: path.to_path_buf(), message: "not UTF-8 text".into() })
 }
 
 fn read_json(path: &Path, what: &'static str) -> Result<serde_json::Value> {
@@ -351,39 +310,24 @@ fn read_json(path: &Path, what: &'static str) -> Result<serde_json::Value> {
 }
 
 fn parse_err(path: &Path, line: usize, message: impl Into<String>) -> DatasetError {
-    DatasetError::Parse {
-        path: path.to_path_buf(),
-        line,
-        message: message.into(),
-    }
+    DatasetError::Parse { path: path.to_path_buf(), line, message: message.into() }
 }
 
 /// Non-empty, non-comment lines as `(1-based line number, trimmed text)`.
 fn content_lines(text: &str) -> impl Iterator<Item = (usize, &str)> {
-    text.lines()
-        .enumerate()
-        .map(|(i, l)| (i + 1, l.trim()))
-        .filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
+    text.lines().enumerate().map(|(i, l)| (i + 1, l.trim())).filter(|(_, l)| !l.is_empty() && !l.starts_with('#'))
 }
 
 fn parse_numbers(path: &Path, line_no: usize, line: &str) -> Result<Vec<f64>> {
     line.split_ascii_whitespace()
-        .map(|t| {
-            t.parse::<f64>()
-                .map_err(|_| parse_err(path, line_no, format!("cannot parse {t:?} as a number")))
-        })
+        .map(|t| t.parse::<f64>().map_err(|_| parse_err(path, line_no, format!("cannot parse {t:?} as a number"))))
         .collect()
 }
 
 fn parse_exact<const N: usize>(path: &Path, line_no: usize, line: &str) -> Result<[f64; N]> {
     let v = parse_numbers(path, line_no, line)?;
-    <[f64; N]>::try_from(v.as_slice()).map_err(|_| {
-        parse_err(
-            path,
-            line_no,
-            format!("expected {N} numbers, found {}", v.len()),
-        )
-    })
+    <[f64; N]>::try_from(v.as_slice())
+        .map_err(|_| parse_err(path, line_no, format!("expected {N} numbers, found {}", v.len())))
 }
 
 fn pose_from_row_major(path: &Path, line_no: usize, m: &[f64; 16]) -> Result<Pose> {
@@ -403,11 +347,7 @@ fn read_matrix_file<const N: usize>(path: &Path, what: &'static str) -> Result<(
         last_line = line_no;
         for v in parse_numbers(path, line_no, line)? {
             if vals.len() == N {
-                return Err(parse_err(
-                    path,
-                    line_no,
-                    format!("expected {N} numbers, found more"),
-                ));
+                return Err(parse_err(path, line_no, format!("expected {N} numbers, found more")));
             }
             vals.push(v);
         }
@@ -419,10 +359,7 @@ fn read_matrix_file<const N: usize>(path: &Path, what: &'static str) -> Result<(
 }
 
 fn intrinsics_checked(path: &Path, k: Intrinsics) -> Result<Intrinsics> {
-    k.validate().map_err(|e| DatasetError::Invalid {
-        path: path.to_path_buf(),
-        message: e.to_string(),
-    })?;
+    k.validate().map_err(|e| DatasetError::Invalid { path: path.to_path_buf(), message: e.to_string() })?;
     Ok(k)
 }
 
@@ -442,12 +379,10 @@ fn read_pose_per_line(path: &Path) -> Result<Vec<Pose>> {
 }
 
 fn json_number(path: &Path, obj: &serde_json::Value, key: &str) -> Result<f64> {
-    obj.get(key)
-        .and_then(|v| v.as_f64())
-        .ok_or_else(|| DatasetError::Invalid {
-            path: path.to_path_buf(),
-            message: format!("missing or non-numeric \"{key}\""),
-        })
+    obj.get(key).and_then(|v| v.as_f64()).ok_or_else(|| DatasetError::Invalid {
+        path: path.to_path_buf(),
+        message: format!("missing or non-numeric \"{key}\""),
+    })
 }
 
 fn json_size(path: &Path, obj: &serde_json::Value, key: &str) -> Result<u32> {
@@ -469,14 +404,7 @@ fn open_7scenes(dir: &Path) -> Result<Dataset> {
     let (k, _) = read_matrix_file::<9>(&k_path, "camera intrinsics file")?;
     let intrinsics = intrinsics_checked(
         &k_path,
-        Intrinsics {
-            width: 640,
-            height: 480,
-            fx: k[0] as f32,
-            fy: k[4] as f32,
-            cx: k[2] as f32,
-            cy: k[5] as f32,
-        },
+        Intrinsics { width: 640, height: 480, fx: k[0] as f32, fy: k[4] as f32, cx: k[2] as f32, cy: k[5] as f32 },
     )?;
 
     let entries = std::fs::read_dir(dir).map_err(|e| io_error(dir, e, "dataset directory"))?;
@@ -485,10 +413,7 @@ fn open_7scenes(dir: &Path) -> Result<Dataset> {
         let entry = entry.map_err(|e| io_error(dir, e, "dataset directory"))?;
         let name = entry.file_name();
         let Some(name) = name.to_str() else { continue };
-        if let Some(num) = name
-            .strip_prefix("frame-")
-            .and_then(|r| r.strip_suffix(".depth.png"))
-        {
+        if let Some(num) = name.strip_prefix("frame-").and_then(|r| r.strip_suffix(".depth.png")) {
             if let Ok(i) = num.parse::<usize>() {
                 indices.push((i, num.to_string()));
             }
@@ -531,9 +456,7 @@ fn replica_layout(dir: &Path) -> Result<(Intrinsics, f32, PathBuf)> {
         let entries = std::fs::read_dir(dir).map_err(|e| io_error(dir, e, "dataset directory"))?;
         let mut scenes = Vec::new();
         for entry in entries {
-            let p = entry
-                .map_err(|e| io_error(dir, e, "dataset directory"))?
-                .path();
+            let p = entry.map_err(|e| io_error(dir, e, "dataset directory"))?.path();
             if p.is_dir() && p.join("traj.txt").is_file() {
                 scenes.push(p);
             }
@@ -562,15 +485,12 @@ fn replica_layout(dir: &Path) -> Result<(Intrinsics, f32, PathBuf)> {
     let cam_path = if scene.as_path() != dir || dir.join("cam_params.json").is_file() {
         dir.join("cam_params.json")
     } else {
-        dir.parent()
-            .map(|p| p.join("cam_params.json"))
-            .unwrap_or_else(|| dir.join("cam_params.json"))
+        dir.parent().map(|p| p.join("cam_params.json")).unwrap_or_else(|| dir.join("cam_params.json"))
     };
     let json = read_json(&cam_path, "camera parameters file")?;
-    let cam = json.get("camera").ok_or_else(|| DatasetError::Invalid {
-        path: cam_path.clone(),
-        message: "missing \"camera\" object".into(),
-    })?;
+    let cam = json
+        .get("camera")
+        .ok_or_else(|| DatasetError::Invalid { path: cam_path.clone(), message: "missing \"camera\" object".into() })?;
     let intrinsics = intrinsics_checked(
         &cam_path,
         Intrinsics {
@@ -584,10 +504,7 @@ fn replica_layout(dir: &Path) -> Result<(Intrinsics, f32, PathBuf)> {
     )?;
     let scale = json_number(&cam_path, cam, "scale")?;
     if !(scale.is_finite() && scale > 0.0) {
-        return Err(DatasetError::Invalid {
-            path: cam_path,
-            message: format!("\"scale\" must be > 0, got {scale}"),
-        });
+        return Err(DatasetError::Invalid { path: cam_path, message: format!("\"scale\" must be > 0, got {scale}") });
     }
     Ok((intrinsics, (1.0 / scale) as f32, scene))
 }
@@ -614,13 +531,7 @@ fn open_replica(dir: &Path) -> Result<Dataset> {
             })
         })
         .collect();
-    Ok(Dataset {
-        format: DatasetFormat::Replica,
-        root: dir.to_path_buf(),
-        intrinsics,
-        depth_scale_m,
-        frames,
-    })
+    Ok(Dataset { format: DatasetFormat::Replica, root: dir.to_path_buf(), intrinsics, depth_scale_m, frames })
 }
 
 // ---------------------------------------------------------------------------------------
@@ -637,20 +548,13 @@ fn read_redwood_log(path: &Path) -> Result<Vec<Pose>> {
             return Err(parse_err(
                 path,
                 header_line,
-                format!(
-                    "expected a block header \"i j k\" (3 numbers), found {} numbers",
-                    ids.len()
-                ),
+                format!("expected a block header \"i j k\" (3 numbers), found {} numbers", ids.len()),
             ));
         }
         let mut m = [0.0f64; 16];
         for r in 0..4 {
             let (line_no, line) = lines.next().ok_or_else(|| {
-                parse_err(
-                    path,
-                    header_line,
-                    format!("block starting here ends after {r} of 4 matrix rows"),
-                )
+                parse_err(path, header_line, format!("block starting here ends after {r} of 4 matrix rows"))
             })?;
             let row = parse_exact::<4>(path, line_no, line)?;
             m[4 * r..4 * r + 4].copy_from_slice(&row);
@@ -671,10 +575,7 @@ fn open_icl(dir: &Path) -> Result<Dataset> {
     if k.len() != 9 {
         return Err(DatasetError::Invalid {
             path: cam_path,
-            message: format!(
-                "\"intrinsic_matrix\" must be an array of 9 numbers, found {}",
-                k.len()
-            ),
+            message: format!("\"intrinsic_matrix\" must be an array of 9 numbers, found {}", k.len()),
         });
     }
     // Column-major: [fx 0 0, 0 fy 0, cx cy 1].
@@ -710,13 +611,7 @@ fn open_icl(dir: &Path) -> Result<Dataset> {
             })
         })
         .collect();
-    Ok(Dataset {
-        format: DatasetFormat::Icl,
-        root: dir.to_path_buf(),
-        intrinsics,
-        depth_scale_m: 0.001,
-        frames,
-    })
+    Ok(Dataset { format: DatasetFormat::Icl, root: dir.to_path_buf(), intrinsics, depth_scale_m: 0.001, frames })
 }
 
 // ---------------------------------------------------------------------------------------
@@ -746,19 +641,12 @@ fn read_tum_depth_list(dir: &Path) -> Result<Vec<TumDepth>> {
                 return Err(parse_err(
                     &assoc,
                     line_no,
-                    format!(
-                        "expected \"t_rgb rgb_file t_depth depth_file\" (4 fields), found {}",
-                        toks.len()
-                    ),
+                    format!("expected \"t_rgb rgb_file t_depth depth_file\" (4 fields), found {}", toks.len()),
                 ));
             }
             // associate.py writes the first file given first; accept either order.
             let depth_first = toks[1].starts_with("depth") || toks[3].starts_with("rgb");
-            let (td, d, r) = if depth_first {
-                (toks[0], toks[1], toks[3])
-            } else {
-                (toks[2], toks[3], toks[1])
-            };
+            let (td, d, r) = if depth_first { (toks[0], toks[1], toks[3]) } else { (toks[2], toks[3], toks[1]) };
             out.push(TumDepth {
                 t: parse_timestamp(&assoc, line_no, td)?,
                 depth: d.to_string(),
@@ -774,17 +662,10 @@ fn read_tum_depth_list(dir: &Path) -> Result<Vec<TumDepth>> {
                 return Err(parse_err(
                     &list,
                     line_no,
-                    format!(
-                        "expected \"timestamp filename\" (2 fields), found {}",
-                        toks.len()
-                    ),
+                    format!("expected \"timestamp filename\" (2 fields), found {}", toks.len()),
                 ));
             }
-            out.push(TumDepth {
-                t: parse_timestamp(&list, line_no, toks[0])?,
-                depth: toks[1].to_string(),
-                rgb: None,
-            });
+            out.push(TumDepth { t: parse_timestamp(&list, line_no, toks[0])?, depth: toks[1].to_string(), rgb: None });
         }
     }
     Ok(out)
@@ -800,11 +681,7 @@ fn read_tum_groundtruth(path: &Path) -> Result<Vec<(f64, Pose)>> {
         }
         let n = (qx * qx + qy * qy + qz * qz + qw * qw).sqrt();
         if !(n.is_finite() && (n - 1.0).abs() < 0.01) {
-            return Err(parse_err(
-                path,
-                line_no,
-                format!("quaternion is not unit length (|q| = {n})"),
-            ));
+            return Err(parse_err(path, line_no, format!("quaternion is not unit length (|q| = {n})")));
         }
         let (x, y, z, w) = (qx / n, qy / n, qz / n, qw / n);
         let m = [
@@ -880,18 +757,10 @@ fn open_tum(dir: &Path) -> Result<Dataset> {
     if frames.is_empty() {
         return Err(DatasetError::NoFrames {
             path: dir.to_path_buf(),
-            message: format!(
-                "no depth frame has a ground-truth pose within {TUM_MAX_POSE_GAP_S} s"
-            ),
+            message: format!("no depth frame has a ground-truth pose within {TUM_MAX_POSE_GAP_S} s"),
         });
     }
-    Ok(Dataset {
-        format: DatasetFormat::Tum,
-        root: dir.to_path_buf(),
-        intrinsics,
-        depth_scale_m: 1.0 / 5000.0,
-        frames,
-    })
+    Ok(Dataset { format: DatasetFormat::Tum, root: dir.to_path_buf(), intrinsics, depth_scale_m: 1.0 / 5000.0, frames })
 }
 
 #[cfg(test)]
@@ -924,14 +793,7 @@ mod tests {
         std::fs::write(path, text).expect("write");
     }
 
-    fn write_png16(
-        path: &Path,
-        w: u32,
-        h: u32,
-        value: u16,
-        color: png::ColorType,
-        depth: png::BitDepth,
-    ) {
+    fn write_png16(path: &Path, w: u32, h: u32, value: u16, color: png::ColorType, depth: png::BitDepth) {
         if let Some(parent) = path.parent() {
             std::fs::create_dir_all(parent).expect("mkdir");
         }
@@ -965,59 +827,31 @@ mod tests {
             assert_eq!(n.parse::<DatasetFormat>().expect("name"), *f);
             assert_eq!(f.to_string(), n);
         }
-        assert_eq!(
-            "TUM".parse::<DatasetFormat>().expect("case"),
-            DatasetFormat::Tum
-        );
-        let e = "scannet"
-            .parse::<DatasetFormat>()
-            .expect_err("unknown")
-            .to_string();
+        assert_eq!("TUM".parse::<DatasetFormat>().expect("case"), DatasetFormat::Tum);
+        let e = "scannet".parse::<DatasetFormat>().expect_err("unknown").to_string();
         assert!(e.contains("scannet") && e.contains("7scenes"), "{e}");
     }
 
     #[test]
     fn real_7scenes() {
         let Some(d) = data_dir() else { return };
-        let ds = Dataset::open(DatasetFormat::SevenScenes, &d.join("7scenes-redkitchen"))
-            .expect("7scenes");
+        let ds = Dataset::open(DatasetFormat::SevenScenes, &d.join("7scenes-redkitchen")).expect("7scenes");
         assert_eq!(ds.len(), 300);
-        assert_eq!(
-            (ds.intrinsics.fx, ds.intrinsics.cx, ds.intrinsics.cy),
-            (585.0, 320.0, 240.0)
-        );
+        assert_eq!((ds.intrinsics.fx, ds.intrinsics.cx, ds.intrinsics.cy), (585.0, 320.0, 240.0));
         assert_eq!(ds.frames[10].index, 10);
         assert!((ds.frames[30].timestamp_s - 1.0).abs() < 1e-12);
-        assert!(ds.frames[0]
-            .color_path
-            .as_ref()
-            .is_some_and(|p| p.is_file()));
+        assert!(ds.frames[0].color_path.as_ref().is_some_and(|p| p.is_file()));
         let t = ds.frames[0].world_from_camera.translation;
-        assert!(
-            (t - Vec3::new(-0.340_456_34, 0.016_469_818, 0.296_569_17)).length() < 1e-6,
-            "{t}"
-        );
+        assert!((t - Vec3::new(-0.340_456_34, 0.016_469_818, 0.296_569_17)).length() < 1e-6, "{t}");
         let f = ds.load_frame(0).expect("frame 0");
         f.validate().expect("valid frame");
-        let DepthData::U16 { data, scale_m } = &f.depth else {
-            panic!("expected u16 depth")
-        };
+        let DepthData::U16 { data, scale_m } = &f.depth else { panic!("expected u16 depth") };
         assert_eq!(*scale_m, 0.001);
-        let valid: Vec<f32> = data
-            .iter()
-            .filter(|&&v| v > 0)
-            .map(|&v| v as f32 * scale_m)
-            .collect();
+        let valid: Vec<f32> = data.iter().filter(|&&v| v > 0).map(|&v| v as f32 * scale_m).collect();
         assert!(valid.len() > data.len() / 2);
         let mean = valid.iter().sum::<f32>() / valid.len() as f32;
         assert!(mean > 0.5 && mean < 4.0, "mean depth {mean}");
-        assert!(matches!(
-            ds.load_frame(300),
-            Err(DatasetError::FrameOutOfRange {
-                index: 300,
-                count: 300
-            })
-        ));
+        assert!(matches!(ds.load_frame(300), Err(DatasetError::FrameOutOfRange { index: 300, count: 300 })));
     }
 
     #[test]
@@ -1026,10 +860,7 @@ mod tests {
         let dir = d.join("replica-office0");
         let ds = Dataset::open(DatasetFormat::Replica, &dir).expect("replica");
         assert_eq!(ds.len(), 4);
-        assert_eq!(
-            (ds.intrinsics.width, ds.intrinsics.height, ds.intrinsics.fx),
-            (1200, 680, 600.0)
-        );
+        assert_eq!((ds.intrinsics.width, ds.intrinsics.height, ds.intrinsics.fx), (1200, 680, 600.0));
         assert!((ds.depth_scale_m - 1.0 / 6553.5).abs() < 1e-9);
         let (k, poses) = replica_poses(&dir).expect("poses");
         assert_eq!(poses.len(), 2000);
@@ -1037,9 +868,7 @@ mod tests {
         assert_eq!(poses[3], ds.frames[3].world_from_camera);
         let f = ds.load_frame(3).expect("frame");
         f.validate().expect("valid");
-        let valid = (0..f.depth.len())
-            .filter(|&i| f.depth.metres(i) > 0.0)
-            .count();
+        let valid = (0..f.depth.len()).filter(|&i| f.depth.metres(i) > 0.0).count();
         assert!(valid > f.depth.len() * 9 / 10);
         // The scene folder itself works too.
         let ds2 = Dataset::open(DatasetFormat::Replica, &dir.join("office0")).expect("scene dir");
@@ -1052,24 +881,13 @@ mod tests {
         let ds = Dataset::open(DatasetFormat::Icl, &d.join("icl-nuim-livingroom1")).expect("icl");
         assert_eq!(ds.len(), 5);
         assert_eq!(
-            (
-                ds.intrinsics.fx,
-                ds.intrinsics.fy,
-                ds.intrinsics.cx,
-                ds.intrinsics.cy
-            ),
+            (ds.intrinsics.fx, ds.intrinsics.fy, ds.intrinsics.cx, ds.intrinsics.cy),
             (525.0, 525.0, 319.5, 239.5)
         );
         let t = ds.frames[1].world_from_camera.translation;
-        assert!(
-            (t - Vec3::new(-0.310_358_72, 0.596_309_4, 2.126_036_1)).length() < 1e-5,
-            "{t}"
-        );
+        assert!((t - Vec3::new(-0.310_358_72, 0.596_309_4, 2.126_036_1)).length() < 1e-5, "{t}");
         for i in 0..ds.len() {
-            ds.load_frame(i)
-                .expect("icl frame")
-                .validate()
-                .expect("valid");
+            ds.load_frame(i).expect("icl frame").validate().expect("valid");
         }
     }
 
@@ -1099,26 +917,14 @@ mod tests {
         assert_eq!(ds.frames[0].timestamp_s, 1.0);
         let p = ds.frames[0].world_from_camera;
         assert!((p.translation - Vec3::new(1.0, 2.0, 3.0)).length() < 1e-6);
-        assert!(
-            (p.rotation * Vec3::X - Vec3::Y).length() < 1e-5,
-            "90° about z"
-        );
-        assert_eq!(
-            ds.frames[1].world_from_camera.translation,
-            Vec3::new(4.0, 5.0, 6.0)
-        );
+        assert!((p.rotation * Vec3::X - Vec3::Y).length() < 1e-5, "90° about z");
+        assert_eq!(ds.frames[1].world_from_camera.translation, Vec3::new(4.0, 5.0, 6.0));
         let f = ds.load_frame(0).expect("frame");
         assert!((f.depth.metres(0) - 1.0).abs() < 1e-6);
 
         // associations.txt takes precedence; camera.json overrides the intrinsics.
-        write(
-            &dir.join("associations.txt"),
-            "1.09 rgb/a.png 1.100 depth/1.100.png\n",
-        );
-        write(
-            &dir.join("camera.json"),
-            r#"{"fx": 500, "fy": 501, "cx": 320, "cy": 240, "width": 640, "height": 480}"#,
-        );
+        write(&dir.join("associations.txt"), "1.09 rgb/a.png 1.100 depth/1.100.png\n");
+        write(&dir.join("camera.json"), r#"{"fx": 500, "fy": 501, "cx": 320, "cy": 240, "width": 640, "height": 480}"#);
         let ds = Dataset::open(DatasetFormat::Tum, &dir).expect("tum assoc");
         assert_eq!(ds.len(), 1);
         assert_eq!(ds.intrinsics.fy, 501.0);
@@ -1126,29 +932,14 @@ mod tests {
         assert_eq!(ds.frames[0].depth_path, dir.join("depth/1.100.png"));
 
         // Malformed lines name file and line.
-        write(
-            &dir.join("groundtruth.txt"),
-            "# c\n1.0 0 0 0 0 0 0 1\n1.1 0 0 0 0 0 1\n",
-        );
-        let e = Dataset::open(DatasetFormat::Tum, &dir)
-            .expect_err("short gt line")
-            .to_string();
-        assert!(
-            e.contains("groundtruth.txt line 3") && e.contains("expected 8 numbers, found 7"),
-            "{e}"
-        );
+        write(&dir.join("groundtruth.txt"), "# c\n1.0 0 0 0 0 0 0 1\n1.1 0 0 0 0 0 1\n");
+        let e = Dataset::open(DatasetFormat::Tum, &dir).expect_err("short gt line").to_string();
+        assert!(e.contains("groundtruth.txt line 3") && e.contains("expected 8 numbers, found 7"), "{e}");
         write(&dir.join("groundtruth.txt"), "1.0 0 0 0 0 0 0 2\n");
-        let e = Dataset::open(DatasetFormat::Tum, &dir)
-            .expect_err("bad quaternion")
-            .to_string();
-        assert!(
-            e.contains("groundtruth.txt line 1") && e.contains("quaternion"),
-            "{e}"
-        );
+        let e = Dataset::open(DatasetFormat::Tum, &dir).expect_err("bad quaternion").to_string();
+        assert!(e.contains("groundtruth.txt line 1") && e.contains("quaternion"), "{e}");
         write(&dir.join("associations.txt"), "1.09 rgb/a.png 1.100\n");
-        let e = Dataset::open(DatasetFormat::Tum, &dir)
-            .expect_err("assoc")
-            .to_string();
+        let e = Dataset::open(DatasetFormat::Tum, &dir).expect_err("assoc").to_string();
         assert!(e.contains("associations.txt line 1"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
@@ -1156,114 +947,56 @@ mod tests {
     #[test]
     fn replica_errors() {
         let dir = temp_dir("replica");
-        let e = Dataset::open(DatasetFormat::Replica, &dir)
-            .expect_err("empty")
-            .to_string();
+        let e = Dataset::open(DatasetFormat::Replica, &dir).expect_err("empty").to_string();
         assert!(e.contains("traj.txt"), "{e}");
         let scene = dir.join("room0");
         let good = "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n";
-        write(
-            &scene.join("traj.txt"),
-            &format!("{}1 0 0 0 0 1 0 0 0 0 1 0 0 0 0\n", good.repeat(6)),
-        );
-        let e = Dataset::open(DatasetFormat::Replica, &dir)
-            .expect_err("no cam")
-            .to_string();
-        assert!(
-            e.contains("not found") && e.contains("cam_params.json"),
-            "{e}"
-        );
+        write(&scene.join("traj.txt"), &format!("{}1 0 0 0 0 1 0 0 0 0 1 0 0 0 0\n", good.repeat(6)));
+        let e = Dataset::open(DatasetFormat::Replica, &dir).expect_err("no cam").to_string();
+        assert!(e.contains("not found") && e.contains("cam_params.json"), "{e}");
         write(
             &dir.join("cam_params.json"),
             "{\"camera\": {\"w\": 8, \"h\": 6, \"fx\": 5, \"fy\": 5,\n \"cx\": 3.5, \"cy\": 2.5}}",
         );
-        let e = Dataset::open(DatasetFormat::Replica, &dir)
-            .expect_err("no scale")
-            .to_string();
+        let e = Dataset::open(DatasetFormat::Replica, &dir).expect_err("no scale").to_string();
         assert!(e.contains("cam_params.json") && e.contains("scale"), "{e}");
-        write(&dir.join("cam_params.json"), "{\"camera\": {\"w\": 8, \"h\": 6, \"fx\": 5, \"fy\": 5,\n \"cx\": 3.5, \"cy\": 2.5, }}");
-        let e = Dataset::open(DatasetFormat::Replica, &dir)
-            .expect_err("bad json")
-            .to_string();
+        write(
+            &dir.join("cam_params.json"),
+            "{\"camera\": {\"w\": 8, \"h\": 6, \"fx\": 5, \"fy\": 5,\n \"cx\": 3.5, \"cy\": 2.5, }}",
+        );
+        let e = Dataset::open(DatasetFormat::Replica, &dir).expect_err("bad json").to_string();
         assert!(e.contains("cam_params.json line 2"), "{e}");
         write(
             &dir.join("cam_params.json"),
             r#"{"camera": {"w": 8, "h": 6, "fx": 5, "fy": 5, "cx": 3.5, "cy": 2.5, "scale": 1000}}"#,
         );
-        let e = Dataset::open(DatasetFormat::Replica, &dir)
-            .expect_err("short line")
-            .to_string();
-        assert!(
-            e.contains("traj.txt line 7: expected 16 numbers, found 15"),
-            "{e}"
-        );
-        write(
-            &scene.join("traj.txt"),
-            &format!("{good}2 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n{}", good.repeat(4)),
-        );
-        let e = Dataset::open(DatasetFormat::Replica, &dir)
-            .expect_err("non-rigid")
-            .to_string();
-        assert!(
-            e.contains("traj.txt line 2") && e.contains("orthonormal"),
-            "{e}"
-        );
+        let e = Dataset::open(DatasetFormat::Replica, &dir).expect_err("short line").to_string();
+        assert!(e.contains("traj.txt line 7: expected 16 numbers, found 15"), "{e}");
+        write(&scene.join("traj.txt"), &format!("{good}2 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n{}", good.repeat(4)));
+        let e = Dataset::open(DatasetFormat::Replica, &dir).expect_err("non-rigid").to_string();
+        assert!(e.contains("traj.txt line 2") && e.contains("orthonormal"), "{e}");
         write(&scene.join("traj.txt"), &good.repeat(6));
-        let e = Dataset::open(DatasetFormat::Replica, &dir)
-            .expect_err("no results")
-            .to_string();
+        let e = Dataset::open(DatasetFormat::Replica, &dir).expect_err("no results").to_string();
         assert!(e.contains("results"), "{e}");
         std::fs::create_dir_all(scene.join("results")).expect("mkdir");
-        let e = Dataset::open(DatasetFormat::Replica, &dir)
-            .expect_err("no frames")
-            .to_string();
+        let e = Dataset::open(DatasetFormat::Replica, &dir).expect_err("no frames").to_string();
         assert!(e.contains("no usable replica frames"), "{e}");
         let (_, poses) = replica_poses(&dir).expect("poses without renders");
         assert_eq!(poses.len(), 6);
 
         // PNG checks: wrong size, wrong bit depth, wrong channels, garbage.
         let png = scene.join("results/depth000002.png");
-        write_png16(
-            &png,
-            8,
-            6,
-            1000,
-            png::ColorType::Grayscale,
-            png::BitDepth::Sixteen,
-        );
+        write_png16(&png, 8, 6, 1000, png::ColorType::Grayscale, png::BitDepth::Sixteen);
         let ds = Dataset::open(DatasetFormat::Replica, &dir).expect("one frame");
         assert_eq!(ds.frames.len(), 1);
         assert_eq!(ds.frames[0].index, 2);
         let f = ds.load_frame(0).expect("load");
-        let DepthData::U16 { data, .. } = &f.depth else {
-            panic!("u16")
-        };
-        assert_eq!(
-            &data[..3],
-            &[1000, 1001, 1002],
-            "big-endian samples decoded"
-        );
-        write_png16(
-            &png,
-            9,
-            6,
-            1000,
-            png::ColorType::Grayscale,
-            png::BitDepth::Sixteen,
-        );
+        let DepthData::U16 { data, .. } = &f.depth else { panic!("u16") };
+        assert_eq!(&data[..3], &[1000, 1001, 1002], "big-endian samples decoded");
+        write_png16(&png, 9, 6, 1000, png::ColorType::Grayscale, png::BitDepth::Sixteen);
         let e = ds.load_frame(0).expect_err("size").to_string();
-        assert!(
-            e.contains("depth000002.png") && e.contains("9x6") && e.contains("8x6"),
-            "{e}"
-        );
-        write_png16(
-            &png,
-            8,
-            6,
-            0,
-            png::ColorType::Grayscale,
-            png::BitDepth::Eight,
-        );
+        assert!(e.contains("depth000002.png") && e.contains("9x6") && e.contains("8x6"), "{e}");
+        write_png16(&png, 8, 6, 0, png::ColorType::Grayscale, png::BitDepth::Eight);
         let e = ds.load_frame(0).expect_err("8-bit").to_string();
         assert!(e.contains("depth000002.png") && e.contains("16-bit"), "{e}");
         write_png16(&png, 8, 6, 0, png::ColorType::Rgb, png::BitDepth::Eight);
@@ -1274,78 +1007,32 @@ mod tests {
         assert!(e.contains("depth000002.png"), "{e}");
         std::fs::remove_file(&png).expect("rm");
         let e = ds.load_frame(0).expect_err("missing").to_string();
-        assert!(
-            e.contains("not found") && e.contains("depth000002.png"),
-            "{e}"
-        );
+        assert!(e.contains("not found") && e.contains("depth000002.png"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]
     fn seven_scenes_and_icl_errors() {
         let dir = temp_dir("7s");
-        let e = Dataset::open(DatasetFormat::SevenScenes, &dir.join("nope"))
-            .expect_err("no dir")
-            .to_string();
-        assert!(
-            e.contains("dataset directory not found") && e.contains("nope"),
-            "{e}"
-        );
-        let e = Dataset::open(DatasetFormat::SevenScenes, &dir)
-            .expect_err("no K")
-            .to_string();
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir.join("nope")).expect_err("no dir").to_string();
+        assert!(e.contains("dataset directory not found") && e.contains("nope"), "{e}");
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir).expect_err("no K").to_string();
         assert!(e.contains("camera-intrinsics.txt"), "{e}");
-        write(
-            &dir.join("camera-intrinsics.txt"),
-            "585 0 320\n0 585 240\n0 0\n",
-        );
-        let e = Dataset::open(DatasetFormat::SevenScenes, &dir)
-            .expect_err("short K")
-            .to_string();
-        assert!(
-            e.contains("camera-intrinsics.txt line 3: expected 9 numbers, found 8"),
-            "{e}"
-        );
-        write(
-            &dir.join("camera-intrinsics.txt"),
-            "585 0 320\n0 585 240\n0 0 1\n",
-        );
-        let e = Dataset::open(DatasetFormat::SevenScenes, &dir)
-            .expect_err("no frames")
-            .to_string();
+        write(&dir.join("camera-intrinsics.txt"), "585 0 320\n0 585 240\n0 0\n");
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir).expect_err("short K").to_string();
+        assert!(e.contains("camera-intrinsics.txt line 3: expected 9 numbers, found 8"), "{e}");
+        write(&dir.join("camera-intrinsics.txt"), "585 0 320\n0 585 240\n0 0 1\n");
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir).expect_err("no frames").to_string();
         assert!(e.contains("no usable 7scenes frames"), "{e}");
-        write_png16(
-            &dir.join("frame-000000.depth.png"),
-            4,
-            4,
-            1,
-            png::ColorType::Grayscale,
-            png::BitDepth::Sixteen,
-        );
-        let e = Dataset::open(DatasetFormat::SevenScenes, &dir)
-            .expect_err("no pose")
-            .to_string();
-        assert!(
-            e.contains("pose file not found") && e.contains("frame-000000.pose.txt"),
-            "{e}"
-        );
-        write(
-            &dir.join("frame-000000.pose.txt"),
-            "1 0 0 0\n0 1 0 0\n0 0 1 zero\n0 0 0 1\n",
-        );
-        let e = Dataset::open(DatasetFormat::SevenScenes, &dir)
-            .expect_err("bad token")
-            .to_string();
-        assert!(
-            e.contains("frame-000000.pose.txt line 3") && e.contains("\"zero\""),
-            "{e}"
-        );
+        write_png16(&dir.join("frame-000000.depth.png"), 4, 4, 1, png::ColorType::Grayscale, png::BitDepth::Sixteen);
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir).expect_err("no pose").to_string();
+        assert!(e.contains("pose file not found") && e.contains("frame-000000.pose.txt"), "{e}");
+        write(&dir.join("frame-000000.pose.txt"), "1 0 0 0\n0 1 0 0\n0 0 1 zero\n0 0 0 1\n");
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir).expect_err("bad token").to_string();
+        assert!(e.contains("frame-000000.pose.txt line 3") && e.contains("\"zero\""), "{e}");
         write(&dir.join("frame-000000.pose.txt"), IDENTITY_ROWS);
         let ds = Dataset::open(DatasetFormat::SevenScenes, &dir).expect("opens");
-        let e = ds
-            .load_frame(0)
-            .expect_err("4x4 png vs 640x480")
-            .to_string();
+        let e = ds.load_frame(0).expect_err("4x4 png vs 640x480").to_string();
         assert!(e.contains("4x4") && e.contains("640x480"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
 
@@ -1354,54 +1041,21 @@ mod tests {
             &dir.join("camera_primesense.json"),
             r#"{"width": 640, "height": 480, "intrinsic_matrix": [525, 0, 0, 0, 525, 0, 319.5, 239.5, 1]}"#,
         );
-        write(
-            &dir.join("trajectory.log"),
-            &format!("0 0 1\n{IDENTITY_ROWS}1 1 2\n1 0 0 0\n0 1 0 0\n"),
-        );
-        let e = Dataset::open(DatasetFormat::Icl, &dir)
-            .expect_err("truncated log")
-            .to_string();
-        assert!(
-            e.contains("trajectory.log line 6") && e.contains("2 of 4"),
-            "{e}"
-        );
-        write(
-            &dir.join("trajectory.log"),
-            &format!("0 0 1\n{IDENTITY_ROWS}1 1\n{IDENTITY_ROWS}"),
-        );
-        let e = Dataset::open(DatasetFormat::Icl, &dir)
-            .expect_err("bad header")
-            .to_string();
+        write(&dir.join("trajectory.log"), &format!("0 0 1\n{IDENTITY_ROWS}1 1 2\n1 0 0 0\n0 1 0 0\n"));
+        let e = Dataset::open(DatasetFormat::Icl, &dir).expect_err("truncated log").to_string();
+        assert!(e.contains("trajectory.log line 6") && e.contains("2 of 4"), "{e}");
+        write(&dir.join("trajectory.log"), &format!("0 0 1\n{IDENTITY_ROWS}1 1\n{IDENTITY_ROWS}"));
+        let e = Dataset::open(DatasetFormat::Icl, &dir).expect_err("bad header").to_string();
         assert!(e.contains("trajectory.log line 6"), "{e}");
-        write(
-            &dir.join("trajectory.log"),
-            &format!("0 0 1\n{IDENTITY_ROWS}"),
-        );
-        let e = Dataset::open(DatasetFormat::Icl, &dir)
-            .expect_err("no depth dir")
-            .to_string();
+        write(&dir.join("trajectory.log"), &format!("0 0 1\n{IDENTITY_ROWS}"));
+        let e = Dataset::open(DatasetFormat::Icl, &dir).expect_err("no depth dir").to_string();
         assert!(e.contains("depth folder not found"), "{e}");
-        write_png16(
-            &dir.join("depth/00000.png"),
-            640,
-            480,
-            1500,
-            png::ColorType::Grayscale,
-            png::BitDepth::Sixteen,
-        );
+        write_png16(&dir.join("depth/00000.png"), 640, 480, 1500, png::ColorType::Grayscale, png::BitDepth::Sixteen);
         let ds = Dataset::open(DatasetFormat::Icl, &dir).expect("icl opens");
         assert!((ds.load_frame(0).expect("frame").depth.metres(0) - 1.5).abs() < 1e-6);
-        write(
-            &dir.join("camera_primesense.json"),
-            r#"{"width": 640, "height": 480, "intrinsic_matrix": [525, 0, 0]}"#,
-        );
-        let e = Dataset::open(DatasetFormat::Icl, &dir)
-            .expect_err("short K")
-            .to_string();
-        assert!(
-            e.contains("camera_primesense.json") && e.contains("9 numbers"),
-            "{e}"
-        );
+        write(&dir.join("camera_primesense.json"), r#"{"width": 640, "height": 480, "intrinsic_matrix": [525, 0, 0]}"#);
+        let e = Dataset::open(DatasetFormat::Icl, &dir).expect_err("short K").to_string();
+        assert!(e.contains("camera_primesense.json") && e.contains("9 numbers"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
     }
 }

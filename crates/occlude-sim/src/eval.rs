@@ -27,7 +27,14 @@ impl Coverage {
     }
     /// Mark samples visible in a clean (noise-free) depth image: they project inside the
     /// image, closer than `max_depth_m`, and within `tolerance_m` of the rendered depth.
-    pub fn observe(&mut self, k: &Intrinsics, world_from_camera: &Pose, clean_depth: &[f32], max_depth_m: f32, tolerance_m: f32) {
+    pub fn observe(
+        &mut self,
+        k: &Intrinsics,
+        world_from_camera: &Pose,
+        clean_depth: &[f32],
+        max_depth_m: f32,
+        tolerance_m: f32,
+    ) {
         let cam = world_from_camera.inverse();
         let w = k.width as usize;
         self.samples.par_iter().zip(self.observed.par_iter_mut()).for_each(|(p, seen)| {
@@ -82,9 +89,11 @@ pub fn evaluate(mesh: &Mesh, scene: &dyn Scene, coverage: &Coverage, threshold_m
     } else {
         dist.iter().filter(|&&d| d <= threshold_m).count() as f64 / dist.len() as f64
     };
-    let accuracy_mean_m = if dist.is_empty() { 0.0 } else { dist.iter().map(|&d| d as f64).sum::<f64>() / dist.len() as f64 };
+    let accuracy_mean_m =
+        if dist.is_empty() { 0.0 } else { dist.iter().map(|&d| d as f64).sum::<f64>() / dist.len() as f64 };
     dist.sort_by(|a, b| a.total_cmp(b));
-    let accuracy_p90_m = dist.get(((dist.len() as f64 * 0.9) as usize).min(dist.len().saturating_sub(1))).copied().unwrap_or(0.0) as f64;
+    let accuracy_p90_m =
+        dist.get(((dist.len() as f64 * 0.9) as usize).min(dist.len().saturating_sub(1))).copied().unwrap_or(0.0) as f64;
     let observed: Vec<Vec3> =
         coverage.samples.iter().zip(&coverage.observed).filter(|(_, &o)| o).map(|(p, _)| *p).collect();
     let completeness = if observed.is_empty() || mesh.indices.is_empty() {
@@ -98,7 +107,8 @@ pub fn evaluate(mesh: &Mesh, scene: &dyn Scene, coverage: &Coverage, threshold_m
         let near = observed.par_iter().filter(|p| bvh.closest_point(**p, threshold_m).is_some()).count();
         near as f64 / observed.len() as f64
     };
-    let fscore = if precision + completeness > 0.0 { 2.0 * precision * completeness / (precision + completeness) } else { 0.0 };
+    let fscore =
+        if precision + completeness > 0.0 { 2.0 * precision * completeness / (precision + completeness) } else { 0.0 };
     SurfaceMetrics {
         accuracy_mean_m,
         accuracy_p90_m,

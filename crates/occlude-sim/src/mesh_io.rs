@@ -64,10 +64,7 @@ pub struct TriMesh {
 impl TriMesh {
     /// Load an `.obj` or `.ply` file (chosen by extension, case-insensitive).
     pub fn load(path: &Path) -> Result<TriMesh, MeshError> {
-        let ext = path
-            .extension()
-            .and_then(|e| e.to_str())
-            .map(|e| e.to_ascii_lowercase());
+        let ext = path.extension().and_then(|e| e.to_str()).map(|e| e.to_ascii_lowercase());
         match ext.as_deref() {
             Some("obj") => {
                 let bytes = read_file(path)?;
@@ -77,9 +74,7 @@ impl TriMesh {
                 let bytes = read_file(path)?;
                 TriMesh::from_ply_bytes(&bytes, path)
             }
-            _ => Err(MeshError::UnsupportedFormat {
-                path: path.to_path_buf(),
-            }),
+            _ => Err(MeshError::UnsupportedFormat { path: path.to_path_buf() }),
         }
     }
 
@@ -101,9 +96,7 @@ impl TriMesh {
         }
         for (f, t) in self.triangles.iter().enumerate() {
             if let Some(&bad) = t.iter().find(|&&i| i as usize >= n) {
-                return Err(format!(
-                    "triangle {f} references vertex {bad}, but there are only {n} vertices"
-                ));
+                return Err(format!("triangle {f} references vertex {bad}, but there are only {n} vertices"));
             }
         }
         Ok(())
@@ -113,11 +106,7 @@ impl TriMesh {
     #[inline]
     pub fn triangle(&self, i: usize) -> [Vec3; 3] {
         let [a, b, c] = self.triangles[i];
-        [
-            self.positions[a as usize],
-            self.positions[b as usize],
-            self.positions[c as usize],
-        ]
+        [self.positions[a as usize], self.positions[b as usize], self.positions[c as usize]]
     }
 
     /// Axis-aligned bounds `(min, max)` of all vertices; `(0, 0)` for an empty mesh.
@@ -125,17 +114,14 @@ impl TriMesh {
         if self.positions.is_empty() {
             return (Vec3::ZERO, Vec3::ZERO);
         }
-        self.positions.iter().fold(
-            (Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)),
-            |(lo, hi), &p| (lo.min(p), hi.max(p)),
-        )
+        self.positions
+            .iter()
+            .fold((Vec3::splat(f32::INFINITY), Vec3::splat(f32::NEG_INFINITY)), |(lo, hi), &p| (lo.min(p), hi.max(p)))
     }
 
     /// Total surface area (square units of the positions), accumulated in f64.
     pub fn area(&self) -> f64 {
-        (0..self.triangles.len())
-            .map(|i| triangle_area(self.triangle(i)))
-            .sum()
+        (0..self.triangles.len()).map(|i| triangle_area(self.triangle(i))).sum()
     }
 
     /// `n` points distributed uniformly over the surface (area-weighted triangle choice,
@@ -163,10 +149,7 @@ impl TriMesh {
             let r2 = rng.next_f64();
             let (wa, wb, wc) = (1.0 - r1, r1 * (1.0 - r2), r1 * r2);
             let p = a.as_dvec3() * wa + b.as_dvec3() * wb + c.as_dvec3() * wc;
-            let normal = (b - a)
-                .as_dvec3()
-                .cross((c - a).as_dvec3())
-                .normalize_or_zero();
+            let normal = (b - a).as_dvec3().cross((c - a).as_dvec3()).normalize_or_zero();
             out.push((p.as_vec3(), normal.as_vec3()));
         }
         out
@@ -199,21 +182,14 @@ impl SplitMix64 {
 }
 
 fn read_file(path: &Path) -> Result<Vec<u8>, MeshError> {
-    std::fs::read(path).map_err(|source| MeshError::Io {
-        path: path.to_path_buf(),
-        source,
-    })
+    std::fs::read(path).map_err(|source| MeshError::Io { path: path.to_path_buf(), source })
 }
 
 // ---------------------------------------------------------------------------------------
 // OBJ
 
 fn parse_obj(text: &str, name: &Path) -> Result<TriMesh, MeshError> {
-    let err = |line: usize, message: String| MeshError::Parse {
-        path: name.to_path_buf(),
-        line,
-        message,
-    };
+    let err = |line: usize, message: String| MeshError::Parse { path: name.to_path_buf(), line, message };
     let mut mesh = TriMesh::default();
     let mut corners: Vec<u32> = Vec::new();
     for (ln, raw) in text.lines().enumerate() {
@@ -224,12 +200,9 @@ fn parse_obj(text: &str, name: &Path) -> Result<TriMesh, MeshError> {
             Some("v") => {
                 let mut xyz = [0.0f32; 3];
                 for (k, slot) in xyz.iter_mut().enumerate() {
-                    let t = toks.next().ok_or_else(|| {
-                        err(line_no, format!("vertex needs 3 coordinates, found {k}"))
-                    })?;
-                    *slot = t
-                        .parse::<f32>()
-                        .map_err(|_| err(line_no, format!("cannot parse {t:?} as a number")))?;
+                    let t =
+                        toks.next().ok_or_else(|| err(line_no, format!("vertex needs 3 coordinates, found {k}")))?;
+                    *slot = t.parse::<f32>().map_err(|_| err(line_no, format!("cannot parse {t:?} as a number")))?;
                 }
                 let p = Vec3::from(xyz);
                 if !p.is_finite() {
@@ -242,18 +215,14 @@ fn parse_obj(text: &str, name: &Path) -> Result<TriMesh, MeshError> {
                 let nv = mesh.positions.len() as i64;
                 for t in toks {
                     let idx_str = t.split('/').next().unwrap_or("");
-                    let idx: i64 = idx_str
-                        .parse()
-                        .map_err(|_| err(line_no, format!("cannot parse face corner {t:?}")))?;
+                    let idx: i64 =
+                        idx_str.parse().map_err(|_| err(line_no, format!("cannot parse face corner {t:?}")))?;
                     let resolved = if idx > 0 {
                         idx - 1
                     } else if idx < 0 {
                         nv + idx
                     } else {
-                        return Err(err(
-                            line_no,
-                            "face index 0 is invalid (OBJ indices start at 1)".into(),
-                        ));
+                        return Err(err(line_no, "face index 0 is invalid (OBJ indices start at 1)".into()));
                     };
                     if resolved < 0 || resolved >= nv {
                         return Err(err(
@@ -264,14 +233,10 @@ fn parse_obj(text: &str, name: &Path) -> Result<TriMesh, MeshError> {
                     corners.push(resolved as u32);
                 }
                 if corners.len() < 3 {
-                    return Err(err(
-                        line_no,
-                        format!("face needs at least 3 vertices, found {}", corners.len()),
-                    ));
+                    return Err(err(line_no, format!("face needs at least 3 vertices, found {}", corners.len())));
                 }
                 for k in 1..corners.len() - 1 {
-                    mesh.triangles
-                        .push([corners[0], corners[k], corners[k + 1]]);
+                    mesh.triangles.push([corners[0], corners[k], corners[k + 1]]);
                 }
             }
             _ => {}
@@ -361,11 +326,7 @@ struct AsciiReader<'a> {
 
 impl<'a> AsciiReader<'a> {
     fn new(text: &'a str) -> Self {
-        AsciiReader {
-            lines: text.lines().enumerate(),
-            current: "".split_ascii_whitespace(),
-            line_no: 0,
-        }
+        AsciiReader { lines: text.lines().enumerate(), current: "".split_ascii_whitespace(), line_no: 0 }
     }
     fn next_token(&mut self) -> Option<&'a str> {
         loop {
@@ -381,12 +342,8 @@ impl<'a> AsciiReader<'a> {
 
 impl ValueReader for AsciiReader<'_> {
     fn read(&mut self, ty: Scalar) -> Result<f64, String> {
-        let t = self
-            .next_token()
-            .ok_or_else(|| "unexpected end of file".to_string())?;
-        let v: f64 = t
-            .parse()
-            .map_err(|_| format!("cannot parse {t:?} as a number"))?;
+        let t = self.next_token().ok_or_else(|| "unexpected end of file".to_string())?;
+        let v: f64 = t.parse().map_err(|_| format!("cannot parse {t:?} as a number"))?;
         if ty.is_integer() && v.fract() != 0.0 {
             return Err(format!("expected an integer, found {t:?}"));
         }
@@ -407,10 +364,7 @@ struct BinaryReader<'a> {
 impl BinaryReader<'_> {
     fn take<const N: usize>(&mut self) -> Result<[u8; N], String> {
         let end = self.pos + N;
-        let bytes = self
-            .data
-            .get(self.pos..end)
-            .ok_or_else(|| "unexpected end of file".to_string())?;
+        let bytes = self.data.get(self.pos..end).ok_or_else(|| "unexpected end of file".to_string())?;
         let mut out = [0u8; N];
         out.copy_from_slice(bytes);
         if self.big_endian {
@@ -444,11 +398,7 @@ impl ValueReader for BinaryReader<'_> {
 fn split_header(bytes: &[u8]) -> Option<(&str, usize)> {
     let marker = b"end_header";
     let mut search = 0;
-    while let Some(rel) = bytes
-        .get(search..)?
-        .windows(marker.len())
-        .position(|w| w == marker)
-    {
+    while let Some(rel) = bytes.get(search..)?.windows(marker.len()).position(|w| w == marker) {
         let start = search + rel;
         let at_line_start = start == 0 || bytes[start - 1] == b'\n';
         let mut end = start + marker.len();
@@ -470,24 +420,14 @@ fn split_header(bytes: &[u8]) -> Option<(&str, usize)> {
 }
 
 fn parse_ply(bytes: &[u8], name: &Path) -> Result<TriMesh, MeshError> {
-    let perr = |line: usize, message: String| MeshError::Parse {
-        path: name.to_path_buf(),
-        line,
-        message,
-    };
-    let invalid = |message: String| MeshError::Invalid {
-        path: name.to_path_buf(),
-        message,
-    };
+    let perr = |line: usize, message: String| MeshError::Parse { path: name.to_path_buf(), line, message };
+    let invalid = |message: String| MeshError::Invalid { path: name.to_path_buf(), message };
 
     if !bytes.starts_with(b"ply") {
-        return Err(perr(
-            1,
-            "not a PLY file (first line must be \"ply\")".into(),
-        ));
+        return Err(perr(1, "not a PLY file (first line must be \"ply\")".into()));
     }
-    let (header, body_start) = split_header(bytes)
-        .ok_or_else(|| invalid("PLY header has no \"end_header\" line (or is not text)".into()))?;
+    let (header, body_start) =
+        split_header(bytes).ok_or_else(|| invalid("PLY header has no \"end_header\" line (or is not text)".into()))?;
 
     let mut format = None;
     let mut elements: Vec<Element> = Vec::new();
@@ -512,57 +452,34 @@ fn parse_ply(bytes: &[u8], name: &Path) -> Result<TriMesh, MeshError> {
                 if toks.len() != 3 {
                     return Err(perr(line_no, "expected \"element NAME COUNT\"".into()));
                 }
-                let count: usize = toks[2]
-                    .parse()
-                    .map_err(|_| perr(line_no, format!("invalid element count {:?}", toks[2])))?;
-                elements.push(Element {
-                    name: toks[1].to_string(),
-                    count,
-                    props: Vec::new(),
-                });
+                let count: usize =
+                    toks[2].parse().map_err(|_| perr(line_no, format!("invalid element count {:?}", toks[2])))?;
+                elements.push(Element { name: toks[1].to_string(), count, props: Vec::new() });
             }
             Some("property") => {
-                let el = elements
-                    .last_mut()
-                    .ok_or_else(|| perr(line_no, "property declared before any element".into()))?;
+                let el =
+                    elements.last_mut().ok_or_else(|| perr(line_no, "property declared before any element".into()))?;
                 let bad_type = |t: &str| perr(line_no, format!("unknown property type {t:?}"));
                 let prop = if toks.get(1) == Some(&"list") {
                     if toks.len() != 5 {
-                        return Err(perr(
-                            line_no,
-                            "expected \"property list COUNT_TYPE ITEM_TYPE NAME\"".into(),
-                        ));
+                        return Err(perr(line_no, "expected \"property list COUNT_TYPE ITEM_TYPE NAME\"".into()));
                     }
                     let count = Scalar::parse(toks[2]).ok_or_else(|| bad_type(toks[2]))?;
                     let item = Scalar::parse(toks[3]).ok_or_else(|| bad_type(toks[3]))?;
                     if !count.is_integer() {
-                        return Err(perr(
-                            line_no,
-                            format!("list count type must be an integer, found {:?}", toks[2]),
-                        ));
+                        return Err(perr(line_no, format!("list count type must be an integer, found {:?}", toks[2])));
                     }
-                    Property {
-                        name: toks[4].to_string(),
-                        kind: PropKind::List { count, item },
-                    }
+                    Property { name: toks[4].to_string(), kind: PropKind::List { count, item } }
                 } else {
                     if toks.len() != 3 {
                         return Err(perr(line_no, "expected \"property TYPE NAME\"".into()));
                     }
                     let ty = Scalar::parse(toks[1]).ok_or_else(|| bad_type(toks[1]))?;
-                    Property {
-                        name: toks[2].to_string(),
-                        kind: PropKind::Scalar(ty),
-                    }
+                    Property { name: toks[2].to_string(), kind: PropKind::Scalar(ty) }
                 };
                 el.props.push(prop);
             }
-            Some(other) => {
-                return Err(perr(
-                    line_no,
-                    format!("unexpected header keyword {other:?}"),
-                ))
-            }
+            Some(other) => return Err(perr(line_no, format!("unexpected header keyword {other:?}"))),
         }
     }
     let format = format.ok_or_else(|| invalid("PLY header has no \"format\" line".into()))?;
@@ -570,8 +487,7 @@ fn parse_ply(bytes: &[u8], name: &Path) -> Result<TriMesh, MeshError> {
     let body = &bytes[body_start..];
     match format {
         PlyFormat::Ascii => {
-            let text = std::str::from_utf8(body)
-                .map_err(|_| invalid("ASCII PLY body is not valid text".into()))?;
+            let text = std::str::from_utf8(body).map_err(|_| invalid("ASCII PLY body is not valid text".into()))?;
             // Body line i (0-based) is file line header_lines + 2 + i (after end_header).
             let mut r = AsciiReader::new(text);
             let base_line = header_lines + 2;
@@ -581,12 +497,8 @@ fn parse_ply(bytes: &[u8], name: &Path) -> Result<TriMesh, MeshError> {
             })
         }
         PlyFormat::BinaryLe | PlyFormat::BinaryBe => {
-            let mut r = BinaryReader {
-                data: body,
-                pos: 0,
-                base: body_start,
-                big_endian: format == PlyFormat::BinaryBe,
-            };
+            let mut r =
+                BinaryReader { data: body, pos: 0, base: body_start, big_endian: format == PlyFormat::BinaryBe };
             read_ply_body(&elements, &mut r, name, |loc| loc)
         }
     }
@@ -599,20 +511,12 @@ fn read_ply_body<R: ValueReader>(
     fix_loc: impl Fn(Location) -> Location,
 ) -> Result<TriMesh, MeshError> {
     let at = |r: &R, message: String| match fix_loc(r.location()) {
-        Location::Line(line) => MeshError::Parse {
-            path: name.to_path_buf(),
-            line,
-            message,
-        },
-        Location::Offset(o) => MeshError::Invalid {
-            path: name.to_path_buf(),
-            message: format!("byte offset {o}: {message}"),
-        },
+        Location::Line(line) => MeshError::Parse { path: name.to_path_buf(), line, message },
+        Location::Offset(o) => {
+            MeshError::Invalid { path: name.to_path_buf(), message: format!("byte offset {o}: {message}") }
+        }
     };
-    let invalid = |message: String| MeshError::Invalid {
-        path: name.to_path_buf(),
-        message,
-    };
+    let invalid = |message: String| MeshError::Invalid { path: name.to_path_buf(), message };
 
     let mut mesh = TriMesh::default();
     let mut seen_vertex = false;
@@ -623,9 +527,11 @@ fn read_ply_body<R: ValueReader>(
             "vertex" if !seen_vertex => {
                 seen_vertex = true;
                 let find = |n: &str| -> Result<usize, MeshError> {
-                    let i = el.props.iter().position(|p| p.name == n).ok_or_else(|| {
-                        invalid(format!("vertex element has no \"{n}\" property"))
-                    })?;
+                    let i = el
+                        .props
+                        .iter()
+                        .position(|p| p.name == n)
+                        .ok_or_else(|| invalid(format!("vertex element has no \"{n}\" property")))?;
                     if !matches!(el.props[i].kind, PropKind::Scalar(_)) {
                         return Err(invalid(format!("vertex property \"{n}\" must be a scalar")));
                     }
@@ -638,8 +544,7 @@ fn read_ply_body<R: ValueReader>(
                     for (k, prop) in el.props.iter().enumerate() {
                         match prop.kind {
                             PropKind::Scalar(ty) => {
-                                let val =
-                                    r.read(ty).map_err(|m| at(r, format!("vertex {v}: {m}")))?;
+                                let val = r.read(ty).map_err(|m| at(r, format!("vertex {v}: {m}")))?;
                                 if k == ix {
                                     p[0] = val as f32;
                                 } else if k == iy {
@@ -648,11 +553,8 @@ fn read_ply_body<R: ValueReader>(
                                     p[2] = val as f32;
                                 }
                             }
-                            PropKind::List { count, item } => {
-                                skip_list(r, count, item).map_err(|m| {
-                                    at(r, format!("vertex {v} property {}: {m}", prop.name))
-                                })?
-                            }
+                            PropKind::List { count, item } => skip_list(r, count, item)
+                                .map_err(|m| at(r, format!("vertex {v} property {}: {m}", prop.name)))?,
                         }
                     }
                     let p = Vec3::from(p);
@@ -671,9 +573,7 @@ fn read_ply_body<R: ValueReader>(
                         (p.name == "vertex_indices" || p.name == "vertex_index")
                             && matches!(p.kind, PropKind::List { .. })
                     })
-                    .ok_or_else(|| {
-                        invalid("face element has no \"vertex_indices\" list property".into())
-                    })?;
+                    .ok_or_else(|| invalid("face element has no \"vertex_indices\" list property".into()))?;
                 mesh.triangles.reserve(el.count.min(1 << 24));
                 for f in 0..el.count {
                     for (k, prop) in el.props.iter().enumerate() {
@@ -682,37 +582,24 @@ fn read_ply_body<R: ValueReader>(
                                 r.read(ty).map_err(|m| at(r, format!("face {f}: {m}")))?;
                             }
                             PropKind::List { count, item } if k == idx_prop => {
-                                let n =
-                                    r.read(count).map_err(|m| at(r, format!("face {f}: {m}")))?;
+                                let n = r.read(count).map_err(|m| at(r, format!("face {f}: {m}")))?;
                                 if !(3.0..=1e6).contains(&n) {
-                                    return Err(at(
-                                        r,
-                                        format!("face {f} has {n} vertices (need at least 3)"),
-                                    ));
+                                    return Err(at(r, format!("face {f} has {n} vertices (need at least 3)")));
                                 }
                                 corners.clear();
                                 for _ in 0..n as usize {
-                                    let i = r
-                                        .read(item)
-                                        .map_err(|m| at(r, format!("face {f}: {m}")))?;
+                                    let i = r.read(item).map_err(|m| at(r, format!("face {f}: {m}")))?;
                                     if !(0.0..=u32::MAX as f64).contains(&i) || i.fract() != 0.0 {
-                                        return Err(at(
-                                            r,
-                                            format!("face {f} has invalid vertex index {i}"),
-                                        ));
+                                        return Err(at(r, format!("face {f} has invalid vertex index {i}")));
                                     }
                                     corners.push(i as u32);
                                 }
                                 for c in 1..corners.len() - 1 {
-                                    mesh.triangles
-                                        .push([corners[0], corners[c], corners[c + 1]]);
+                                    mesh.triangles.push([corners[0], corners[c], corners[c + 1]]);
                                 }
                             }
-                            PropKind::List { count, item } => {
-                                skip_list(r, count, item).map_err(|m| {
-                                    at(r, format!("face {f} property {}: {m}", prop.name))
-                                })?
-                            }
+                            PropKind::List { count, item } => skip_list(r, count, item)
+                                .map_err(|m| at(r, format!("face {f} property {}: {m}", prop.name)))?,
                         }
                     }
                 }
@@ -722,8 +609,7 @@ fn read_ply_body<R: ValueReader>(
                     for prop in &el.props {
                         match prop.kind {
                             PropKind::Scalar(ty) => {
-                                r.read(ty)
-                                    .map_err(|m| at(r, format!("element {} #{e}: {m}", el.name)))?;
+                                r.read(ty).map_err(|m| at(r, format!("element {} #{e}: {m}", el.name)))?;
                             }
                             PropKind::List { count, item } => skip_list(r, count, item)
                                 .map_err(|m| at(r, format!("element {} #{e}: {m}", el.name)))?,
@@ -766,8 +652,7 @@ mod tests {
     }
 
     fn temp_file(tag: &str, ext: &str, contents: &[u8]) -> PathBuf {
-        let p =
-            std::env::temp_dir().join(format!("occlude-mesh-{tag}-{}.{ext}", std::process::id()));
+        let p = std::env::temp_dir().join(format!("occlude-mesh-{tag}-{}.{ext}", std::process::id()));
         std::fs::write(&p, contents).expect("write temp file");
         p
     }
@@ -792,10 +677,7 @@ mod tests {
         assert_eq!(m.triangles.len(), 50_000);
         let (lo, hi) = m.bounds();
         let size = hi - lo;
-        assert!(
-            size.min_element() > 2.0 && size.max_element() < 15.0,
-            "office extent {size}"
-        );
+        assert!(size.min_element() > 2.0 && size.max_element() < 15.0, "office extent {size}");
     }
 
     #[test]
@@ -805,11 +687,7 @@ mod tests {
         let m = TriMesh::from_obj_str(text, Path::new("t.obj")).expect("parse");
         assert_eq!(m.positions.len(), 5);
         assert_eq!(m.triangles, vec![[0, 1, 2], [0, 2, 3], [4, 1, 2]]);
-        assert!(
-            (m.area() - (1.0 + 0.5 * 2f64.sqrt())).abs() < 1e-6,
-            "{}",
-            m.area()
-        );
+        assert!((m.area() - (1.0 + 0.5 * 2f64.sqrt())).abs() < 1e-6, "{}", m.area());
     }
 
     #[test]
@@ -828,13 +706,9 @@ mod tests {
             let _ = std::fs::remove_file(&p);
             assert!(e.contains(want) && e.contains("occlude-mesh-bad"), "{e}");
         }
-        let e = TriMesh::load(Path::new("/nonexistent/mesh.obj"))
-            .expect_err("missing")
-            .to_string();
+        let e = TriMesh::load(Path::new("/nonexistent/mesh.obj")).expect_err("missing").to_string();
         assert!(e.contains("/nonexistent/mesh.obj"), "{e}");
-        let e = TriMesh::load(Path::new("mesh.stl"))
-            .expect_err("ext")
-            .to_string();
+        let e = TriMesh::load(Path::new("mesh.stl")).expect_err("ext").to_string();
         assert!(e.contains("mesh.stl"), "{e}");
     }
 
@@ -848,8 +722,7 @@ mod tests {
 
     #[test]
     fn ply_ascii_with_extra_elements() {
-        let m = TriMesh::from_ply_bytes(cube_ply_ascii().as_bytes(), Path::new("a.ply"))
-            .expect("ascii ply");
+        let m = TriMesh::from_ply_bytes(cube_ply_ascii().as_bytes(), Path::new("a.ply")).expect("ascii ply");
         assert_eq!(m.positions.len(), 4);
         assert_eq!(m.positions[2], Vec3::new(1.0, 1.0, 0.0));
         assert_eq!(m.triangles, vec![[0, 1, 2], [0, 1, 2], [0, 2, 3]]);
@@ -863,10 +736,7 @@ mod tests {
              element face 1\r\nproperty list uint8 {face_index_type} vertex_index\r\nproperty float q\r\nend_header\r\n"
         )
         .into_bytes();
-        for (i, p) in [[0.0f64, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]]
-            .iter()
-            .enumerate()
-        {
+        for (i, p) in [[0.0f64, 0.0, 0.0], [2.0, 0.0, 0.0], [0.0, 2.0, 0.0]].iter().enumerate() {
             b.extend_from_slice(&p[0].to_le_bytes());
             b.extend_from_slice(&(p[1] as f32).to_le_bytes());
             b.extend_from_slice(&(p[2] as f32).to_le_bytes());
@@ -896,16 +766,8 @@ mod tests {
     #[test]
     fn ply_binary_skips_by_type() {
         for ty in ["int", "uint", "int32", "uint32"] {
-            let m = TriMesh::from_ply_bytes(&binary_ply(ty, false, false), Path::new("b.ply"))
-                .expect(ty);
-            assert_eq!(
-                m.positions,
-                vec![
-                    Vec3::ZERO,
-                    Vec3::new(2.0, 0.0, 0.0),
-                    Vec3::new(0.0, 2.0, 0.0)
-                ]
-            );
+            let m = TriMesh::from_ply_bytes(&binary_ply(ty, false, false), Path::new("b.ply")).expect(ty);
+            assert_eq!(m.positions, vec![Vec3::ZERO, Vec3::new(2.0, 0.0, 0.0), Vec3::new(0.0, 2.0, 0.0)]);
             assert_eq!(m.triangles, vec![[0, 1, 2]]);
             assert!((m.area() - 2.0).abs() < 1e-9);
         }
@@ -913,27 +775,17 @@ mod tests {
 
     #[test]
     fn ply_errors() {
-        let e = TriMesh::from_ply_bytes(&binary_ply("int", true, false), Path::new("b.ply"))
-            .expect_err("range");
-        assert!(
-            e.to_string().contains("b.ply") && e.to_string().contains("vertex 3"),
-            "{e}"
-        );
-        let e = TriMesh::from_ply_bytes(&binary_ply("int", false, true), Path::new("b.ply"))
-            .expect_err("trunc");
+        let e = TriMesh::from_ply_bytes(&binary_ply("int", true, false), Path::new("b.ply")).expect_err("range");
+        assert!(e.to_string().contains("b.ply") && e.to_string().contains("vertex 3"), "{e}");
+        let e = TriMesh::from_ply_bytes(&binary_ply("int", false, true), Path::new("b.ply")).expect_err("trunc");
         assert!(e.to_string().contains("end of file"), "{e}");
         let bad_ascii = cube_ply_ascii().replace("1 1 1 0\n", "1 1 oops 0\n");
-        let e = TriMesh::from_ply_bytes(bad_ascii.as_bytes(), Path::new("a.ply"))
-            .expect_err("ascii")
-            .to_string();
+        let e = TriMesh::from_ply_bytes(bad_ascii.as_bytes(), Path::new("a.ply")).expect_err("ascii").to_string();
         assert!(e.contains("a.ply line 18"), "{e}");
         let bad_header = cube_ply_ascii().replace("property double y", "property quad y");
-        let e = TriMesh::from_ply_bytes(bad_header.as_bytes(), Path::new("a.ply"))
-            .expect_err("hdr")
-            .to_string();
+        let e = TriMesh::from_ply_bytes(bad_header.as_bytes(), Path::new("a.ply")).expect_err("hdr").to_string();
         assert!(e.contains("a.ply line 7"), "{e}");
-        let e = TriMesh::from_ply_bytes(b"ply\nformat ascii 1.0\n", Path::new("a.ply"))
-            .expect_err("no end");
+        let e = TriMesh::from_ply_bytes(b"ply\nformat ascii 1.0\n", Path::new("a.ply")).expect_err("no end");
         assert!(e.to_string().contains("end_header"), "{e}");
         let e = TriMesh::from_ply_bytes(b"hello", Path::new("a.ply")).expect_err("magic");
         assert!(e.to_string().contains("not a PLY"), "{e}");
@@ -963,9 +815,7 @@ mod tests {
         assert!((big - 0.8).abs() < 0.02, "fraction on the big square {big}");
         assert!(s.iter().all(|(_, n)| (*n - Vec3::Z).length() < 1e-6));
         let small: Vec<_> = s.iter().filter(|(p, _)| p.z < 1.0).collect();
-        assert!(small
-            .iter()
-            .all(|(p, _)| p.x >= 0.0 && p.x <= 1.0 && p.y >= 0.0 && p.y <= 1.0));
+        assert!(small.iter().all(|(p, _)| p.x >= 0.0 && p.x <= 1.0 && p.y >= 0.0 && p.y <= 1.0));
         let left = small.iter().filter(|(p, _)| p.x < 0.5).count() as f64 / small.len() as f64;
         assert!((left - 0.5).abs() < 0.03, "{left}");
         assert!(TriMesh::default().sample_surface(10, 1).is_empty());

@@ -214,9 +214,7 @@ impl Shape {
         match *self {
             Shape::Box { half, .. } => 8.0 * (half.x * half.y + half.y * half.z + half.x * half.z),
             Shape::Sphere { radius, .. } => 4.0 * std::f32::consts::PI * radius * radius,
-            Shape::Cylinder { radius, height, .. } => {
-                std::f32::consts::TAU * radius * (radius + height)
-            }
+            Shape::Cylinder { radius, height, .. } => std::f32::consts::TAU * radius * (radius + height),
             Shape::Room { min, max } => {
                 let e = max - min;
                 2.0 * (e.x * e.y + e.y * e.z + e.x * e.z)
@@ -230,15 +228,13 @@ impl Shape {
         let u = |r: &mut Rng| r.uniform() * 2.0 - 1.0;
         match *self {
             Shape::Box { center, half, yaw } => center + Self::yaw_rot(yaw) * sample_box(half, rng),
-            Shape::Sphere { center, radius } => {
-                loop {
-                    let v = Vec3::new(u(rng), u(rng), u(rng));
-                    let l = v.length();
-                    if l > 1e-3 && l <= 1.0 {
-                        return center + v / l * radius;
-                    }
+            Shape::Sphere { center, radius } => loop {
+                let v = Vec3::new(u(rng), u(rng), u(rng));
+                let l = v.length();
+                if l > 1e-3 && l <= 1.0 {
+                    return center + v / l * radius;
                 }
-            }
+            },
             Shape::Cylinder { base, radius, height } => {
                 let side = std::f32::consts::TAU * radius * height;
                 let caps = 2.0 * std::f32::consts::PI * radius * radius;

@@ -78,7 +78,8 @@ impl DepthCamera {
                     for px in row.iter_mut() {
                         let n = rng.normal();
                         if *px > 0.0 {
-                            *px = if rng.uniform() < dropout { 0.0 } else { (*px + n * NoiseModel::sigma(*px)).max(0.0) };
+                            *px =
+                                if rng.uniform() < dropout { 0.0 } else { (*px + n * NoiseModel::sigma(*px)).max(0.0) };
                         }
                     }
                 });
@@ -88,7 +89,14 @@ impl DepthCamera {
     }
 
     /// Render a frame; returns it with the clean depth (for coverage bookkeeping).
-    pub fn capture(&self, scene: &dyn Scene, pose: Pose, timestamp_s: f64, camera_id: u32, seed: u64) -> (DepthFrame, Vec<f32>) {
+    pub fn capture(
+        &self,
+        scene: &dyn Scene,
+        pose: Pose,
+        timestamp_s: f64,
+        camera_id: u32,
+        seed: u64,
+    ) -> (DepthFrame, Vec<f32>) {
         let clean = self.render_clean(scene, &pose);
         let noisy = self.add_noise(&clean, seed);
         let frame = DepthFrame {

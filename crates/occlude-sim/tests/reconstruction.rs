@@ -21,11 +21,22 @@ fn shared_data() -> Option<std::path::PathBuf> {
 }
 
 fn small_camera() -> DepthCamera {
-    DepthCamera { intrinsics: DepthCamera::kinect().intrinsics.downscaled(2), noise: NoiseModel::None, max_range_m: 10.0 }
+    DepthCamera {
+        intrinsics: DepthCamera::kinect().intrinsics.downscaled(2),
+        noise: NoiseModel::None,
+        max_range_m: 10.0,
+    }
 }
 
 /// Fuse views of `scene` from an orbit; mesh after every view.
-fn scan(scene: &dyn Scene, target: Vec3, radius: f32, height: f32, views: usize, voxel: f32) -> (Reconstruction, Coverage) {
+fn scan(
+    scene: &dyn Scene,
+    target: Vec3,
+    radius: f32,
+    height: f32,
+    views: usize,
+    voxel: f32,
+) -> (Reconstruction, Coverage) {
     let cam = small_camera();
     let mut recon = Reconstruction::new(MapConfig::with_voxel_size(voxel), FusionConfig::default()).unwrap();
     let mut cov = Coverage::new(scene, 50_000, 3);
@@ -60,7 +71,8 @@ fn analytic_sphere_box_plane_accuracy() {
     assert!(m.completeness > 0.97, "completeness {}", m.completeness);
     // Per-shape: vertices near the sphere are on the sphere.
     let sphere = Shape::Sphere { center: Vec3::new(0.35, 0.3, -0.1), radius: 0.25 };
-    let near: Vec<f32> = mesh.positions.iter().map(|p| sphere.sdf(*p)).filter(|d| d.abs() < 0.03).map(f32::abs).collect();
+    let near: Vec<f32> =
+        mesh.positions.iter().map(|p| sphere.sdf(*p)).filter(|d| d.abs() < 0.03).map(f32::abs).collect();
     let mean = near.iter().sum::<f32>() / near.len() as f32;
     assert!(near.len() > 1000 && mean <= MEAN_ERROR_VOXELS * voxel, "sphere mean error {mean}");
 }
@@ -84,7 +96,8 @@ fn fused_floating_sphere_is_closed_across_brick_and_sector_borders() {
     let c = Vec3::new(0.32, 0.33, 0.31);
     let scene = ShapeScene { shapes: vec![Shape::Sphere { center: c, radius: 0.22 }] };
     let cam = small_camera();
-    let mut recon = Reconstruction::new(MapConfig { voxel_size_m: 0.02, sector_bricks: 2 }, FusionConfig::default()).unwrap();
+    let mut recon =
+        Reconstruction::new(MapConfig { voxel_size_m: 0.02, sector_bricks: 2 }, FusionConfig::default()).unwrap();
     // 40 views spread evenly over the sphere of directions (Fibonacci lattice): with no
     // background, voxels just outside the surface are only observed from views that see
     // the sphere behind them, so coverage must be all-round.
@@ -145,7 +158,8 @@ fn stereo_rig_and_point_clouds_fuse_into_one_map() {
         recon.integrate(&f).unwrap();
     }
     let rays = RaySensor { camera: small_camera(), rays_per_second: 3.0e6, rate_hz: 30.0 };
-    let cloud = rays.capture(&scene, &Pose::look_at(Vec3::new(-1.0, 1.5, 1.0), Vec3::new(-2.2, 0.6, -1.6), Vec3::Y), 0.0, 9);
+    let cloud =
+        rays.capture(&scene, &Pose::look_at(Vec3::new(-1.0, 1.5, 1.0), Vec3::new(-2.2, 0.6, -1.6), Vec3::Y), 0.0, 9);
     let before = recon.map.brick_count();
     let s = recon.integrate_points(&cloud).unwrap();
     assert!(s.bricks_allocated > 0 && recon.map.brick_count() > before);
@@ -198,7 +212,15 @@ fn bad_input_is_rejected_and_leaves_the_map_unchanged() {
     let invalid = frame_with(k, DepthData::F32(vec![f32::NAN; k.pixels()]), good_pose);
     let zeros = frame_with(k, DepthData::U16 { data: vec![0; k.pixels()], scale_m: 0.001 }, good_pose);
     let far = frame_with(k, DepthData::F32(vec![50.0; k.pixels()]), good_pose);
-    for (name, f) in [("NaN pose", nan_pose), ("non-orthonormal rotation", skew), ("zero focal length", zero_f), ("buffer size", short), ("all NaN", invalid), ("all zero", zeros), ("all beyond range", far)] {
+    for (name, f) in [
+        ("NaN pose", nan_pose),
+        ("non-orthonormal rotation", skew),
+        ("zero focal length", zero_f),
+        ("buffer size", short),
+        ("all NaN", invalid),
+        ("all zero", zeros),
+        ("all beyond range", far),
+    ] {
         assert!(recon.integrate(&f).is_err(), "{name} accepted");
         assert_eq!(recon.map.content_digest(), digest, "{name} changed the map");
         assert_eq!(recon.map.brick_count(), bricks, "{name} allocated bricks");
@@ -242,7 +264,11 @@ fn replica_office0_100_views_at_2cm() {
 #[test]
 fn seven_scenes_frames_give_a_plausible_kitchen() {
     let Some(data) = shared_data() else { return };
-    let ds = occlude_sim::datasets::Dataset::open(occlude_sim::datasets::DatasetFormat::SevenScenes, &data.join("7scenes-redkitchen")).unwrap();
+    let ds = occlude_sim::datasets::Dataset::open(
+        occlude_sim::datasets::DatasetFormat::SevenScenes,
+        &data.join("7scenes-redkitchen"),
+    )
+    .unwrap();
     assert!(ds.frames.len() >= 300);
     let mut recon = Reconstruction::new(MapConfig::with_voxel_size(0.04), FusionConfig::default()).unwrap();
     for i in (0..ds.frames.len()).step_by(30) {
@@ -259,3 +285,49 @@ fn seven_scenes_frames_give_a_plausible_kitchen() {
     assert!(mesh.area_m2() > 5.0);
 }
 
+#[test]
+fn mesh_renderer_matches_the_shipped_replica_renders() {
+    let Some(data) = shared_data() else { return };
+    let root = data.join("replica-office0");
+    let gt = MeshScene::new(occlude_sim::mesh_io::TriMesh::load(&root.join("office0_mesh.ply")).unwrap());
+    let ds = occlude_sim::datasets::Dataset::open(occlude_sim::datasets::DatasetFormat::Replica, &root).unwrap();
+    assert_eq!(ds.frames.len(), 4);
+    let k = ds.intrinsics;
+    for i in 0..ds.frames.len() {
+        let real = ds.load_frame(i).unwrap();
+        let pose = real.world_from_camera;
+        // Every 7th pixel keeps the test quick.
+        let (mut close, mut total) = (0usize, 0usize);
+        let mut diffs = Vec::new();
+        for v in (0..k.height).step_by(7) {
+            for u in (0..k.width).step_by(7) {
+                let d_real = real.depth.metres((v * k.width + u) as usize);
+                if d_real <= 0.0 {
+                    continue;
+                }
+                let ray = k.unproject(u as f32, v as f32);
+                let len = ray.length();
+                let d_sim = gt.raycast(pose.translation, pose.rotation * (ray / len), 20.0).map_or(0.0, |t| t / len);
+                total += 1;
+                close += ((d_sim - d_real).abs() < 0.002) as usize;
+                diffs.push((d_sim - d_real).abs());
+            }
+        }
+        let share = close as f64 / total as f64;
+        diffs.sort_by(f32::total_cmp);
+        let q = |f: f64| diffs[((diffs.len() as f64 * f) as usize).min(diffs.len() - 1)];
+        eprintln!(
+            "replica render {i}: {:.2} % within 2 mm; |diff| p50 {:.2} mm p90 {:.2} mm p99 {:.1} mm",
+            share * 100.0,
+            q(0.5) * 1e3,
+            q(0.9) * 1e3,
+            q(0.99) * 1e3
+        );
+        // The shipped renders come from the full-resolution mesh; ours from the decimated
+        // copy, whose ~2 mm deviation sets the floor. A pose or pixel-convention error
+        // would show up as centimetres.
+        assert!(q(0.5) < 0.002 && q(0.9) < 0.005, "render {i}: median {} m, p90 {} m", q(0.5), q(0.9));
+        let gross = diffs.iter().filter(|&&d| d > 0.02).count() as f64 / diffs.len() as f64;
+        assert!(gross < 0.01, "render {i}: {:.1} % of pixels off by more than 2 cm", gross * 100.0);
+    }
+}
