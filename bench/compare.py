@@ -9,6 +9,8 @@ Runs, in order:
      every 20th traj.txt pose (100 views, full 1200x680), then both libraries fuse the
      same PNGs at 1 cm and 2 cm and `occlude eval` measures both meshes with the same
      evaluator (accuracy, completeness at threshold = voxel size).
+Both mesh voxels observed at least once (Open3D --weight-threshold 1.0, Occlude's
+min_weight_for_mesh default 1.0); truncation is 4 voxels for both.
 
 Usage (from the repository root, after `cargo build --release`):
     python3 bench/compare.py [--frames 50] [--views 100] [--out bench/results]
@@ -46,7 +48,7 @@ def seven_scenes(out: Path, frames: int, voxel: float) -> dict:
     run([OCC, "reconstruct", "--format", "7scenes", "--input", DATA / "7scenes-redkitchen",
          "--voxel-size", voxel, "--frames", frames, "--out", out / f"occlude_{tag}.ply", "--report", occ_json])
     run(O3D + ["fuse-7scenes", "--input", DATA / "7scenes-redkitchen", "--voxel-size", voxel,
-               "--trunc-m", 4 * voxel, "--frames", frames, "--out-json", o3d_json])
+               "--trunc-m", 4 * voxel, "--frames", frames, "--weight-threshold", 1.0, "--out-json", o3d_json])
     occ, o3d = load(occ_json), load(o3d_json)
     return {
         "scenario": f"7-Scenes RedKitchen, {frames} frames, {voxel * 100:.0f} cm",
@@ -68,7 +70,7 @@ def replica(out: Path, views: int, voxel: float, renders: Path) -> dict:
     run([OCC, "reconstruct", "--format", "replica", "--input", renders, "--gt-mesh", gt, "--voxel-size", voxel,
          "--out", out / f"occlude_{tag}.ply", "--report", occ_json, "--mesh-every", 10])
     run(O3D + ["fuse-replica", "--input", renders, "--voxel-size", voxel, "--trunc-m", 4 * voxel,
-               "--out-mesh", out / f"open3d_{tag}.ply", "--out-json", o3d_json])
+               "--weight-threshold", 1.0, "--out-mesh", out / f"open3d_{tag}.ply", "--out-json", o3d_json])
     run([OCC, "eval", "--mesh", out / f"open3d_{tag}.ply", "--gt-mesh", gt, "--views", renders,
          "--threshold", voxel, "--report", o3d_eval])
     occ, o3d, ev = load(occ_json), load(o3d_json), load(o3d_eval)
@@ -108,7 +110,7 @@ def main() -> int:
     result = {"date": time.strftime("%Y-%m-%d"), "machine": f"{platform.node()} {platform.machine()}, "
               f"{subprocess.run(['nproc'], capture_output=True, text=True).stdout.strip()} cores", "rows": rows}
     (a.out / "compare.json").write_text(json.dumps(result, indent=2))
-    print("\n| scenario | metric | Occlude | Open3D 0.20 | ratio (Open3D / Occlude) |\n|---|---|---|---|---|")
+    print("\n| scenario | metric | Occlude | Open3D 0.20 | Open3D ÷ Occlude |\n|---|---|---|---|---|")
     for r in rows:
         for key in sorted({k[len("occlude_"):] for k in r if k.startswith("occlude_")}):
             o, p = r[f"occlude_{key}"], r.get(f"open3d_{key}")
