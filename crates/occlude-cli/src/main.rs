@@ -1,7 +1,9 @@
 //! `occlude`: run the reconstruction pipeline on the built-in demo scene or on a
 //! dataset, render synthetic datasets, and evaluate meshes against ground truth.
 
+mod bench;
 mod demo;
+mod plot;
 mod preview;
 mod reconstruct;
 mod report;
@@ -31,6 +33,8 @@ enum Command {
     Simulate(simulate::SimulateArgs),
     /// Measure a mesh file against a ground-truth mesh and the views of a dataset folder.
     Eval(simulate::EvalArgs),
+    /// Run the benchmark scenarios (JSON, optional Open3D side by side, HTML report).
+    Bench(bench::BenchArgs),
 }
 
 fn main() {
@@ -40,6 +44,7 @@ fn main() {
         Command::Reconstruct(a) => reconstruct::run(a),
         Command::Simulate(a) => simulate::run(a),
         Command::Eval(a) => simulate::eval(a),
+        Command::Bench(a) => bench::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");

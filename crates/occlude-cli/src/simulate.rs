@@ -61,7 +61,7 @@ pub fn run(a: SimulateArgs) -> Result<()> {
         let depth = camera.render_clean(&scene, pose);
         let data: Vec<u16> = depth.iter().map(|&d| (d * scale).round().clamp(0.0, 65535.0) as u16).collect();
         let path = results.join(format!("depth{i:06}.png"));
-        write_png16(&path, k.width, k.height, &data)?;
+        occlude_sim::datasets::write_depth_png(&path, k.width, k.height, &data)?;
         let m = pose.to_mat4().transpose().to_cols_array();
         let line: Vec<String> = m.iter().map(|v| format!("{v:.9e}")).collect();
         writeln!(traj, "{}", line.join(" "))?;
@@ -69,17 +69,6 @@ pub fn run(a: SimulateArgs) -> Result<()> {
     }
     pb.finish_and_clear();
     println!("wrote {} views ({}×{}) to {}", chosen.len(), k.width, k.height, a.out.display());
-    Ok(())
-}
-
-fn write_png16(path: &std::path::Path, w: u32, h: u32, data: &[u16]) -> Result<()> {
-    let file = std::fs::File::create(path).with_context(|| format!("creating {}", path.display()))?;
-    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), w, h);
-    enc.set_color(png::ColorType::Grayscale);
-    enc.set_depth(png::BitDepth::Sixteen);
-    let mut wr = enc.write_header()?;
-    let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_be_bytes()).collect();
-    wr.write_image_data(&bytes)?;
     Ok(())
 }
 

@@ -266,6 +266,20 @@ pub fn read_depth_png(path: &Path) -> Result<(u32, u32, Vec<u16>)> {
     Ok((w, h, data))
 }
 
+/// Write a 16-bit single-channel depth PNG (the layout `read_depth_png` reads).
+pub fn write_depth_png(path: &Path, width: u32, height: u32, data: &[u16]) -> Result<()> {
+    let invalid = |message: String| DatasetError::Invalid { path: path.to_path_buf(), message };
+    if data.len() != width as usize * height as usize {
+        return Err(invalid(format!("{} samples for a {width}x{height} image", data.len())));
+    }
+    let file = std::fs::File::create(path).map_err(|e| io_error(path, e, "depth image"))?;
+    let mut enc = png::Encoder::new(std::io::BufWriter::new(file), width, height);
+    enc.set_color(png::ColorType::Grayscale);
+    enc.set_depth(png::BitDepth::Sixteen);
+    let bytes: Vec<u8> = data.iter().flat_map(|v| v.to_be_bytes()).collect();
+    enc.write_header().and_then(|mut w| w.write_image_data(&bytes)).map_err(|e| invalid(format!("writing PNG: {e}")))
+}
+
 /// All poses of a Replica (NICE-SLAM) trajectory, whether or not depth renders exist for
 /// them, with the camera intrinsics: for rendering synthetic views of the mesh.
 pub fn replica_poses(dir: &Path) -> Result<(Intrinsics, Vec<Pose>)> {

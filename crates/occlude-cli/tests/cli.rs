@@ -1,0 +1,92 @@
+//! The `occlude` binary as a user runs it.
+
+use std::path::PathBuf;
+use std::process::Command;
+
+fn occlude() -> Command {
+    Command::new(env!("CARGO_BIN_EXE_occlude"))
+}
+
+fn tmp(name: &str) -> PathBuf {
+    let d = std::env::temp_dir().join(format!("occlude-cli-{name}-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&d);
+    d
+}
+
+#[test]
+fn demo_writes_mesh_picture_and_report() {
+    let out = tmp("demo");
+    let st = occlude().args(["demo", "--seconds", "0.3", "--downscale", "4", "--out"]).arg(&out).output().unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let stdout = String::from_utf8_lossy(&st.stdout);
+    assert!(stdout.contains("accuracy mean"), "{stdout}");
+    for f in ["demo.ply", "demo.glb", "preview.png", "report.json"] {
+        assert!(out.join(f).metadata().unwrap().len() > 100, "{f} missing or empty");
+    }
+    let report: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    assert!(report["timings_ms"]["fusion"]["p50"].as_f64().unwrap() > 0.0);
+    assert!(report["triangles"].as_u64().unwrap() > 1000);
+    assert!(report["accuracy_mean_m"].as_f64().unwrap() < 0.01);
+}
+
+#[test]
+fn reconstruct_reports_a_missing_dataset_clearly() {
+    let st = occlude()
+        .args(["reconstruct", "--format", "7scenes", "--input", "/nonexistent/occlude", "--out", "x.ply"])
+        .output()
+        .unwrap();
+    assert_eq!(st.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(err.contains("error:") && err.contains("/nonexistent/occlude"), "{err}");
+}
+
+#[test]
+fn reconstruct_seven_scenes_writes_report_with_required_keys() {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/7scenes-redkitchen");
+    if !data.is_dir() {
+        eprintln!("skipping: ../shared/data missing");
+        return;
+    }
+    let out = tmp("recon");
+    std::fs::create_dir_all(&out).unwrap();
+    let st = occlude()
+        .args(["reconstruct", "--format", "7scenes", "--voxel-size", "0.04", "--frames", "5", "--input"])
+        .arg(&data)
+        .arg("--out")
+        .arg(out.join("k.glb"))
+        .arg("--report")
+        .arg(out.join("r.json"))
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("r.json")).unwrap()).unwrap();
+    assert_eq!(r["frames"], 5);
+    for stage in ["fusion", "meshing"] {
+        for q in ["p50", "p95", "p99", "max"] {
+            assert!(r["timings_ms"][stage][q].is_number(), "timings_ms.{stage}.{q}");
+        }
+    }
+    for k in ["voxels_bytes", "mesh_bytes", "overhead_bytes"] {
+        assert!(r["memory_bytes"][k].is_number(), "memory_bytes.{k}");
+    }
+    assert!(r["vertices"].as_u64().unwrap() > 0 && r["triangles"].as_u64().unwrap() > 0);
+    assert_eq!(&std::fs::read(out.join("k.glb")).unwrap()[..4], b"glTF");
+}
+
+#[test]
+fn bench_quick_rays_scenario_writes_json_and_report() {
+    let out = tmp("bench");
+    let st = occlude()
+        .args(["bench", "--quick", "--scenario", "rays", "--out"])
+        .arg(&out)
+        .arg("--report")
+        .arg(out.join("report"))
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("suite.json")).unwrap()).unwrap();
+    let series = &s["results"][0]["series"]["integrate_ms_per_cloud_p50"];
+    assert_eq!(series.as_array().unwrap().len(), 3);
+    assert!(std::fs::read_to_string(out.join("report/index.html")).unwrap().contains("<img"));
+}
