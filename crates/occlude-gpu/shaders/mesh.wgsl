@@ -1,7 +1,8 @@
 // Marching cubes on the GPU, mirroring occlude_core::mesh (same generated case table, same
 // corner and edge conventions, same interpolation clamp, same one-sided gradients).
 // Three kernels over the bricks of the dirty sectors of one update:
-//   count: one workgroup per brick (8×8 threads × 8 z), triangles per brick;
+//   count: one workgroup per brick (8×8 threads × 8 z) that first gathers the brick and
+//          its apron into workgroup memory; triangles per brick;
 //   scan:  one thread per sector, exclusive prefix sum of its bricks' counts and the
 //          sector total (read back for all sectors in one copy);
 //   emit:  dispatched per sector into that sector's pooled vertex/index buffers; each
@@ -57,6 +58,10 @@ const NO_SLOT: u32 = 0xffffffffu;
 
 var<workgroup> wg_counts: array<u32, 64>;
 var<workgroup> wg_base: array<u32, 64>;
+// The brick plus its apron (voxels -1..=9 per axis), gathered once per workgroup.
+var<workgroup> block: array<f32, 1331>;
+var<workgroup> sign_bits: atomic<u32>;
+var<workgroup> sign_flags: u32;
 
 // TSDF of a voxel at brick-local coordinates p ∈ [-1, 9]³, MISSING when unallocated or
 // under the weight threshold (mesh::gather).
@@ -75,6 +80,35 @@ fn fetch(slot: u32, p: vec3<i32>) -> f32 {
     return voxel_tsdf(v);
 }
 
+fn gi(p: vec3<i32>) -> u32 {
+    return u32((p.x + 1) + 11 * ((p.y + 1) + 11 * (p.z + 1)));
+}
+
+fn val(p: vec3<i32>) -> f32 {
+    return block[gi(p)];
+}
+
+// Gather the 11³ block cooperatively (64 threads) and return, uniformly across the
+// workgroup, whether the cube corners (0..=8) hold both signs (bit 0: negative seen,
+// bit 1: non-negative seen). A brick without a sign change is skipped, as on the CPU.
+fn load_block(slot: u32, li: u32) -> u32 {
+    var bits = 0u;
+    for (var i = li; i < 1331u; i += 64u) {
+        let p = vec3<i32>(i32(i % 11u), i32((i / 11u) % 11u), i32(i / 121u)) - vec3<i32>(1);
+        let v = fetch(slot, p);
+        block[i] = v;
+        if v <= 2.0 && all(p >= vec3<i32>(0)) && all(p <= vec3<i32>(8)) {
+            bits |= select(2u, 1u, v < 0.0);
+        }
+    }
+    atomicOr(&sign_bits, bits);
+    workgroupBarrier();
+    if li == 0u {
+        sign_flags = atomicLoad(&sign_bits);
+    }
+    return workgroupUniformLoad(&sign_flags);
+}
+
 fn corner(c: u32) -> vec3<i32> {
     return vec3<i32>(i32(c & 1u), i32((c >> 1u) & 1u), i32((c >> 2u) & 1u));
 }
@@ -91,10 +125,10 @@ fn row_triangles(case_index: u32) -> u32 {
 }
 
 // Case index of the cube at p, or 0 when a corner is missing (no triangles).
-fn cube_case(slot: u32, p: vec3<i32>, vals: ptr<function, array<f32, 8>>) -> u32 {
+fn cube_case(p: vec3<i32>, vals: ptr<function, array<f32, 8>>) -> u32 {
     var case_index = 0u;
     for (var c = 0u; c < 8u; c++) {
-        let v = fetch(slot, p + corner(c));
+        let v = val(p + corner(c));
         if v > 2.0 {
             return 0u;
         }
@@ -109,14 +143,14 @@ fn cube_case(slot: u32, p: vec3<i32>, vals: ptr<function, array<f32, 8>>) -> u32
     return case_index;
 }
 
-fn gradient(slot: u32, p: vec3<i32>) -> vec3<f32> {
+fn gradient(p: vec3<i32>) -> vec3<f32> {
     var g = vec3<f32>(0.0);
-    let c = fetch(slot, p);
+    let c = val(p);
     for (var axis = 0; axis < 3; axis++) {
         var d = vec3<i32>(0);
         d[axis] = 1;
-        let v1 = fetch(slot, p + d);
-        let v0 = fetch(slot, p - d);
+        let v1 = val(p + d);
+        let v0 = val(p - d);
         let m1 = v1 > 2.0;
         let m0 = v0 > 2.0;
         var gv = 0.0;
@@ -136,11 +170,11 @@ fn brick_index(wid: vec3<u32>, nwg: vec3<u32>) -> u32 {
     return wid.x + wid.y * nwg.x;
 }
 
-fn column_triangles(slot: u32, x: i32, y: i32) -> u32 {
+fn column_triangles(x: i32, y: i32) -> u32 {
     var n = 0u;
     var vals: array<f32, 8>;
     for (var z = 0; z < 8; z++) {
-        n += row_triangles(cube_case(slot, vec3<i32>(x, y, z), &vals));
+        n += row_triangles(cube_case(vec3<i32>(x, y, z), &vals));
     }
     return n;
 }
@@ -157,7 +191,13 @@ fn count(
         return;
     }
     let slot = bricks[b].slot;
-    wg_counts[li] = column_triangles(slot, i32(lid.x), i32(lid.y));
+    if load_block(slot, li) != 3u {
+        if li == 0u {
+            brick_scan[2u * b] = 0u;
+        }
+        return;
+    }
+    wg_counts[li] = column_triangles(i32(lid.x), i32(lid.y));
     workgroupBarrier();
     if li == 0u {
         var total = 0u;
@@ -210,7 +250,10 @@ fn emit(
     let slot = br.slot;
     let x = i32(lid.x);
     let y = i32(lid.y);
-    wg_counts[li] = column_triangles(slot, x, y);
+    if load_block(slot, li) != 3u {
+        return;
+    }
+    wg_counts[li] = column_triangles(x, y);
     workgroupBarrier();
     if li == 0u {
         var running = brick_scan[2u * b + 1u];
@@ -226,7 +269,7 @@ fn emit(
     var vals: array<f32, 8>;
     for (var z = 0; z < 8; z++) {
         let p = vec3<i32>(x, y, z);
-        let case_index = cube_case(slot, p, &vals);
+        let case_index = cube_case(p, &vals);
         if case_index == 0u {
             continue;
         }
@@ -244,8 +287,8 @@ fn emit(
             let t = clamp(va / (va - vb), 1e-3, 1.0 - 1e-3);
             var pos = vec3<f32>(origin + owner);
             pos[axis] += t;
-            let ga = gradient(slot, owner);
-            let gb = gradient(slot, p + corner(cb));
+            let ga = gradient(owner);
+            let gb = gradient(p + corner(cb));
             let g = ga * (1.0 - t) + gb * t;
             let len = sqrt(dot(g, g));
             var n = vec3<f32>(0.0, 0.0, 1.0);

@@ -228,6 +228,13 @@ fn bad_input_is_rejected_and_leaves_the_map_unchanged() {
     let bad_cloud = PointCloud { points: vec![Vec3::new(f32::NAN, 0.0, 0.0)], origin: Vec3::ZERO, timestamp_s: 0.0 };
     assert!(recon.integrate_points(&bad_cloud).is_err());
     assert_eq!(recon.map.content_digest(), digest);
+    // An unreadable depth file is an error naming the file, before anything is fused.
+    let garbage = std::env::temp_dir().join(format!("occlude-garbage-{}.png", std::process::id()));
+    std::fs::write(&garbage, b"not a png at all").unwrap();
+    let e = occlude_sim::datasets::read_depth_png(&garbage).unwrap_err().to_string();
+    assert!(e.contains("occlude-garbage"), "{e}");
+    let _ = std::fs::remove_file(&garbage);
+    assert_eq!(recon.map.content_digest(), digest);
     // A good frame still works afterwards.
     recon.integrate(&good).unwrap();
     assert_ne!(recon.map.content_digest(), digest);

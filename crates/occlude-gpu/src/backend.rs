@@ -1,0 +1,77 @@
+//! One entry point over both backends, with the CPU fallback when no adapter exists.
+
+use crate::device::DeviceConfig;
+use crate::recon::GpuReconstruction;
+use crate::GpuError;
+use occlude_core::{DepthFrame, FusionConfig, IntegrateStats, MapConfig, Mesh, MeshUpdate, PointCloud, Reconstruction};
+
+/// A reconstruction on the CPU or the GPU.
+#[derive(Debug)]
+pub enum Backend {
+    /// The CPU path (rayon), also the oracle.
+    Cpu(Box<Reconstruction>),
+    /// The wgpu path.
+    Gpu(Box<GpuReconstruction>),
+}
+
+impl Backend {
+    /// The GPU backend when `prefer_gpu` and an adapter is usable, else the CPU backend.
+    /// A fallback prints one line with the reason and returns it as the second value.
+    /// Config errors are returned, never hidden behind a fallback.
+    pub fn open(
+        map: MapConfig,
+        fusion: FusionConfig,
+        device: &DeviceConfig,
+        prefer_gpu: bool,
+    ) -> Result<(Backend, Option<String>), GpuError> {
+        map.validate()?;
+        fusion.validate()?;
+        if prefer_gpu {
+            match GpuReconstruction::new(map, fusion, device) {
+                Ok(g) => return Ok((Backend::Gpu(Box::new(g)), None)),
+                Err(e @ (GpuError::NoAdapter(_) | GpuError::Device(_))) => {
+                    let reason = e.to_string();
+                    eprintln!("occlude-gpu: falling back to the CPU backend: {reason}");
+                    return Ok((Backend::Cpu(Box::new(Reconstruction::new(map, fusion)?)), Some(reason)));
+                }
+                Err(e) => return Err(e),
+            }
+        }
+        Ok((Backend::Cpu(Box::new(Reconstruction::new(map, fusion)?)), None))
+    }
+    /// "cpu" or "gpu".
+    pub fn name(&self) -> &'static str {
+        match self {
+            Backend::Cpu(_) => "cpu",
+            Backend::Gpu(_) => "gpu",
+        }
+    }
+    /// Fuse a depth frame.
+    pub fn integrate(&mut self, frame: &DepthFrame) -> Result<IntegrateStats, GpuError> {
+        match self {
+            Backend::Cpu(r) => Ok(r.integrate(frame)?),
+            Backend::Gpu(r) => r.integrate(frame),
+        }
+    }
+    /// Fuse a point cloud.
+    pub fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats, GpuError> {
+        match self {
+            Backend::Cpu(r) => Ok(r.integrate_points(cloud)?),
+            Backend::Gpu(r) => r.integrate_points(cloud),
+        }
+    }
+    /// Re-mesh dirty sectors.
+    pub fn update_mesh(&mut self) -> Result<MeshUpdate, GpuError> {
+        match self {
+            Backend::Cpu(r) => Ok(r.update_mesh()),
+            Backend::Gpu(r) => r.update_mesh(),
+        }
+    }
+    /// The welded mesh (read back from the GPU on the GPU backend).
+    pub fn mesh(&mut self) -> Result<Mesh, GpuError> {
+        match self {
+            Backend::Cpu(r) => Ok(r.mesh()),
+            Backend::Gpu(r) => r.mesh(),
+        }
+    }
+}

@@ -1,0 +1,46 @@
+//! WGSL sources, included at compile time. Kernels that touch voxels get `common.wgsl`
+//! prepended.
+
+/// Voxel packing helpers shared by the kernels.
+pub const COMMON: &str = include_str!("../shaders/common.wgsl");
+/// Projective depth fusion.
+pub const FUSION_DEPTH: &str = include_str!("../shaders/fusion_depth.wgsl");
+/// Point-cloud ray fusion.
+pub const FUSION_POINTS: &str = include_str!("../shaders/fusion_points.wgsl");
+/// Marching cubes: count, scan, emit.
+pub const MESH: &str = include_str!("../shaders/mesh.wgsl");
+/// Clear whole buffers.
+pub const CLEAR_WORDS: &str = include_str!("../shaders/clear_words.wgsl");
+/// Clear brick slots.
+pub const CLEAR_SLOTS: &str = include_str!("../shaders/clear_slots.wgsl");
+
+/// Every shader module as compiled: (name, full source).
+pub fn modules() -> Vec<(&'static str, String)> {
+    vec![
+        ("fusion_depth", format!("{COMMON}\n{FUSION_DEPTH}")),
+        ("fusion_points", format!("{COMMON}\n{FUSION_POINTS}")),
+        ("mesh", format!("{COMMON}\n{MESH}")),
+        ("clear_words", CLEAR_WORDS.to_string()),
+        ("clear_slots", CLEAR_SLOTS.to_string()),
+    ]
+}
+
+#[cfg(test)]
+mod tests {
+    /// Every WGSL module parses and validates with naga (no GPU needed).
+    #[test]
+    fn all_wgsl_validates_with_naga() {
+        for (name, src) in super::modules() {
+            let module = naga::front::wgsl::parse_str(&src)
+                .unwrap_or_else(|e| panic!("{name}.wgsl: {}", e.emit_to_string(&src)));
+            naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::default())
+                .validate(&module)
+                .unwrap_or_else(|e| panic!("{name}.wgsl fails validation: {e:?}"));
+        }
+        // The shared helpers are also validated on their own.
+        let m = naga::front::wgsl::parse_str(super::COMMON).expect("common.wgsl parses");
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::default())
+            .validate(&m)
+            .expect("common.wgsl validates");
+    }
+}

@@ -1,0 +1,73 @@
+//! Per-stage timings of the CPU and GPU backends on the same frames (a benchmark, not a
+//! test: run with `cargo test -p occlude-gpu --release --test bench -- --ignored --nocapture`).
+//! Reports wall time per stage for both backends and GPU timestamp-query times where the
+//! adapter supports them.
+
+#![allow(clippy::unwrap_used)] // unwrap is fine in tests (DESIGN: conventions)
+
+use glam::Vec3;
+use occlude_core::{FusionConfig, MapConfig, Reconstruction};
+use occlude_gpu::{DeviceConfig, GpuReconstruction};
+use occlude_sim::scene::ShapeScene;
+use occlude_sim::sensor::{DepthCamera, NoiseModel};
+use occlude_sim::trajectory::orbit;
+use std::time::Instant;
+
+#[test]
+#[ignore = "benchmark; run explicitly"]
+fn bench_cpu_vs_gpu_stages() {
+    let frames_n: usize = std::env::var("OCCLUDE_BENCH_FRAMES").ok().and_then(|s| s.parse().ok()).unwrap_or(20);
+    let downscale: u32 = std::env::var("OCCLUDE_BENCH_DOWNSCALE").ok().and_then(|s| s.parse().ok()).unwrap_or(2);
+    let scene = ShapeScene::room();
+    let cam = DepthCamera {
+        intrinsics: DepthCamera::kinect().intrinsics.downscaled(downscale),
+        noise: NoiseModel::None,
+        max_range_m: 10.0,
+    };
+    let frames: Vec<_> = orbit(Vec3::new(0.3, 0.8, 0.0), 1.6, 1.4, frames_n, 30.0, 0.5)
+        .iter()
+        .enumerate()
+        .map(|(i, tp)| cam.capture(&scene, tp.pose, tp.t_s, 0, i as u64).0)
+        .collect();
+    let map = MapConfig::with_voxel_size(0.02);
+    let fusion = FusionConfig::default();
+    let mut cpu = Reconstruction::new(map, fusion).unwrap();
+    let t = Instant::now();
+    for f in &frames {
+        cpu.integrate(f).unwrap();
+        cpu.update_mesh();
+    }
+    let cpu_s = t.elapsed().as_secs_f64();
+    let mut gpu = match GpuReconstruction::new(map, fusion, &DeviceConfig::default()) {
+        Ok(g) => g,
+        Err(e) => {
+            eprintln!("skipping GPU half: {e}");
+            return;
+        }
+    };
+    let t = Instant::now();
+    for f in &frames {
+        gpu.integrate(f).unwrap();
+        gpu.update_mesh().unwrap();
+    }
+    let gpu_s = t.elapsed().as_secs_f64();
+    let w = cam.intrinsics;
+    println!(
+        "{} frames {}x{}, {} bricks, {} triangles",
+        frames.len(),
+        w.width,
+        w.height,
+        cpu.map.brick_count(),
+        cpu.mesher.triangle_count()
+    );
+    println!("adapter: {} ({:?})", gpu.adapter_info().name, gpu.adapter_info().device_type);
+    for (name, times) in [("cpu", &cpu.times), ("gpu", &gpu.times)] {
+        for (stage, p) in times.summary() {
+            println!(
+                "{name} {stage:<26} p50 {:>9.3} ms  p95 {:>9.3} ms  max {:>9.3} ms  (n={})",
+                p.p50, p.p95, p.max, p.count
+            );
+        }
+    }
+    println!("total wall: cpu {:.3} s, gpu {:.3} s, gpu/cpu = {:.2}", cpu_s, gpu_s, gpu_s / cpu_s);
+}
