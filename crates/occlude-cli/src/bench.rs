@@ -3,12 +3,13 @@
 //! scaling sweeps and an HTML report with SVG plots.
 
 use crate::plot::{line_plot, Series};
-use crate::report::progress;
+use crate::report::{open_backend, progress, BackendArg};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use glam::Vec3;
 use occlude_core::stats::{percentiles, Percentiles};
-use occlude_core::{DepthData, DepthFrame, FusionConfig, MapConfig, MemoryReport, Pose, Reconstruction};
+use occlude_core::{DepthData, DepthFrame, FusionConfig, MapConfig, MemoryReport, Pose};
+use occlude_gpu::Backend;
 use occlude_sim::datasets::{replica_poses, write_depth_png, Dataset, DatasetFormat};
 use occlude_sim::eval::{evaluate, Coverage, MeshScene, SurfaceMetrics};
 use occlude_sim::mesh_io::TriMesh;
@@ -79,9 +80,9 @@ pub struct BenchArgs {
     /// Fewer frames and views: a smoke run in seconds, not minutes.
     #[arg(long)]
     pub quick: bool,
-    /// Backend to measure (only `cpu` exists so far).
-    #[arg(long, default_value = "cpu")]
-    pub backend: String,
+    /// Backend to measure.
+    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
+    pub backend: BackendArg,
     /// The shared data folder (7-Scenes, Replica).
     #[arg(long, default_value = "../shared/data")]
     pub data: PathBuf,
@@ -173,35 +174,41 @@ fn machine() -> String {
     )
 }
 
-fn measured(recon: &Reconstruction, surface: Option<SurfaceMetrics>) -> Measured {
-    let mesh = recon.mesh();
+fn measured(recon: &mut Backend, surface: Option<SurfaceMetrics>) -> Result<Measured> {
+    let mesh = recon.mesh()?;
     let area = mesh.area_m2();
-    let mem = recon.memory();
-    Measured {
-        frames: recon.frames,
-        voxel_size_m: recon.map.voxel_size_m(),
-        timings_ms: recon.times.summary().into_iter().collect(),
+    let (mem, _) = recon.memory();
+    Ok(Measured {
+        frames: recon.frames(),
+        voxel_size_m: recon.map().voxel_size_m(),
+        timings_ms: recon.times().summary().into_iter().collect(),
         memory_bytes: mem,
-        bricks: recon.map.brick_count(),
+        bricks: recon.map().brick_count(),
         triangles: mesh.triangle_count(),
         surface_area_m2: area,
         voxel_bytes_per_m2: if area > 0.0 { mem.live_voxels_bytes as f64 / area } else { 0.0 },
         surface,
-    }
+    })
 }
 
-fn fuse(frames: &[DepthFrame], map: MapConfig, fusion: FusionConfig, mesh_every: usize) -> Result<Reconstruction> {
-    let mut recon = Reconstruction::new(map, fusion)?;
+fn fuse(
+    b: BackendArg,
+    frames: &[DepthFrame],
+    map: MapConfig,
+    fusion: FusionConfig,
+    mesh_every: usize,
+) -> Result<Backend> {
+    let mut recon = open_backend(b, map, fusion)?;
     for (i, f) in frames.iter().enumerate() {
         match recon.integrate(f) {
-            Ok(_) | Err(occlude_core::Error::NoValidDepth { .. }) => {}
+            Ok(_) | Err(occlude_gpu::GpuError::Core(occlude_core::Error::NoValidDepth { .. })) => {}
             Err(e) => return Err(e.into()),
         }
         if mesh_every > 0 && (i + 1) % mesh_every == 0 {
-            recon.update_mesh();
+            recon.update_mesh()?;
         }
     }
-    recon.update_mesh();
+    recon.update_mesh()?;
     Ok(recon)
 }
 
@@ -333,6 +340,7 @@ fn o3d_side(json: &serde_json::Value, ours: &Measured, surface: Option<SurfaceMe
 fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
     let t0 = Instant::now();
     let args = ctx.args;
+    let be = args.backend;
     let q = args.quick;
     let out = args.out.clone();
     let mut r = ScenarioResult {
@@ -350,8 +358,8 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             let n = if q { 10 } else { 50 };
             r.description = format!("7-Scenes RedKitchen frames 0–{}, 640×480, {:.0} cm voxels, truncation 4 voxels, mesh after every frame", n - 1, voxel * 100.0);
             let frames = ctx.seven_scenes(n)?.to_vec();
-            let recon = fuse(&frames, MapConfig::with_voxel_size(voxel), fusion_cfg(5.0), 1)?;
-            let m = measured(&recon, None);
+            let mut recon = fuse(be, &frames, MapConfig::with_voxel_size(voxel), fusion_cfg(5.0), 1)?;
+            let m = measured(&mut recon, None)?;
             if ctx.args.open3d {
                 let json = out.join(format!("open3d_{}.json", s.name()));
                 let v = open3d(&[
@@ -385,9 +393,9 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                 frames[0].intrinsics.height,
                 voxel * 100.0
             );
-            let recon = fuse(frames, MapConfig::with_voxel_size(voxel), fusion_cfg(10.0), 10)?;
-            let surface = evaluate(&recon.mesh(), gt, coverage, voxel);
-            let m = measured(&recon, Some(surface));
+            let mut recon = fuse(be, frames, MapConfig::with_voxel_size(voxel), fusion_cfg(10.0), 10)?;
+            let surface = evaluate(&recon.mesh()?, gt, coverage, voxel);
+            let m = measured(&mut recon, Some(surface))?;
             if args.open3d {
                 let json = out.join(format!("open3d_{}.json", s.name()));
                 let mesh_path = out.join(format!("open3d_{}.ply", s.name()));
@@ -431,7 +439,7 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                 Vec3::new(2.0, 0.0, 1.4),
                 Vec3::new(-1.9, 0.0, 1.6),
             ];
-            let mut recon = Reconstruction::new(MapConfig::with_voxel_size(0.02), fusion_cfg(4.0))?;
+            let mut recon = open_backend(be, MapConfig::with_voxel_size(0.02), fusion_cfg(4.0))?;
             let mut coverage = Coverage::new(&scene, 100_000, 7);
             for (i, tp) in walk(&wp, 2.4, 30.0, 1.6, 0.0, secs).iter().enumerate() {
                 let head = Pose::look_at(tp.pose.translation, Vec3::new(0.0, 0.3, 0.0), Vec3::Y);
@@ -440,10 +448,10 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                     recon.integrate(&f)?;
                     coverage.observe(&cam.intrinsics, &pose, &clean, 4.0, 0.01);
                 }
-                recon.update_mesh();
+                recon.update_mesh()?;
             }
-            let surface = evaluate(&recon.mesh(), &scene, &coverage, 0.02);
-            r.measured = Some(measured(&recon, Some(surface)));
+            let surface = evaluate(&recon.mesh()?, &scene, &coverage, 0.02);
+            r.measured = Some(measured(&mut recon, Some(surface))?);
         }
         Scenario::Rays => {
             r.description = "ray sensor (random rays through a 640×480 view) in the synthetic room, 30 clouds per second for 1 s, 2 cm; x = rays per second".into();
@@ -452,7 +460,7 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             let (mut per_cloud, mut throughput) = (Vec::new(), Vec::new());
             for &rate in rates {
                 let sensor = RaySensor { camera: DepthCamera::kinect(), rays_per_second: rate, rate_hz: 30.0 };
-                let mut recon = Reconstruction::new(MapConfig::with_voxel_size(0.02), fusion_cfg(5.0))?;
+                let mut recon = open_backend(be, MapConfig::with_voxel_size(0.02), fusion_cfg(5.0))?;
                 let mut times = Vec::new();
                 for (i, tp) in orbit(Vec3::new(0.0, 0.8, 0.0), 1.5, 1.6, 30, 30.0, 0.25).iter().enumerate() {
                     let cloud = sensor.capture(&scene, &tp.pose, tp.t_s, i as u64);
@@ -472,8 +480,8 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             let frames = ctx.seven_scenes(n)?.to_vec();
             let voxels: &[f32] = if q { &[0.01, 0.02, 0.04] } else { &[0.005, 0.01, 0.02, 0.04] };
             for &v in voxels {
-                let recon = fuse(&frames, MapConfig::with_voxel_size(v), fusion_cfg(5.0), 1)?;
-                let m = measured(&recon, None);
+                let mut recon = fuse(be, &frames, MapConfig::with_voxel_size(v), fusion_cfg(5.0), 1)?;
+                let m = measured(&mut recon, None)?;
                 let x = (v as f64 * 1e4).round() / 10.0;
                 push(&mut r, "fusion_ms_p50", x, m.timings_ms["fusion"].p50);
                 push(&mut r, "meshing_ms_p50", x, m.timings_ms["meshing"].p50);
@@ -488,8 +496,8 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             let frames = ctx.seven_scenes(n)?.to_vec();
             for f in [4u32, 2, 1] {
                 let small: Vec<DepthFrame> = frames.iter().map(|fr| downscale(fr, f)).collect();
-                let recon = fuse(&small, MapConfig::with_voxel_size(0.01), fusion_cfg(5.0), 1)?;
-                let m = measured(&recon, None);
+                let mut recon = fuse(be, &small, MapConfig::with_voxel_size(0.01), fusion_cfg(5.0), 1)?;
+                let m = measured(&mut recon, None)?;
                 let x = (640 / f) as f64;
                 push(&mut r, "fusion_ms_p50", x, m.timings_ms["fusion"].p50);
                 push(&mut r, "meshing_ms_p50", x, m.timings_ms["meshing"].p50);
@@ -501,7 +509,7 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             let scene = ShapeScene::room();
             let cam = DepthCamera::kinect();
             for n in 1..=4usize {
-                let mut recon = Reconstruction::new(MapConfig::with_voxel_size(0.02), fusion_cfg(5.0))?;
+                let mut recon = open_backend(be, MapConfig::with_voxel_size(0.02), fusion_cfg(5.0))?;
                 let mut step_ms = Vec::new();
                 let mut mesh_ms = Vec::new();
                 for t in 0..steps {
@@ -515,7 +523,7 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                         ms += st.allocate_ms + st.integrate_ms;
                     }
                     step_ms.push(ms);
-                    mesh_ms.push(recon.update_mesh().ms);
+                    mesh_ms.push(recon.update_mesh()?.ms);
                 }
                 push(&mut r, "fusion_ms_per_step_p50", n as f64, percentiles(&step_ms).p50);
                 push(&mut r, "meshing_ms_per_step_p50", n as f64, percentiles(&mesh_ms).p50);
@@ -526,10 +534,11 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             r.description = format!("7-Scenes frames 0–{}, 2 cm: x = sector edge in bricks", n - 1);
             let frames = ctx.seven_scenes(n)?.to_vec();
             for sb in [2, 4, 8, 16] {
-                let recon = fuse(&frames, MapConfig { voxel_size_m: 0.02, sector_bricks: sb }, fusion_cfg(5.0), 1)?;
-                let m = measured(&recon, None);
+                let mut recon =
+                    fuse(be, &frames, MapConfig { voxel_size_m: 0.02, sector_bricks: sb }, fusion_cfg(5.0), 1)?;
+                let m = measured(&mut recon, None)?;
                 push(&mut r, "meshing_ms_p50", sb as f64, m.timings_ms["meshing"].p50);
-                push(&mut r, "sectors", sb as f64, recon.mesher.sector_keys().len() as f64);
+                push(&mut r, "sectors", sb as f64, recon.map().sector_keys().len() as f64);
             }
         }
         Scenario::SweepMapSize => {
@@ -537,14 +546,14 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             r.description =
                 format!("7-Scenes frames 0–{}, 2 cm, mesh after every frame: x = frames fused so far", n - 1);
             let frames = ctx.seven_scenes(n)?.to_vec();
-            let mut recon = Reconstruction::new(MapConfig::with_voxel_size(0.02), fusion_cfg(5.0))?;
+            let mut recon = open_backend(be, MapConfig::with_voxel_size(0.02), fusion_cfg(5.0))?;
             for (i, f) in frames.iter().enumerate() {
                 let st = recon.integrate(f)?;
-                let up = recon.update_mesh();
+                let up = recon.update_mesh()?;
                 let x = (i + 1) as f64;
                 push(&mut r, "fusion_ms", x, st.allocate_ms + st.integrate_ms);
                 push(&mut r, "meshing_ms", x, up.ms);
-                let mem = recon.memory();
+                let (mem, _) = recon.memory();
                 push(&mut r, "voxel_mib", x, mem.live_voxels_bytes as f64 / 1048576.0);
                 push(&mut r, "mesh_mib", x, mem.mesh_bytes as f64 / 1048576.0);
             }
@@ -559,9 +568,6 @@ fn push(r: &mut ScenarioResult, series: &str, x: f64, y: f64) {
 }
 
 pub fn run(a: BenchArgs) -> Result<()> {
-    if a.backend != "cpu" {
-        bail!("backend '{}' is not available yet; use --backend cpu", a.backend);
-    }
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
     let scenarios: Vec<Scenario> =
         if a.scenarios.is_empty() { Scenario::value_variants().to_vec() } else { a.scenarios.clone() };
@@ -579,7 +585,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         date: shell("date", &["-u", "+%Y-%m-%d"]),
         machine: machine(),
         threads: rayon::current_num_threads(),
-        backend: a.backend.clone(),
+        backend: format!("{:?}", a.backend).to_lowercase(),
         git_commit: shell("git", &["rev-parse", "--short", "HEAD"]),
         quick: a.quick,
         results,

@@ -1,11 +1,11 @@
 //! `occlude demo`: the built-in synthetic room, scanned by a simulated stereo rig on a
 //! walk-through, fused and meshed frame by frame, then measured against ground truth.
 
-use crate::report::{progress, RunReport};
+use crate::report::{open_backend, progress, BackendArg, RunReport};
 use anyhow::{Context, Result};
 use clap::{Args, ValueEnum};
 use glam::Vec3;
-use occlude_core::{export, FusionConfig, MapConfig, Reconstruction};
+use occlude_core::{export, FusionConfig, MapConfig};
 use occlude_sim::eval::{evaluate, Coverage};
 use occlude_sim::scene::ShapeScene;
 use occlude_sim::sensor::{DepthCamera, NoiseModel, StereoRig};
@@ -40,6 +40,9 @@ pub struct DemoArgs {
     /// Also write the report to this file.
     #[arg(long)]
     pub report: Option<PathBuf>,
+    /// Compute backend.
+    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
+    pub backend: BackendArg,
 }
 
 pub fn run(a: DemoArgs) -> Result<()> {
@@ -73,7 +76,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         })
         .collect();
     let fusion = FusionConfig { max_depth_m: 4.0, ..Default::default() };
-    let mut recon = Reconstruction::new(MapConfig::with_voxel_size(a.voxel_size), fusion)?;
+    let mut recon = open_backend(a.backend, MapConfig::with_voxel_size(a.voxel_size), fusion)?;
     let mut coverage = Coverage::new(&scene, 200_000, 7);
     println!(
         "occlude demo: synthetic room 6 × 2.7 × 5 m, stereo rig {}×{} at 30 Hz, {} s walk, {:.0} mm voxels",
@@ -89,11 +92,11 @@ pub fn run(a: DemoArgs) -> Result<()> {
             recon.integrate(&frame)?;
             coverage.observe(&camera.intrinsics, &pose, &clean, fusion.max_depth_m, 0.01);
         }
-        recon.update_mesh();
+        recon.update_mesh()?;
         pb.inc(1);
     }
     pb.finish_and_clear();
-    let mesh = recon.mesh();
+    let mesh = recon.mesh()?;
     let metrics = evaluate(&mesh, &scene, &coverage, a.voxel_size);
     let mut report = RunReport::new("demo", &recon, &mesh, Some(metrics));
     let ply = a.out.join("demo.ply");

@@ -1,9 +1,9 @@
 //! `occlude reconstruct`: fuse a dataset folder and write the mesh and a report.
 
-use crate::report::{progress, RunReport};
+use crate::report::{open_backend, progress, BackendArg, RunReport};
 use anyhow::{bail, Context, Result};
 use clap::Args;
-use occlude_core::{export, FusionConfig, MapConfig, Reconstruction, Weighting};
+use occlude_core::{export, FusionConfig, MapConfig, Weighting};
 use occlude_sim::datasets::{Dataset, DatasetFormat};
 use occlude_sim::eval::{evaluate, Coverage, MeshScene};
 use occlude_sim::mesh_io::TriMesh;
@@ -48,6 +48,9 @@ pub struct ReconstructArgs {
     /// the input folder is used when present.
     #[arg(long)]
     pub gt_mesh: Option<PathBuf>,
+    /// Compute backend.
+    #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
+    pub backend: BackendArg,
 }
 
 fn find_gt(format: DatasetFormat, input: &Path) -> Option<PathBuf> {
@@ -77,7 +80,7 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
         weighting: if a.depth_weighting { Weighting::InverseDepthSquared } else { Weighting::Constant },
         ..Default::default()
     };
-    let mut recon = Reconstruction::new(MapConfig::with_voxel_size(a.voxel_size), fusion)?;
+    let mut recon = open_backend(a.backend, MapConfig::with_voxel_size(a.voxel_size), fusion)?;
     let gt_path = a.gt_mesh.clone().or_else(|| find_gt(a.format, &a.input));
     let gt = match &gt_path {
         Some(p) => {
@@ -101,7 +104,7 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
         let frame = ds.load_frame(i)?;
         match recon.integrate(&frame) {
             Ok(_) => {}
-            Err(occlude_core::Error::NoValidDepth { .. }) => {
+            Err(occlude_gpu::GpuError::Core(occlude_core::Error::NoValidDepth { .. })) => {
                 pb.println(format!("  frame {i}: no valid depth, skipped"));
             }
             Err(e) => return Err(e).with_context(|| format!("frame {i}")),
@@ -112,13 +115,13 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
             c.observe(&frame.intrinsics, &frame.world_from_camera, &metres, a.max_depth, 0.01);
         }
         if a.mesh_every > 0 && (n + 1) % a.mesh_every == 0 {
-            recon.update_mesh();
+            recon.update_mesh()?;
         }
         pb.inc(1);
     }
     pb.finish_and_clear();
-    recon.update_mesh();
-    let mesh = recon.mesh();
+    recon.update_mesh()?;
+    let mesh = recon.mesh()?;
     let metrics = gt.as_ref().zip(coverage.as_ref()).map(|(s, c)| evaluate(&mesh, s, c, a.voxel_size));
     let mut report = RunReport::new("reconstruct", &recon, &mesh, metrics);
     export::save(&mesh, &a.out)?;

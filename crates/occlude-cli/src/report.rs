@@ -1,7 +1,8 @@
 //! The run summary shared by `demo` and `reconstruct`: a JSON report and a table.
 
 use occlude_core::stats::Percentiles;
-use occlude_core::{MemoryReport, Mesh, Reconstruction};
+use occlude_core::{MemoryReport, Mesh};
+use occlude_gpu::Backend;
 use occlude_sim::eval::SurfaceMetrics;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -10,6 +11,11 @@ use std::collections::BTreeMap;
 #[derive(Debug, Serialize)]
 pub struct RunReport {
     pub command: String,
+    pub backend: String,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub adapter: Option<String>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub gpu_bytes: Option<u64>,
     pub frames: usize,
     pub voxel_size_m: f32,
     pub truncation_m: f32,
@@ -41,31 +47,35 @@ pub struct RunReport {
 }
 
 impl RunReport {
-    pub fn new(command: &str, recon: &Reconstruction, mesh: &Mesh, metrics: Option<SurfaceMetrics>) -> Self {
+    pub fn new(command: &str, recon: &Backend, mesh: &Mesh, metrics: Option<SurfaceMetrics>) -> Self {
         let area = mesh.area_m2();
-        let mem = recon.memory();
+        let (mem, gpu_bytes) = recon.memory();
         let mut timings_ms = BTreeMap::new();
         let mut samples_ms = BTreeMap::new();
-        for (stage, p) in recon.times.summary() {
-            samples_ms.insert(stage.clone(), recon.times.samples(&stage).to_vec());
+        for (stage, p) in recon.times().summary() {
+            samples_ms.insert(stage.clone(), recon.times().samples(&stage).to_vec());
             timings_ms.insert(stage, p);
         }
+        let map = recon.map();
         RunReport {
             command: command.to_string(),
-            frames: recon.frames,
-            voxel_size_m: recon.map.voxel_size_m(),
-            truncation_m: recon.integrator.config().truncation_m(recon.map.config()),
+            backend: recon.name().to_string(),
+            adapter: recon.adapter(),
+            gpu_bytes,
+            frames: recon.frames(),
+            voxel_size_m: map.voxel_size_m(),
+            truncation_m: recon.fusion_config().truncation_m(map.config()),
             threads: rayon::current_num_threads(),
             timings_ms,
             samples_ms,
             memory_bytes: mem,
-            bricks: recon.map.brick_count(),
-            sectors: recon.map.sector_keys().len(),
+            bricks: map.brick_count(),
+            sectors: map.sector_keys().len(),
             vertices: mesh.positions.len(),
             triangles: mesh.triangle_count(),
             surface_area_m2: area,
             voxel_bytes_per_m2: if area > 0.0 { mem.live_voxels_bytes as f64 / area } else { 0.0 },
-            invalid_samples: recon.invalid_samples,
+            invalid_samples: recon.invalid_samples(),
             accuracy_mean_m: metrics.map(|m| m.accuracy_mean_m),
             accuracy_p90_m: metrics.map(|m| m.accuracy_p90_m),
             completeness: metrics.map(|m| m.completeness),
@@ -85,6 +95,10 @@ impl RunReport {
         }
         println!();
         let row = |k: &str, v: String| println!("  {k:<28} {v}");
+        row(
+            "backend",
+            format!("{}{}", self.backend, self.adapter.as_ref().map(|a| format!(" — {a}")).unwrap_or_default()),
+        );
         row("frames", self.frames.to_string());
         row("voxel / truncation", format!("{:.3} m / {:.3} m", self.voxel_size_m, self.truncation_m));
         row("threads", self.threads.to_string());
@@ -104,6 +118,9 @@ impl RunReport {
             "memory mesh / overhead",
             format!("{:.1} MiB / {:.1} MiB", mb(self.memory_bytes.mesh_bytes), mb(self.memory_bytes.overhead_bytes)),
         );
+        if let Some(g) = self.gpu_bytes {
+            row("GPU memory (all buffers)", format!("{:.1} MiB", mb(g as usize)));
+        }
         row("invalid samples skipped", self.invalid_samples.to_string());
         if let (Some(a), Some(p90), Some(c), Some(f), Some(t)) =
             (self.accuracy_mean_m, self.accuracy_p90_m, self.completeness, self.fscore, self.threshold_m)
@@ -138,4 +155,23 @@ pub fn progress(len: u64, what: &str) -> indicatif::ProgressBar {
     );
     pb.set_message(what.to_string());
     pb
+}
+
+/// `--backend` choice shared by the commands.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum BackendArg {
+    /// rayon on the CPU (also the oracle).
+    Cpu,
+    /// wgpu compute (Vulkan, Metal, DX12); falls back to the CPU with the reason when no adapter exists.
+    Gpu,
+}
+
+/// Open the chosen backend (GPU falls back to CPU with a printed reason).
+pub fn open_backend(
+    choice: BackendArg,
+    map: occlude_core::MapConfig,
+    fusion: occlude_core::FusionConfig,
+) -> anyhow::Result<Backend> {
+    let (b, _fallback) = Backend::open(map, fusion, &occlude_gpu::DeviceConfig::default(), choice == BackendArg::Gpu)?;
+    Ok(b)
 }

@@ -3,7 +3,11 @@
 use crate::device::DeviceConfig;
 use crate::recon::GpuReconstruction;
 use crate::GpuError;
-use occlude_core::{DepthFrame, FusionConfig, IntegrateStats, MapConfig, Mesh, MeshUpdate, PointCloud, Reconstruction};
+use occlude_core::stats::StageTimes;
+use occlude_core::{
+    DepthFrame, FusionConfig, IntegrateStats, MapConfig, MemoryReport, Mesh, MeshUpdate, PointCloud, Reconstruction,
+    TsdfMap,
+};
 
 /// A reconstruction on the CPU or the GPU.
 #[derive(Debug)]
@@ -72,6 +76,70 @@ impl Backend {
         match self {
             Backend::Cpu(r) => Ok(r.mesh()),
             Backend::Gpu(r) => r.mesh(),
+        }
+    }
+    /// The authoritative map (keys, slots, sectors; on the GPU backend its voxel words
+    /// are only current after `GpuReconstruction::sync_voxels_to_map`).
+    pub fn map(&self) -> &TsdfMap {
+        match self {
+            Backend::Cpu(r) => &r.map,
+            Backend::Gpu(r) => &r.map,
+        }
+    }
+    /// Per-stage timings.
+    pub fn times(&self) -> &StageTimes {
+        match self {
+            Backend::Cpu(r) => &r.times,
+            Backend::Gpu(r) => &r.times,
+        }
+    }
+    /// Frames (or clouds) integrated.
+    pub fn frames(&self) -> usize {
+        match self {
+            Backend::Cpu(r) => r.frames,
+            Backend::Gpu(r) => r.frames,
+        }
+    }
+    /// Invalid samples skipped so far.
+    pub fn invalid_samples(&self) -> usize {
+        match self {
+            Backend::Cpu(r) => r.invalid_samples,
+            Backend::Gpu(r) => r.invalid_samples,
+        }
+    }
+    /// The fusion config.
+    pub fn fusion_config(&self) -> &FusionConfig {
+        match self {
+            Backend::Cpu(r) => r.integrator.config(),
+            Backend::Gpu(r) => r.fusion_config(),
+        }
+    }
+    /// Host memory by kind, and the GPU's total bytes on the GPU backend. On the GPU
+    /// backend the voxel and mesh figures are the GPU buffers (that is where they live).
+    pub fn memory(&self) -> (MemoryReport, Option<u64>) {
+        match self {
+            Backend::Cpu(r) => (r.memory(), None),
+            Backend::Gpu(r) => {
+                let m = r.memory();
+                let live = r.map.brick_count() * occlude_core::keys::BRICK_VOXELS * 4;
+                let report = MemoryReport {
+                    voxels_bytes: m.gpu_voxels_bytes as usize,
+                    live_voxels_bytes: live,
+                    mesh_bytes: m.gpu_mesh_bytes as usize,
+                    overhead_bytes: m.cpu.overhead_bytes + m.gpu_tables_bytes as usize,
+                };
+                (report, Some(m.gpu_total_bytes()))
+            }
+        }
+    }
+    /// The adapter, on the GPU backend.
+    pub fn adapter(&self) -> Option<String> {
+        match self {
+            Backend::Cpu(_) => None,
+            Backend::Gpu(r) => {
+                let i = r.adapter_info();
+                Some(format!("{} ({:?}, {:?})", i.name, i.device_type, i.backend))
+            }
         }
     }
 }
