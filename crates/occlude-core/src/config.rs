@@ -74,6 +74,68 @@ pub struct FusionConfig {
     /// weight per observation, so surfaces that are no longer there fade. Existing bricks
     /// along the free-space part of each ray are visited too. 0 disables. Default 0.
     pub carve_weight: f32,
+    /// Moving objects: change detection and decay (off by default; see [`DynamicConfig`]).
+    pub dynamic: DynamicConfig,
+}
+
+/// Mechanisms that remove surfaces which are no longer there (moving people, doors,
+/// hands) without eroding static geometry. All are off by default; [`DynamicConfig::on`]
+/// is the tested preset.
+#[derive(Copy, Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
+pub struct DynamicConfig {
+    /// Visit existing bricks along the free-space part of each ray (in front of the
+    /// truncation band), so surfaces that have gone get free-space evidence at all.
+    pub visit_free_space: bool,
+    /// Free space is *confident* only where every pixel of the 3×3 window around the
+    /// voxel's projection is valid and lies more than truncation + this margin behind
+    /// the voxel. Depth edges (static corners, thin objects) therefore never count, which
+    /// is what keeps them from eroding. Voxels; default 2.
+    pub confident_margin_voxels: f32,
+    /// Change detection: when at least this many voxels of one brick are confidently
+    /// free in this frame while the map holds them as inside a surface (TSDF < 0), the
+    /// observation contradicts the map: every voxel of that brick seen in front of the
+    /// measured surface but held as inside is reset (weight capped to `reset_weight`
+    /// before the update), so the old surface clears in about a frame instead of melting
+    /// over `max_weight` frames. Truly inside voxels of a static object can never be
+    /// confidently free (the ray to them hits the object first), so static geometry is
+    /// left alone. 0 disables.
+    pub change_min_voxels: u32,
+    /// Weight a contradicted voxel keeps before the free-space update. Default 1.
+    pub reset_weight: f32,
+    /// After a brick is judged changed, it and its 26 neighbours keep resetting
+    /// contradicted voxels for this many frames, so parts of a vacated spot that only
+    /// come into view later (from behind a depth edge) clear as fast. Default 15 (0.5 s
+    /// at 30 Hz).
+    pub change_window_frames: u32,
+    /// Decay: voxels in view whose pixel returned no valid depth lose this much weight per
+    /// frame (surfaces that were there but are no longer seen, e.g. in front of a window
+    /// or beyond range). In-view bricks are then visited even without depth. 0 disables.
+    pub decay_weight: f32,
+}
+
+impl Default for DynamicConfig {
+    fn default() -> Self {
+        DynamicConfig {
+            visit_free_space: false,
+            confident_margin_voxels: 2.0,
+            change_min_voxels: 0,
+            reset_weight: 1.0,
+            change_window_frames: 15,
+            decay_weight: 0.0,
+        }
+    }
+}
+
+impl DynamicConfig {
+    /// The tested preset for scenes with moving objects: free-space visiting and change
+    /// detection on, decay off.
+    pub fn on() -> Self {
+        DynamicConfig { visit_free_space: true, change_min_voxels: 1, ..Default::default() }
+    }
+    /// Whether any mechanism is enabled.
+    pub fn enabled(&self) -> bool {
+        self.visit_free_space || self.change_min_voxels > 0 || self.decay_weight > 0.0
+    }
 }
 
 impl Default for FusionConfig {
@@ -87,6 +149,7 @@ impl Default for FusionConfig {
             weighting: Weighting::Constant,
             allocation_stride_px: 4,
             carve_weight: 0.0,
+            dynamic: DynamicConfig::default(),
         }
     }
 }
@@ -122,6 +185,19 @@ impl FusionConfig {
         }
         if !(self.carve_weight.is_finite() && self.carve_weight >= 0.0) {
             return bad(format!("carve_weight must be >= 0, got {}", self.carve_weight));
+        }
+        let d = &self.dynamic;
+        if !(d.confident_margin_voxels.is_finite() && d.confident_margin_voxels >= 0.0) {
+            return bad(format!("dynamic.confident_margin_voxels must be >= 0, got {}", d.confident_margin_voxels));
+        }
+        if !(d.reset_weight.is_finite() && d.reset_weight > 0.0 && d.reset_weight <= self.max_weight) {
+            return bad(format!("dynamic.reset_weight must be in (0, max_weight], got {}", d.reset_weight));
+        }
+        if !(d.decay_weight.is_finite() && d.decay_weight >= 0.0) {
+            return bad(format!("dynamic.decay_weight must be >= 0, got {}", d.decay_weight));
+        }
+        if d.change_min_voxels > 512 {
+            return bad(format!("dynamic.change_min_voxels must be <= 512 (a brick), got {}", d.change_min_voxels));
         }
         Ok(())
     }

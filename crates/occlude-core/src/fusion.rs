@@ -39,6 +39,13 @@ pub struct IntegrateStats {
 pub struct Integrator {
     config: FusionConfig,
     depth_m: Vec<f32>,
+    /// 3×3 minimum of `depth_m` (0 where any neighbour is invalid), for change detection.
+    depth_min3: Vec<f32>,
+    /// Per slot: last frame (of `frame_index`) of the change window around a brick that
+    /// change detection triggered in, or a neighbour of one.
+    change_until: Vec<u32>,
+    frame_index: u32,
+    triggered: Vec<bool>,
     row_keys: Vec<Vec<BrickKey>>,
     band: FxHashSet<BrickKey>,
     sorted: Vec<BrickKey>,
@@ -67,6 +74,10 @@ impl Integrator {
         Ok(Integrator {
             config,
             depth_m: Vec::new(),
+            depth_min3: Vec::new(),
+            change_until: Vec::new(),
+            frame_index: 0,
+            triggered: Vec::new(),
             row_keys: Vec::new(),
             band: FxHashSet::default(),
             sorted: Vec::new(),
@@ -93,9 +104,19 @@ impl Integrator {
         let cfg = self.config;
         let k = frame.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
-        // Convert to metres once, masking invalid samples with 0 (NaN fails both tests).
+        // Convert to metres once, masking invalid samples with 0 (NaN fails every test)
+        // and returns beyond range with FAR_DEPTH: no surface, but free space up to the
+        // range limit, which the moving-object mechanisms use.
         let (lo, hi) = (cfg.min_depth_m, cfg.max_depth_m);
-        let keep = |d: f32| if d >= lo && d <= hi { d } else { 0.0 };
+        let keep = |d: f32| {
+            if d >= lo && d <= hi {
+                d
+            } else if d > hi && d.is_finite() {
+                FAR_DEPTH
+            } else {
+                0.0
+            }
+        };
         self.depth_m.clear();
         match &frame.depth {
             DepthData::U16 { data, scale_m } => self.depth_m.extend(data.iter().map(|&v| keep(v as f32 * scale_m))),
@@ -109,7 +130,7 @@ impl Integrator {
         let trunc = cfg.truncation_m(map.config());
         let pose = frame.world_from_camera;
         let stride = cfg.allocation_stride_px as usize;
-        let carve = cfg.carve_weight > 0.0;
+        let carve = cfg.carve_weight > 0.0 || cfg.dynamic.visit_free_space;
         // Band walk over subsampled pixels, rows split into chunks with reused buffers.
         let chunks = (rayon::current_num_threads() * 4).max(1);
         self.row_keys.resize_with(chunks, Vec::new);
@@ -157,26 +178,71 @@ impl Integrator {
         self.sorted.clear();
         self.sorted.extend(self.band.iter().copied());
         if carve {
-            // Existing bricks along the free-space part of coarser rays: visited, never allocated.
+            // Existing bricks along the free-space part of coarser rays: visited, never
+            // allocated. An exact brick-grid traversal so no brick a ray crosses is
+            // stepped over; rows in parallel, read-only lookups.
             let cstride = stride * 2;
-            for v in (0..h).step_by(cstride) {
-                for u in (0..w).step_by(cstride) {
-                    let d = depth[v * w + u];
-                    if d <= 0.0 {
-                        continue;
-                    }
-                    let ray_w = pose.rotation * k.unproject(u as f32, v as f32);
-                    let z1 = d - trunc;
-                    let mut z = cfg.min_depth_m;
-                    while z < z1 {
-                        let key = brick_of_point(pose.translation + ray_w * z, inv_vs);
-                        if map.slot(key).is_some() && self.band.insert(key) {
-                            self.sorted.push(key);
+            let crow: Vec<usize> = (0..h).step_by(cstride).collect();
+            let per = crow.len().div_ceil(chunks).max(1);
+            let map_ref: &TsdfMap = map;
+            self.row_keys.par_iter_mut().enumerate().for_each(|(ci, out)| {
+                out.clear();
+                let mut recent = [u64::MAX; 64];
+                for &v in crow.iter().skip(ci * per).take(per) {
+                    for u in (0..w).step_by(cstride) {
+                        let d = depth[v * w + u];
+                        let d = if d == FAR_DEPTH { cfg.max_depth_m } else { d };
+                        if d <= 0.0 {
+                            continue;
                         }
-                        z += band_step;
+                        let ray_w = pose.rotation * k.unproject(u as f32, v as f32);
+                        let z1 = d - trunc;
+                        if z1 <= cfg.min_depth_m {
+                            continue;
+                        }
+                        let to_grid = |x: Vec3| (x * inv_vs + 0.5) * (1.0 / BRICK_SIDE as f32);
+                        let a = to_grid(pose.translation + ray_w * cfg.min_depth_m);
+                        let b = to_grid(pose.translation + ray_w * z1);
+                        traverse_grid(a, b, |c| {
+                            let key = BrickKey(c);
+                            let packed = key.packed();
+                            let slot = &mut recent[(packed.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 58) as usize];
+                            if *slot != packed && map_ref.slot(key).is_some() {
+                                *slot = packed;
+                                out.push(key);
+                            }
+                        });
+                    }
+                }
+            });
+            for keys in &self.row_keys {
+                for &key in keys {
+                    if self.band.insert(key) {
+                        self.sorted.push(key);
                     }
                 }
             }
+        }
+        if cfg.dynamic.decay_weight > 0.0 {
+            // Decay needs the bricks in view even where no depth came back.
+            let cam = pose.inverse();
+            let half = 0.5 * map.config().brick_size_m();
+            for key in map.brick_keys() {
+                let c = cam.transform_point((key.origin_voxel().0.as_vec3() + 3.5) * vs);
+                let (u, v) = (k.fx * c.x / c.z + k.cx, k.fy * c.y / c.z + k.cy);
+                let inside = c.z > cfg.min_depth_m - half
+                    && c.z < cfg.max_depth_m + half
+                    && u > -0.5 - k.fx * half / c.z.max(1e-3)
+                    && u < w as f32 - 0.5 + k.fx * half / c.z.max(1e-3)
+                    && v > -0.5 - k.fy * half / c.z.max(1e-3)
+                    && v < h as f32 - 0.5 + k.fy * half / c.z.max(1e-3);
+                if inside && self.band.insert(key) {
+                    self.sorted.push(key);
+                }
+            }
+        }
+        if cfg.dynamic.change_min_voxels > 0 {
+            min_filter_3x3(&self.depth_m, w, h, cfg.max_depth_m, &mut self.depth_min3);
         }
         // Sorted allocation order makes slot assignment independent of thread count.
         self.sorted[..band_len].sort_unstable();
@@ -209,7 +275,9 @@ impl Integrator {
         &self.sorted
     }
 
-    /// The last depth frame in metres after masking (0 = invalid or out of range).
+    /// The last depth frame in metres after masking: 0 = invalid or nearer than
+    /// `min_depth_m`, [`FAR_DEPTH`] = a return beyond `max_depth_m` (kernels that only fuse
+    /// surfaces skip every value ≤ 0).
     pub fn masked_depth_m(&self) -> &[f32] {
         &self.depth_m
     }
@@ -241,13 +309,52 @@ impl Integrator {
         let keys = &map.pool.keys;
         let visit = &self.visit;
         let depth = &self.depth_m;
-        map.pool.voxels.par_chunks_mut(BRICK_VOXELS).zip(self.changed.par_iter_mut()).enumerate().for_each(
-            |(slot, (vox, changed))| {
-                if visit[slot] {
-                    *changed = integrate_brick(vox, keys[slot], vs, trunc, &proj, depth, &cfg);
+        if cfg.dynamic.enabled() {
+            self.frame_index = self.frame_index.wrapping_add(1);
+            let frame = self.frame_index;
+            self.change_until.resize(map.pool.capacity(), 0);
+            self.triggered.clear();
+            self.triggered.resize(map.pool.capacity(), false);
+            let (depth_min3, until) = (&self.depth_min3, &self.change_until);
+            map.pool
+                .voxels
+                .par_chunks_mut(BRICK_VOXELS)
+                .zip(self.changed.par_iter_mut().zip(self.triggered.par_iter_mut()))
+                .enumerate()
+                .for_each(|(slot, (vox, (changed, triggered)))| {
+                    if visit[slot] {
+                        let in_window = until[slot] >= frame && until[slot] != 0;
+                        (*changed, *triggered) = integrate_brick_dynamic(
+                            vox, keys[slot], vs, trunc, &proj, depth, depth_min3, in_window, &cfg,
+                        );
+                    }
+                });
+            // A change window around each triggered brick: contradicted voxels there are
+            // reset for a while, so remnants seen later (past a depth edge) clear too.
+            let window = cfg.dynamic.change_window_frames;
+            for slot in 0..self.triggered.len() {
+                if self.triggered[slot] {
+                    let key = map.pool.keys[slot];
+                    for dz in -1..=1 {
+                        for dy in -1..=1 {
+                            for dx in -1..=1 {
+                                if let Some(s) = map.slot(BrickKey(key.0 + IVec3::new(dx, dy, dz))) {
+                                    self.change_until[s as usize] = frame.wrapping_add(window);
+                                }
+                            }
+                        }
+                    }
                 }
-            },
-        );
+            }
+        } else {
+            map.pool.voxels.par_chunks_mut(BRICK_VOXELS).zip(self.changed.par_iter_mut()).enumerate().for_each(
+                |(slot, (vox, changed))| {
+                    if visit[slot] {
+                        *changed = integrate_brick(vox, keys[slot], vs, trunc, &proj, depth, &cfg);
+                    }
+                },
+            );
+        }
         let mut bricks_changed = 0;
         for (slot, &c) in self.changed.iter().enumerate() {
             if c {
@@ -510,6 +617,130 @@ fn fuse_row_carving(row: &mut [u32], ds: &[f32; 8], zs: &[f32; 8], trunc: f32, c
         *cell = new;
     }
     changed
+}
+
+/// Masked depth value of a return beyond `max_depth_m`: no surface, free space up to range.
+pub const FAR_DEPTH: f32 = -1.0;
+
+/// 3×3 minimum filter (beyond-range returns count as `far_m`); a pixel with any invalid
+/// (0) neighbour, or on the image border, gets 0 so that depth edges and holes never
+/// count as confident free space.
+fn min_filter_3x3(depth: &[f32], w: usize, h: usize, far_m: f32, out: &mut Vec<f32>) {
+    out.clear();
+    out.resize(w * h, 0.0);
+    if w < 3 || h < 3 {
+        return;
+    }
+    out.par_chunks_mut(w).enumerate().skip(1).take(h - 2).for_each(|(v, row)| {
+        for u in 1..w - 1 {
+            let mut m = f32::INFINITY;
+            for dv in 0..3 {
+                for &d in &depth[(v + dv - 1) * w + u - 1..][..3] {
+                    m = m.min(if d == FAR_DEPTH { far_m } else { d });
+                }
+            }
+            row[u] = m.max(0.0);
+        }
+    });
+}
+
+/// Projective update with the moving-object mechanisms of [`crate::config::DynamicConfig`]:
+/// change detection (contradicted inside voxels of a brick are reset when enough of them
+/// agree) and decay (in-view voxels without a depth return lose weight). Kept apart from
+/// [`integrate_brick`] so the static hot path stays branch-free.
+#[allow(clippy::too_many_arguments)]
+fn integrate_brick_dynamic(
+    vox: &mut [u32],
+    key: BrickKey,
+    vs: f32,
+    trunc: f32,
+    p: &Projection,
+    depth: &[f32],
+    depth_min3: &[f32],
+    in_change_window: bool,
+    cfg: &FusionConfig,
+) -> (bool, bool) {
+    let dy = cfg.dynamic;
+    let origin = key.origin_voxel().0.as_vec3() * vs;
+    let pc0 = p.rot * origin + p.trans;
+    let (ax, ay, az) = (p.rot.x_axis * vs, p.rot.y_axis * vs, p.rot.z_axis * vs);
+    let (wmax, hmax) = (p.width as f32 - 0.5, p.height as f32 - 0.5);
+    let confident = trunc + dy.confident_margin_voxels * vs;
+    let carve = cfg.carve_weight > 0.0;
+    let detect = dy.change_min_voxels > 0 && !depth_min3.is_empty();
+    let mut changed = false;
+    // (voxel index, value if the brick is judged changed)
+    let mut contradicted: Vec<(u16, u32)> = Vec::new();
+    let mut confident_count = 0u32;
+    // Contradicted and deep in free space at its own pixel, though maybe at a depth edge.
+    let mut clear_count = 0u32;
+    for z in 0..8usize {
+        for y in 0..8usize {
+            for x in 0..8usize {
+                let i = x + 8 * (y + 8 * z);
+                let q = pc0 + ax * x as f32 + ay * y as f32 + az * z as f32;
+                if q.z <= cfg.min_depth_m {
+                    continue;
+                }
+                let u = p.fx * q.x / q.z + p.cx;
+                let v = p.fy * q.y / q.z + p.cy;
+                if !(u >= -0.5 && v >= -0.5 && u < wmax && v < hmax) {
+                    continue;
+                }
+                let pix = (v + 0.5) as usize * p.width + (u + 0.5) as usize;
+                let far = depth[pix] == FAR_DEPTH;
+                let d = if far { cfg.max_depth_m } else { depth[pix] };
+                let old = vox[i];
+                if d <= 0.0 {
+                    if dy.decay_weight > 0.0 && old != 0 {
+                        let new = voxel::carve(old, dy.decay_weight);
+                        changed |= new != old;
+                        vox[i] = new;
+                    }
+                    continue;
+                }
+                let sdf = d - q.z;
+                // Beyond range says nothing about surfaces, only free space in front of it.
+                if sdf < -trunc || (far && sdf <= trunc) {
+                    continue;
+                }
+                let w = observation_weight(d, cfg.weighting);
+                let new = if sdf > trunc && carve {
+                    if old == 0 {
+                        continue;
+                    }
+                    voxel::carve(old, cfg.carve_weight * w)
+                } else {
+                    voxel::fuse(old, (sdf / trunc).min(1.0), w, cfg.max_weight)
+                };
+                // Seen in front of the measured surface while the map holds it as inside:
+                // a contradiction. Only confident ones (deep in free space, away from depth
+                // edges) count towards judging the brick changed, but once it is, every
+                // contradicted voxel is reset, including those near the new surface.
+                if detect && sdf > 0.0 && old >> 16 != 0 && voxel::tsdf(old) < 0.0 {
+                    let reset = voxel::pack(voxel::tsdf(old), voxel::weight(old).min(dy.reset_weight));
+                    contradicted.push((i as u16, voxel::fuse(reset, (sdf / trunc).min(1.0), w, cfg.max_weight)));
+                    confident_count += (sdf > confident && depth_min3[pix] - q.z > confident) as u32;
+                    clear_count += (sdf > confident) as u32;
+                }
+                changed |= new != old;
+                vox[i] = new;
+            }
+        }
+    }
+    // Judged changed on its own confident evidence, or inside a window a neighbour opened:
+    // reset the contradicted voxels. The window spreads on (to this brick's neighbours)
+    // while clearly-free contradictions keep turning up, so a vacated region clears as
+    // its parts come out from behind depth edges; only confident evidence starts one.
+    let triggered = detect
+        && (confident_count >= dy.change_min_voxels || (in_change_window && clear_count >= dy.change_min_voxels));
+    if (triggered || in_change_window) && !contradicted.is_empty() {
+        for (i, v) in contradicted {
+            vox[i as usize] = v;
+        }
+        changed = true;
+    }
+    (changed, triggered)
 }
 
 /// Update the voxels of one brick that the ray from `o` to `hit` passes through within

@@ -41,7 +41,7 @@ pub mod stats;
 pub mod types;
 pub mod voxel;
 
-pub use config::{FusionConfig, MapConfig, Weighting};
+pub use config::{DynamicConfig, FusionConfig, MapConfig, Weighting};
 pub use error::{Error, Result};
 pub use fusion::{IntegrateStats, Integrator};
 pub use keys::{BrickKey, SectorKey, VoxelIndex};

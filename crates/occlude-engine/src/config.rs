@@ -59,6 +59,9 @@ pub struct EngineConfig {
     pub cost_ewma_alpha: f64,
     /// Initial meshing cost guess, ms per brick on one thread. Default 0.02.
     pub initial_mesh_ms_per_brick: f64,
+    /// Learn the meshing cost from measured timings. Default true; false keeps
+    /// `initial_mesh_ms_per_brick` fixed (deterministic tests).
+    pub cost_model_learning: bool,
     /// Fraction of the tick budget kept free as a safety margin. Default 0.05.
     pub budget_margin: f64,
 }
@@ -79,6 +82,7 @@ impl Default for EngineConfig {
             max_residency_moves_per_tick: 16,
             cost_ewma_alpha: 0.25,
             initial_mesh_ms_per_brick: 0.02,
+            cost_model_learning: true,
             budget_margin: 0.05,
         }
     }

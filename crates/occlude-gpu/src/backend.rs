@@ -33,7 +33,7 @@ impl Backend {
         if prefer_gpu {
             match GpuReconstruction::new(map, fusion, device) {
                 Ok(g) => return Ok((Backend::Gpu(Box::new(g)), None)),
-                Err(e @ (GpuError::NoAdapter(_) | GpuError::Device(_))) => {
+                Err(e @ (GpuError::NoAdapter(_) | GpuError::Device(_) | GpuError::Unsupported(_))) => {
                     let reason = e.to_string();
                     eprintln!("occlude-gpu: falling back to the CPU backend: {reason}");
                     return Ok((Backend::Cpu(Box::new(Reconstruction::new(map, fusion)?)), Some(reason)));

@@ -46,4 +46,7 @@ pub enum GpuError {
     /// Mapping or waiting for a buffer failed.
     #[error("GPU readback failed: {0}")]
     Readback(String),
+    /// A configuration the GPU kernels do not implement yet (the CPU backend does).
+    #[error("not supported on the GPU backend yet: {0}")]
+    Unsupported(String),
 }

@@ -250,6 +250,12 @@ impl GpuReconstruction {
 
     /// Build on an already opened device.
     pub fn with_context(ctx: GpuContext, map: MapConfig, fusion: FusionConfig) -> Result<Self, GpuError> {
+        if fusion.dynamic.enabled() {
+            return Err(GpuError::Unsupported(
+                "moving-object handling (FusionConfig::dynamic): change detection and decay run on the CPU backend"
+                    .into(),
+            ));
+        }
         let map = TsdfMap::new(map)?;
         let integrator = Integrator::new(fusion)?;
         let d = &ctx.device;

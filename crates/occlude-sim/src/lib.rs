@@ -2,8 +2,10 @@
 //! meshes), simulated depth cameras, stereo rigs and ray sensors, trajectories, readers
 //! for public RGB-D dataset layouts, and accuracy/completeness metrics.
 
+pub mod building;
 pub mod bvh;
 pub mod datasets;
+pub mod dynamic;
 pub mod eval;
 pub mod mesh_io;
 pub mod rng;

@@ -1,0 +1,154 @@
+//! The C ABI through its Rust symbols: status codes, last-error messages, null handling,
+#![allow(clippy::unwrap_used)] // tests may unwrap
+//! mesh events and copy-out.
+
+use occlude::*;
+use std::ptr::{null, null_mut};
+
+const W: u32 = 64;
+const H: u32 = 48;
+const K: OccludeIntrinsics = OccludeIntrinsics { width: W, height: H, fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5 };
+const POSE: [f64; 16] = [1.0, 0.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0, -1.0, 0.0, 0.0, 0.0, 1.0];
+
+fn last_error() -> String {
+    let mut buf = vec![0u8; 512];
+    let mut len = 0usize;
+    // SAFETY: buffer valid for its length.
+    unsafe { occlude_last_error(buf.as_mut_ptr().cast(), buf.len(), &mut len) };
+    String::from_utf8_lossy(&buf[..len.min(511)]).into_owned()
+}
+
+fn create() -> *mut OccludeReconstruction {
+    let mut h = null_mut();
+    // SAFETY: valid out pointer.
+    assert_eq!(unsafe { occlude_create(null(), &mut h) }, OccludeStatus::Ok);
+    h
+}
+
+#[test]
+fn fuse_events_and_copy_out() {
+    let h = create();
+    let depth = vec![1.0f32; (W * H) as usize];
+    let mut stats = OccludeIntegrateStats::default();
+    // SAFETY: all buffers sized as declared.
+    unsafe {
+        assert_eq!(
+            occlude_integrate_depth_f32(h, depth.as_ptr(), depth.len(), &K, POSE.as_ptr(), 0.0, 0, &mut stats),
+            OccludeStatus::Ok
+        );
+        assert_eq!(stats.valid, u64::from(W * H));
+        let mut n = 0;
+        assert_eq!(occlude_update_mesh(h, &mut n), OccludeStatus::Ok);
+        assert!(n > 0);
+        let mut small = vec![std::mem::zeroed::<OccludeMeshEvent>(); n - 1];
+        let mut written = 7;
+        assert_eq!(occlude_mesh_events(h, small.as_mut_ptr(), n - 1, &mut written), OccludeStatus::BufferSize);
+        assert_eq!(written, 0);
+        let mut events = vec![std::mem::zeroed::<OccludeMeshEvent>(); n];
+        assert_eq!(occlude_mesh_events(h, events.as_mut_ptr(), n, &mut written), OccludeStatus::Ok);
+        assert!(events.iter().all(|e| e.kind == OccludeMeshEventKind::Added && e.triangle_count > 0));
+        let mut tri = 0u64;
+        for e in &events {
+            let (mut nv, mut ni) = (0, 0);
+            assert_eq!(occlude_sector_mesh_size(h, e.key, &mut nv, &mut ni), OccludeStatus::Ok);
+            assert_eq!(ni, 3 * e.triangle_count as usize);
+            tri += u64::from(e.triangle_count);
+        }
+        let (mut nv, mut ni) = (0, 0);
+        assert_eq!(occlude_merged_mesh_size(h, &mut nv, &mut ni), OccludeStatus::Ok);
+        assert_eq!(ni as u64, 3 * tri);
+        let (mut pos, mut nrm, mut idx) = (vec![0f32; 3 * nv], vec![0f32; 3 * nv], vec![0u32; ni]);
+        let (mut vw, mut iw) = (0, 0);
+        let st =
+            occlude_copy_merged_mesh(h, pos.as_mut_ptr(), nrm.as_mut_ptr(), nv, idx.as_mut_ptr(), ni, &mut vw, &mut iw);
+        assert_eq!((st, vw, iw), (OccludeStatus::Ok, nv, ni));
+        assert!(pos.chunks(3).all(|p| p[2].abs() < 0.002), "vertices on the wall z = 0");
+        assert!(nrm.chunks(3).all(|n| n[2] < -0.9), "normals towards the camera");
+        // Same frame again: existing sectors are updated, not added.
+        occlude_integrate_depth_f32(h, depth.as_ptr(), depth.len(), &K, POSE.as_ptr(), 0.1, 0, null_mut());
+        occlude_update_mesh(h, &mut n);
+        occlude_mesh_events(h, events.as_mut_ptr(), events.len(), &mut written);
+        assert!(events[..written].iter().all(|e| e.kind == OccludeMeshEventKind::Updated));
+        let mut t = OccludeTiming::default();
+        assert_eq!(occlude_timing(h, c"fusion".as_ptr(), &mut t), OccludeStatus::Ok);
+        assert_eq!(t.count, 2);
+        let path = std::env::temp_dir().join(format!("occlude-c-{}.ply", std::process::id()));
+        let cpath = std::ffi::CString::new(path.to_str().unwrap()).unwrap();
+        assert_eq!(occlude_save_mesh(h, cpath.as_ptr()), OccludeStatus::Ok);
+        assert!(std::fs::read(&path).unwrap().starts_with(b"ply"));
+        let _ = std::fs::remove_file(&path);
+        assert_eq!(occlude_save_mesh(h, c"/nonexistent-dir/x.ply".as_ptr()), OccludeStatus::Io);
+        assert!(last_error().contains("nonexistent-dir"));
+        assert_eq!(occlude_destroy(h), OccludeStatus::Ok);
+    }
+}
+
+#[test]
+fn errors_are_categorised_and_leave_the_map_alone() {
+    let h = create();
+    let depth = vec![1000u16; (W * H) as usize];
+    // SAFETY: buffers sized as declared (or deliberately null).
+    unsafe {
+        let mut before = OccludeMemory::default();
+        occlude_memory(h, &mut before);
+        let mut nan = POSE;
+        nan[3] = f64::NAN;
+        let call = |k: &OccludeIntrinsics, pose: &[f64; 16], len: usize, scale: f32| {
+            occlude_integrate_depth_u16(h, depth.as_ptr(), len, k, scale, pose.as_ptr(), 0.0, 0, null_mut())
+        };
+        assert_eq!(call(&K, &nan, depth.len(), 0.001), OccludeStatus::InvalidPose);
+        assert!(last_error().starts_with("invalid pose"), "{}", last_error());
+        let zero_f = OccludeIntrinsics { fx: 0.0, ..K };
+        assert_eq!(call(&zero_f, &POSE, depth.len(), 0.001), OccludeStatus::InvalidIntrinsics);
+        assert_eq!(call(&K, &POSE, depth.len() - 1, 0.001), OccludeStatus::BufferSize);
+        assert!(last_error().contains("expected 3072"), "{}", last_error());
+        assert_eq!(call(&K, &POSE, depth.len(), 0.0), OccludeStatus::InvalidConfig);
+        assert_eq!(call(&K, &POSE, depth.len(), 1.0), OccludeStatus::NoValidDepth); // 1000 m: out of range
+        let ok = occlude_integrate_depth_u16(h, null(), depth.len(), &K, 0.001, POSE.as_ptr(), 0.0, 0, null_mut());
+        assert_eq!(ok, OccludeStatus::InvalidArgument);
+        let pts = [0.0f32, f32::NAN, 1.0];
+        let origin = [0.0f32; 3];
+        let st = occlude_integrate_points(h, pts.as_ptr(), 1, origin.as_ptr(), 0.0, null_mut());
+        assert_eq!(st, OccludeStatus::InvalidPointCloud);
+        let mut after = OccludeMemory::default();
+        occlude_memory(h, &mut after);
+        assert_eq!(before, after);
+        assert_eq!(occlude_memory(null_mut(), &mut after), OccludeStatus::InvalidArgument);
+        assert_eq!(occlude_memory(h, null_mut()), OccludeStatus::InvalidArgument);
+        occlude_destroy(h);
+        occlude_destroy(null_mut());
+    }
+}
+
+#[test]
+fn config_defaults_and_validation() {
+    let mut c = std::mem::MaybeUninit::<OccludeConfig>::uninit();
+    // SAFETY: valid out pointers.
+    unsafe {
+        assert_eq!(occlude_config_default(c.as_mut_ptr()), OccludeStatus::Ok);
+        let mut c = c.assume_init();
+        assert_eq!((c.voxel_size_m, c.sector_bricks, c.allocation_stride_px), (0.02, 8, 4));
+        c.voxel_size_m = 0.0;
+        let mut h = std::ptr::NonNull::<OccludeReconstruction>::dangling().as_ptr();
+        assert_eq!(occlude_create(&c, &mut h), OccludeStatus::InvalidConfig);
+        assert!(h.is_null());
+        assert!(last_error().contains("voxel_size_m"));
+        assert_eq!(occlude_create(null(), null_mut()), OccludeStatus::InvalidArgument);
+    }
+}
+
+#[test]
+fn last_error_truncates_and_reports_length() {
+    let mut h = null_mut();
+    // SAFETY: valid pointers.
+    unsafe {
+        let bad = OccludeConfig { sector_bricks: 0, ..std::mem::zeroed() };
+        occlude_create(&bad, &mut h);
+        let mut len = 0;
+        assert_eq!(occlude_last_error(null_mut(), 0, &mut len), OccludeStatus::BufferSize);
+        assert!(len > 10);
+        let mut buf = [1u8; 8];
+        assert_eq!(occlude_last_error(buf.as_mut_ptr().cast(), 8, &mut len), OccludeStatus::BufferSize);
+        assert_eq!(buf[7], 0);
+    }
+}

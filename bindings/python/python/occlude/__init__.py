@@ -1,0 +1,33 @@
+"""Occlude: real-time TSDF reconstruction for AR occlusion.
+
+Depth frames (numpy HxW ``uint16`` + ``depth_scale`` or ``float32`` metres) and point
+clouds (Nx3) in; a crack-free triangle mesh (numpy arrays, or a PLY/OBJ/GLB file) out.
+Poses are ``world_from_camera`` 4x4 rigid transforms; the camera frame is OpenCV's
+(x right, y down, z forward) and depth is z-depth.
+"""
+
+from ._occlude import (
+    BufferSizeError,
+    InvalidConfig,
+    InvalidIntrinsics,
+    InvalidPointCloud,
+    InvalidPose,
+    IoError,
+    NoValidDepth,
+    OccludeError,
+    Reconstruction,
+    __version__,
+)
+
+__all__ = [
+    "Reconstruction",
+    "OccludeError",
+    "InvalidPose",
+    "InvalidIntrinsics",
+    "BufferSizeError",
+    "NoValidDepth",
+    "InvalidConfig",
+    "InvalidPointCloud",
+    "IoError",
+    "__version__",
+]

@@ -1,0 +1,522 @@
+//! Python bindings for Occlude: `occlude.Reconstruction` over
+//! [`occlude_core::Reconstruction`], numpy arrays in and out, and a Python exception
+//! hierarchy carrying the Rust error messages.
+//!
+//! Input arrays are read in place through `PyReadonlyArray` (any strides, no
+//! Python-side copy) whenever their dtype is one the core takes (`uint16` or `float32`
+//! depth, `float32`/`float64` points); other dtypes are converted once with
+//! `numpy.asarray`. Output arrays take ownership of the Rust vectors without copying.
+
+use glam::Vec3;
+use numpy::{PyArray1, PyArray2, PyArrayDescrMethods, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
+use occlude_core::{
+    export, DepthData, DepthFrame, Error, FusionConfig, IntegrateStats, Intrinsics, MapConfig, Mesh, PointCloud, Pose,
+    SectorKey, Weighting,
+};
+use pyo3::exceptions::{PyException, PyTypeError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList, PyTuple};
+
+pyo3::create_exception!(occlude, OccludeError, PyException, "Base class of every error raised by occlude.");
+pyo3::create_exception!(occlude, InvalidPose, OccludeError, "A pose was not a finite rigid 4x4 transform.");
+pyo3::create_exception!(occlude, InvalidIntrinsics, OccludeError, "Intrinsics were unusable (focal length, size).");
+pyo3::create_exception!(occlude, BufferSizeError, OccludeError, "An array had the wrong shape or size.");
+pyo3::create_exception!(occlude, NoValidDepth, OccludeError, "A depth frame had no usable depth at all.");
+pyo3::create_exception!(occlude, InvalidConfig, OccludeError, "A configuration value was out of range.");
+pyo3::create_exception!(occlude, InvalidPointCloud, OccludeError, "A point cloud had non-finite values.");
+pyo3::create_exception!(occlude, IoError, OccludeError, "Reading or writing a file failed.");
+
+/// Map a core error to its Python exception; the message is the Rust `Display` text and
+/// structured fields become attributes (`what`/`got`/`expected`, `pixels`, `path`).
+fn to_py(e: Error) -> PyErr {
+    let msg = e.to_string();
+    Python::attach(|py| {
+        let err = match &e {
+            Error::InvalidPose(_) => InvalidPose::new_err(msg),
+            Error::InvalidIntrinsics(_) => InvalidIntrinsics::new_err(msg),
+            Error::BufferSize { .. } => BufferSizeError::new_err(msg),
+            Error::NoValidDepth { .. } => NoValidDepth::new_err(msg),
+            Error::InvalidConfig(_) => InvalidConfig::new_err(msg),
+            Error::InvalidPointCloud(_) => InvalidPointCloud::new_err(msg),
+            Error::Io { .. } => IoError::new_err(msg),
+        };
+        let value = err.value(py);
+        // Attribute setting on a fresh exception instance cannot fail in practice; if it
+        // did, the exception still carries the message.
+        let _ = match &e {
+            Error::BufferSize { what, got, expected } => value
+                .setattr("what", *what)
+                .and_then(|_| value.setattr("got", *got))
+                .and_then(|_| value.setattr("expected", *expected)),
+            Error::NoValidDepth { pixels } => value.setattr("pixels", *pixels),
+            Error::Io { path, .. } => value.setattr("path", path.as_str()),
+            _ => Ok(()),
+        };
+        err
+    })
+}
+
+/// Parse `(fx, fy, cx, cy)` or a 3x3 K (no skew) into focal lengths and principal point.
+fn parse_intrinsics(py: Python<'_>, k: &Bound<'_, PyAny>) -> PyResult<[f64; 4]> {
+    let np = py.import("numpy")?;
+    let arr = np.call_method1("asarray", (k, "float64")).map_err(|e| {
+        InvalidIntrinsics::new_err(format!("intrinsics must be (fx, fy, cx, cy) or a 3x3 K matrix: {e}"))
+    })?;
+    let arr: Bound<'_, numpy::PyArrayDyn<f64>> =
+        arr.cast_into().map_err(|_| InvalidIntrinsics::new_err("intrinsics must be numeric"))?;
+    let ro = arr.readonly();
+    let v = ro.as_array();
+    match v.shape() {
+        [4] => Ok([v[[0]], v[[1]], v[[2]], v[[3]]]),
+        [3, 3] => {
+            let bottom = [v[[2, 0]], v[[2, 1]], v[[2, 2]]];
+            if bottom != [0.0, 0.0, 1.0] || v[[1, 0]] != 0.0 {
+                return Err(InvalidIntrinsics::new_err(format!(
+                    "K must be [[fx, 0, cx], [0, fy, cy], [0, 0, 1]]; got bottom row {bottom:?}, K[1,0] = {}",
+                    v[[1, 0]]
+                )));
+            }
+            if v[[0, 1]] != 0.0 {
+                return Err(InvalidIntrinsics::new_err(format!("skew K[0,1] = {} is not supported", v[[0, 1]])));
+            }
+            Ok([v[[0, 0]], v[[1, 1]], v[[0, 2]], v[[1, 2]]])
+        }
+        s => Err(InvalidIntrinsics::new_err(format!(
+            "intrinsics must be (fx, fy, cx, cy) or a 3x3 K matrix, got shape {s:?}"
+        ))),
+    }
+}
+
+/// Parse a 4x4 `world_from_camera` array-like into a validated pose.
+fn parse_pose(py: Python<'_>, m: &Bound<'_, PyAny>) -> PyResult<Pose> {
+    let np = py.import("numpy")?;
+    let arr = np
+        .call_method1("asarray", (m, "float64"))
+        .map_err(|e| InvalidPose::new_err(format!("world_from_camera must be a 4x4 numeric matrix: {e}")))?;
+    let arr: Bound<'_, numpy::PyArrayDyn<f64>> =
+        arr.cast_into().map_err(|_| InvalidPose::new_err("world_from_camera must be numeric"))?;
+    let ro = arr.readonly();
+    let v = ro.as_array();
+    if v.shape() != [4, 4] {
+        return Err(InvalidPose::new_err(format!("world_from_camera must be 4x4, got shape {:?}", v.shape())));
+    }
+    let mut rm = [0.0f64; 16];
+    for (i, x) in v.iter().enumerate() {
+        rm[i] = *x; // logical (row-major) order whatever the strides
+    }
+    Pose::from_row_major(&rm).map_err(to_py)
+}
+
+/// Parse a 3-vector.
+fn parse_vec3(py: Python<'_>, o: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec3> {
+    let np = py.import("numpy")?;
+    let arr = np.call_method1("asarray", (o, "float64"))?;
+    let arr: Bound<'_, numpy::PyArrayDyn<f64>> =
+        arr.cast_into().map_err(|_| PyTypeError::new_err(format!("{what} must be numeric")))?;
+    let ro = arr.readonly();
+    let v = ro.as_array();
+    if v.shape() != [3] {
+        return Err(BufferSizeError::new_err(format!("{what} must have 3 elements, got shape {:?}", v.shape())));
+    }
+    Ok(Vec3::new(v[[0]] as f32, v[[1]] as f32, v[[2]] as f32))
+}
+
+/// Copy a 2-D array into `out` in row-major order, reading through any strides.
+fn fill<T: numpy::Element + Copy>(a: &PyReadonlyArray2<'_, T>, out: &mut Vec<T>) {
+    out.clear();
+    match a.as_slice() {
+        Ok(s) => out.extend_from_slice(s),
+        Err(_) => out.extend(a.as_array().iter().copied()),
+    }
+}
+
+fn stats_dict<'py>(py: Python<'py>, s: &IntegrateStats, converted: bool) -> PyResult<Bound<'py, PyDict>> {
+    let d = PyDict::new(py);
+    d.set_item("valid", s.valid)?;
+    d.set_item("invalid", s.invalid)?;
+    d.set_item("bricks_allocated", s.bricks_allocated)?;
+    d.set_item("bricks_visited", s.bricks_visited)?;
+    d.set_item("bricks_changed", s.bricks_changed)?;
+    d.set_item("allocate_ms", s.allocate_ms)?;
+    d.set_item("integrate_ms", s.integrate_ms)?;
+    d.set_item("converted", converted)?;
+    Ok(d)
+}
+
+fn key_tuple<'py>(py: Python<'py>, k: SectorKey) -> PyResult<Bound<'py, PyTuple>> {
+    PyTuple::new(py, [k.0.x, k.0.y, k.0.z])
+}
+
+/// Hand a mesh to numpy without copying: the vectors become the arrays' buffers.
+fn mesh_arrays<'py>(py: Python<'py>, mesh: Mesh) -> PyResult<Bound<'py, PyTuple>> {
+    let nv = mesh.positions.len();
+    let nt = mesh.indices.len() / 3;
+    let positions: Vec<f32> = bytemuck::cast_vec(mesh.positions);
+    let normals: Vec<f32> = bytemuck::cast_vec(mesh.normals);
+    let v: Bound<'py, PyArray2<f32>> = PyArray1::from_vec(py, positions).reshape([nv, 3])?;
+    let f: Bound<'py, PyArray2<u32>> = PyArray1::from_vec(py, mesh.indices).reshape([nt, 3])?;
+    let n: Bound<'py, PyArray2<f32>> = PyArray1::from_vec(py, normals).reshape([nv, 3])?;
+    PyTuple::new(py, [v.into_any(), f.into_any(), n.into_any()])
+}
+
+/// A TSDF reconstruction: fuse depth frames or point clouds, then mesh.
+///
+/// All configuration is keyword-only and mirrors the Rust defaults
+/// (`MapConfig::default()`, `FusionConfig::default()`).
+#[pyclass(module = "occlude")]
+struct Reconstruction {
+    inner: occlude_core::Reconstruction,
+    /// Reused depth buffers, so steady-state frames do not allocate.
+    u16_buf: Vec<u16>,
+    f32_buf: Vec<f32>,
+    points_buf: Vec<Vec3>,
+}
+
+impl std::fmt::Debug for Reconstruction {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Reconstruction").field("frames", &self.inner.frames).finish_non_exhaustive()
+    }
+}
+
+/// Depth extracted from a numpy array.
+enum Depth {
+    U16,
+    F32,
+}
+
+#[pymethods]
+impl Reconstruction {
+    #[new]
+    #[pyo3(signature = (*, voxel_size=0.02, sector_bricks=8, truncation_voxels=4.0, max_weight=64.0,
+        min_weight_for_mesh=1.0, max_depth=5.0, min_depth=0.1, depth_weighting=false, allocation_stride=4,
+        carve_weight=0.0))]
+    #[allow(clippy::too_many_arguments)]
+    fn new(
+        voxel_size: f32,
+        sector_bricks: i32,
+        truncation_voxels: f32,
+        max_weight: f32,
+        min_weight_for_mesh: f32,
+        max_depth: f32,
+        min_depth: f32,
+        depth_weighting: bool,
+        allocation_stride: u32,
+        carve_weight: f32,
+    ) -> PyResult<Self> {
+        let map = MapConfig { voxel_size_m: voxel_size, sector_bricks };
+        let fusion = FusionConfig {
+            truncation_voxels,
+            max_weight,
+            min_weight_for_mesh,
+            max_depth_m: max_depth,
+            min_depth_m: min_depth,
+            weighting: if depth_weighting { Weighting::InverseDepthSquared } else { Weighting::Constant },
+            allocation_stride_px: allocation_stride,
+            carve_weight,
+            ..Default::default()
+        };
+        Ok(Reconstruction {
+            inner: occlude_core::Reconstruction::new(map, fusion).map_err(to_py)?,
+            u16_buf: Vec::new(),
+            f32_buf: Vec::new(),
+            points_buf: Vec::new(),
+        })
+    }
+
+    /// Fuse one z-depth image (HxW `uint16` with `depth_scale` metres per unit, default
+    /// 0.001, or `float32` metres; other dtypes are converted). Validated first: on error
+    /// the map is unchanged. Returns a dict of stats.
+    #[pyo3(signature = (depth, *, intrinsics, world_from_camera, depth_scale=None, timestamp=0.0, camera_id=0))]
+    #[allow(clippy::too_many_arguments)]
+    fn integrate_depth<'py>(
+        &mut self,
+        py: Python<'py>,
+        depth: &Bound<'py, PyAny>,
+        intrinsics: &Bound<'py, PyAny>,
+        world_from_camera: &Bound<'py, PyAny>,
+        depth_scale: Option<f32>,
+        timestamp: f64,
+        camera_id: u32,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let [fx, fy, cx, cy] = parse_intrinsics(py, intrinsics)?;
+        let pose = parse_pose(py, world_from_camera)?;
+        let np = py.import("numpy")?;
+        let mut converted = false;
+        // Borrow uint16/float32 arrays in place; convert anything else once.
+        let mut arr = depth.clone();
+        if !arr.is_instance_of::<numpy::PyUntypedArray>() {
+            arr = np.call_method1("asarray", (&arr,))?;
+            converted = true;
+        }
+        let untyped = arr.cast::<numpy::PyUntypedArray>().map_err(|e| PyTypeError::new_err(e.to_string()))?;
+        if untyped.ndim() != 2 {
+            return Err(BufferSizeError::new_err(format!(
+                "depth must be a 2-D HxW array, got shape {:?}",
+                untyped.shape()
+            )));
+        }
+        let (h, w) = (untyped.shape()[0], untyped.shape()[1]);
+        let kind = if arr.cast::<PyArray2<u16>>().is_ok() {
+            Depth::U16
+        } else if arr.cast::<PyArray2<f32>>().is_ok() {
+            Depth::F32
+        } else {
+            let dt = untyped.dtype();
+            let target = if dt.kind() == b'f' {
+                "float32"
+            } else if dt.kind() == b'u' || dt.kind() == b'i' {
+                "uint16"
+            } else {
+                return Err(PyTypeError::new_err(format!(
+                    "depth dtype {dt} is not supported: use uint16 (with depth_scale) or float32 metres"
+                )));
+            };
+            if target == "uint16" {
+                let (lo, hi): (i64, i64) = (arr.call_method0("min")?.extract()?, arr.call_method0("max")?.extract()?);
+                if lo < 0 || hi > u16::MAX as i64 {
+                    return Err(BufferSizeError::new_err(format!(
+                        "integer depth values must lie in [0, 65535], got [{lo}, {hi}]"
+                    )));
+                }
+            }
+            arr = arr.call_method1("astype", (target,))?;
+            converted = true;
+            if target == "uint16" {
+                Depth::U16
+            } else {
+                Depth::F32
+            }
+        };
+        let data = match kind {
+            Depth::U16 => {
+                let a: PyReadonlyArray2<'_, u16> = arr.extract()?;
+                fill(&a, &mut self.u16_buf);
+                DepthData::U16 { data: std::mem::take(&mut self.u16_buf), scale_m: depth_scale.unwrap_or(0.001) }
+            }
+            Depth::F32 => {
+                let a: PyReadonlyArray2<'_, f32> = arr.extract()?;
+                fill(&a, &mut self.f32_buf);
+                if let Some(s) = depth_scale {
+                    self.f32_buf.iter_mut().for_each(|d| *d *= s);
+                }
+                DepthData::F32(std::mem::take(&mut self.f32_buf))
+            }
+        };
+        let to_u32 = |n: usize, what: &str| {
+            u32::try_from(n).map_err(|_| BufferSizeError::new_err(format!("depth {what} {n} is too large")))
+        };
+        let frame = DepthFrame {
+            intrinsics: Intrinsics {
+                width: to_u32(w, "width")?,
+                height: to_u32(h, "height")?,
+                fx: fx as f32,
+                fy: fy as f32,
+                cx: cx as f32,
+                cy: cy as f32,
+            },
+            depth: data,
+            world_from_camera: pose,
+            timestamp_s: timestamp,
+            camera_id,
+        };
+        let inner = &mut self.inner;
+        let result = py.detach(|| inner.integrate(&frame));
+        match frame.depth {
+            DepthData::U16 { data, .. } => self.u16_buf = data,
+            DepthData::F32(data) => self.f32_buf = data,
+        }
+        let stats = result.map_err(to_py)?;
+        stats_dict(py, &stats, converted)
+    }
+
+    /// Fuse an Nx3 point cloud (world frame, metres; float32 read in place, float64
+    /// converted per element) along rays from the sensor `origin`.
+    #[pyo3(signature = (points, *, origin, timestamp=0.0))]
+    fn integrate_points<'py>(
+        &mut self,
+        py: Python<'py>,
+        points: &Bound<'py, PyAny>,
+        origin: &Bound<'py, PyAny>,
+        timestamp: f64,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let origin = parse_vec3(py, origin, "origin")?;
+        let mut converted = false;
+        let mut arr = points.clone();
+        if arr.cast::<PyArray2<f32>>().is_err() && arr.cast::<PyArray2<f64>>().is_err() {
+            arr = py.import("numpy")?.call_method1("asarray", (&arr, "float64"))?;
+            converted = true;
+        }
+        let shape = arr.cast::<numpy::PyUntypedArray>().map_err(|e| PyTypeError::new_err(e.to_string()))?.shape();
+        if shape.len() != 2 || shape[1] != 3 {
+            return Err(BufferSizeError::new_err(format!("points must be an Nx3 array, got shape {shape:?}")));
+        }
+        self.points_buf.clear();
+        if let Ok(a) = arr.extract::<PyReadonlyArray2<'_, f32>>() {
+            match a.as_slice() {
+                Ok(s) => self.points_buf.extend_from_slice(bytemuck::cast_slice::<f32, Vec3>(s)),
+                Err(_) => {
+                    let v = a.as_array();
+                    self.points_buf.extend(v.rows().into_iter().map(|r| Vec3::new(r[0], r[1], r[2])));
+                }
+            }
+        } else {
+            let a: PyReadonlyArray2<'_, f64> = arr.extract()?;
+            let v = a.as_array();
+            self.points_buf.extend(v.rows().into_iter().map(|r| Vec3::new(r[0] as f32, r[1] as f32, r[2] as f32)));
+        }
+        let cloud = PointCloud { points: std::mem::take(&mut self.points_buf), origin, timestamp_s: timestamp };
+        let inner = &mut self.inner;
+        let result = py.detach(|| inner.integrate_points(&cloud));
+        self.points_buf = cloud.points;
+        let stats = result.map_err(to_py)?;
+        stats_dict(py, &stats, converted)
+    }
+
+    /// Re-mesh the sectors dirtied since the last call. Returns
+    /// `{"updated": [(x, y, z), ...], "removed": [...], "ms": float}` (sorted sector keys).
+    fn update_mesh<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let inner = &mut self.inner;
+        let up = py.detach(|| inner.update_mesh());
+        let d = PyDict::new(py);
+        let updated = PyList::empty(py);
+        for k in &up.updated {
+            updated.append(key_tuple(py, *k)?)?;
+        }
+        let removed = PyList::empty(py);
+        for k in &up.removed {
+            removed.append(key_tuple(py, *k)?)?;
+        }
+        d.set_item("updated", updated)?;
+        d.set_item("removed", removed)?;
+        d.set_item("ms", up.ms)?;
+        Ok(d)
+    }
+
+    /// The merged mesh, welded across sector borders: `(vertices Nx3 float32,
+    /// faces Mx3 uint32, normals Nx3 float32)`.
+    fn mesh<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyTuple>> {
+        let inner = &self.inner;
+        let mesh = py.detach(|| inner.mesh());
+        mesh_arrays(py, mesh)
+    }
+
+    /// One sector's mesh as `(vertices, faces, normals)`, or `None` when it has none.
+    fn sector_mesh<'py>(&self, py: Python<'py>, key: (i32, i32, i32)) -> PyResult<Option<Bound<'py, PyTuple>>> {
+        let key = SectorKey(glam::IVec3::new(key.0, key.1, key.2));
+        match self.inner.mesher.sector_mesh(key) {
+            Some(m) => Ok(Some(mesh_arrays(py, m.clone())?)),
+            None => Ok(None),
+        }
+    }
+
+    /// Keys of the sectors that have a mesh, sorted.
+    fn sector_keys(&self) -> Vec<(i32, i32, i32)> {
+        self.inner.mesher.sector_keys().into_iter().map(|k| (k.0.x, k.0.y, k.0.z)).collect()
+    }
+
+    /// Write the merged mesh; format from the extension (`.ply`, `.obj`, `.glb`).
+    fn save_mesh(&self, py: Python<'_>, path: std::path::PathBuf) -> PyResult<()> {
+        let inner = &self.inner;
+        py.detach(|| export::save(&inner.mesh(), &path)).map_err(to_py)
+    }
+
+    /// Bytes held, by kind, plus brick and sector counts.
+    fn memory<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let m = self.inner.memory();
+        let d = PyDict::new(py);
+        d.set_item("voxels_bytes", m.voxels_bytes)?;
+        d.set_item("live_voxels_bytes", m.live_voxels_bytes)?;
+        d.set_item("mesh_bytes", m.mesh_bytes)?;
+        d.set_item("overhead_bytes", m.overhead_bytes)?;
+        d.set_item("total_bytes", m.voxels_bytes + m.mesh_bytes + m.overhead_bytes)?;
+        d.set_item("bricks", self.inner.map.brick_count())?;
+        d.set_item("sectors", self.inner.map.sector_keys().len())?;
+        Ok(d)
+    }
+
+    /// Per-stage timing percentiles in ms:
+    /// `{stage: {"p50", "p95", "p99", "max", "count"}}`.
+    fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let d = PyDict::new(py);
+        for (stage, p) in self.inner.times.summary() {
+            let s = PyDict::new(py);
+            s.set_item("p50", p.p50)?;
+            s.set_item("p95", p.p95)?;
+            s.set_item("p99", p.p99)?;
+            s.set_item("max", p.max)?;
+            s.set_item("count", p.count)?;
+            d.set_item(stage, s)?;
+        }
+        Ok(d)
+    }
+
+    /// Bricks allocated in the map.
+    #[getter]
+    fn brick_count(&self) -> usize {
+        self.inner.map.brick_count()
+    }
+    /// Frames (and point clouds) integrated.
+    #[getter]
+    fn frames(&self) -> usize {
+        self.inner.frames
+    }
+    /// Triangles in the current sector meshes.
+    #[getter]
+    fn triangle_count(&self) -> usize {
+        self.inner.mesher.triangle_count()
+    }
+    /// Voxel edge, metres.
+    #[getter]
+    fn voxel_size(&self) -> f32 {
+        self.inner.map.voxel_size_m()
+    }
+    /// Order-independent digest of the map's voxel contents (changes whenever any voxel does).
+    fn content_digest(&self) -> u64 {
+        self.inner.map.content_digest()
+    }
+    /// The effective configuration, with the constructor's keyword names.
+    fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
+        let m = self.inner.map.config();
+        let f = self.inner.integrator.config();
+        let d = PyDict::new(py);
+        d.set_item("voxel_size", m.voxel_size_m)?;
+        d.set_item("sector_bricks", m.sector_bricks)?;
+        d.set_item("truncation_voxels", f.truncation_voxels)?;
+        d.set_item("max_weight", f.max_weight)?;
+        d.set_item("min_weight_for_mesh", f.min_weight_for_mesh)?;
+        d.set_item("max_depth", f.max_depth_m)?;
+        d.set_item("min_depth", f.min_depth_m)?;
+        d.set_item("depth_weighting", f.weighting == Weighting::InverseDepthSquared)?;
+        d.set_item("allocation_stride", f.allocation_stride_px)?;
+        d.set_item("carve_weight", f.carve_weight)?;
+        Ok(d)
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "Reconstruction(voxel_size={}, frames={}, bricks={}, triangles={})",
+            self.inner.map.voxel_size_m(),
+            self.inner.frames,
+            self.inner.map.brick_count(),
+            self.inner.mesher.triangle_count()
+        )
+    }
+}
+
+/// The native module; `occlude/__init__.py` re-exports it.
+#[pymodule]
+#[pyo3(name = "_occlude")]
+fn occlude_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    let py = m.py();
+    m.add_class::<Reconstruction>()?;
+    m.add("OccludeError", py.get_type::<OccludeError>())?;
+    m.add("InvalidPose", py.get_type::<InvalidPose>())?;
+    m.add("InvalidIntrinsics", py.get_type::<InvalidIntrinsics>())?;
+    m.add("BufferSizeError", py.get_type::<BufferSizeError>())?;
+    m.add("NoValidDepth", py.get_type::<NoValidDepth>())?;
+    m.add("InvalidConfig", py.get_type::<InvalidConfig>())?;
+    m.add("InvalidPointCloud", py.get_type::<InvalidPointCloud>())?;
+    m.add("IoError", py.get_type::<IoError>())?;
+    m.add("__version__", env!("CARGO_PKG_VERSION"))?;
+    Ok(())
+}

@@ -1,0 +1,267 @@
+//! The backend seam: everything the engine needs from a map implementation, kept small
+//! so a GPU backend is a matter of implementing one trait. The engine owns scheduling,
+//! residency, LoD choice and events; a backend owns voxels and kernels.
+//!
+//! Contract for implementors:
+//! - Sector and brick keys, voxel words (see `occlude_core::voxel`) and mesh output must
+//!   match the CPU backend within the parity tolerances of the GPU crate.
+//! - `integrate_*` marks every sector whose mesh reads a changed brick as mesh-dirty and
+//!   bumps its version (as `TsdfMap::mark_changed` does); `dirty_sectors` lists them.
+//! - `mesh_sectors` meshes exactly the given sectors and clears their mesh-dirty bits.
+//! - `read_sector` / `write_sector` move a sector's voxels bit-exactly; `write_sector`
+//!   is only called for sectors that hold no bricks, and marks what it wrote changed.
+//! - `remove_sector` frees a sector's bricks and forgets its dirty state.
+
+use crate::error::{EngineError, Result};
+use occlude_core::keys::{BrickKey, SectorKey, BRICK_VOXELS};
+use occlude_core::{Consumer, DepthFrame, IntegrateStats, Integrator, Mesh, PointCloud, TsdfMap};
+use rayon::prelude::*;
+
+/// The voxels of one sector, in a backend-neutral form: brick keys (sorted) and their
+/// 512 packed voxel words each, concatenated in the same order.
+#[derive(Clone, Debug, PartialEq, Eq)]
+pub struct SectorVoxels {
+    /// The sector.
+    pub key: SectorKey,
+    /// Brick keys, sorted.
+    pub bricks: Vec<BrickKey>,
+    /// `bricks.len() × 512` voxel words.
+    pub voxels: Vec<u32>,
+}
+
+impl SectorVoxels {
+    /// Raw byte size of the voxel words.
+    pub fn voxel_bytes(&self) -> usize {
+        self.voxels.len() * 4
+    }
+}
+
+/// Memory held by a backend, bytes.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
+pub struct BackendMemory {
+    /// Host RAM: voxel storage touched (live and free pool slots) plus bookkeeping.
+    pub host_bytes: usize,
+    /// Of `host_bytes`, the voxels of live bricks.
+    pub live_voxel_bytes: usize,
+    /// Of `host_bytes`, bookkeeping (hash maps, sector index, slot lists).
+    pub overhead_bytes: usize,
+    /// Device (GPU) memory.
+    pub device_bytes: usize,
+}
+
+/// One meshed sector.
+#[derive(Clone, Debug)]
+pub struct MeshedSector {
+    /// The sector.
+    pub key: SectorKey,
+    /// Level of detail it was meshed at (0 = full resolution).
+    pub lod: u8,
+    /// Map version of the sector the mesh was built from.
+    pub map_version: u64,
+    /// The mesh (may be empty).
+    pub mesh: Mesh,
+}
+
+/// A map plus its fusion and meshing kernels. See the module docs for the contract.
+pub trait FusionBackend: Send + std::fmt::Debug {
+    /// Short name for reports ("cpu", "gpu").
+    fn name(&self) -> &'static str;
+    /// Map geometry.
+    fn map_config(&self) -> occlude_core::MapConfig;
+    /// Fuse a validated depth frame.
+    fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats>;
+    /// Fuse a validated point cloud.
+    fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats>;
+    /// Sectors whose mesh is out of date, sorted.
+    fn dirty_sectors(&self) -> Vec<SectorKey>;
+    /// Sectors holding at least one brick, sorted.
+    fn sector_keys(&self) -> Vec<SectorKey>;
+    /// Bricks in a sector (0 when absent).
+    fn sector_bricks(&self, key: SectorKey) -> usize;
+    /// Version of a sector (bumped whenever a brick its mesh reads changes).
+    fn sector_version(&self, key: SectorKey) -> u64;
+    /// Mesh the given sectors at the given LoDs (`(key, lod)`, unique keys) and clear
+    /// their mesh-dirty bits. Output order follows the input.
+    fn mesh_sectors(&mut self, keys: &[(SectorKey, u8)]) -> Vec<MeshedSector>;
+    /// Copy out a sector's voxels (`None` when it holds no bricks).
+    fn read_sector(&self, key: SectorKey) -> Option<SectorVoxels>;
+    /// Allocate and fill a sector's bricks (the sector must hold none).
+    fn write_sector(&mut self, data: &SectorVoxels) -> Result<()>;
+    /// Free a sector's bricks; returns whether it held any.
+    fn remove_sector(&mut self, key: SectorKey) -> bool;
+    /// Memory held.
+    fn memory(&self) -> BackendMemory;
+    /// Hint: the engine keeps live voxel storage below `bytes`; a backend may reserve
+    /// address space once so its pool never reallocates (and never holds two copies).
+    fn reserve_voxel_bytes(&mut self, bytes: usize) {
+        let _ = bytes;
+    }
+}
+
+/// A replaceable CPU meshing stage: turns the map around one sector into a mesh.
+pub trait CpuSectorMesher: Send + Sync + std::fmt::Debug {
+    /// Mesh sector `key` at level of detail `lod`, ignoring voxels under `min_weight`.
+    fn mesh_sector(&self, map: &TsdfMap, key: SectorKey, lod: u8, min_weight: f32) -> Mesh;
+}
+
+/// The built-in CPU mesher: seamless marching cubes from `occlude_core::mesh`
+/// (full resolution; the engine asks for LoD 0 only, see the crate docs).
+#[derive(Copy, Clone, Debug, Default)]
+pub struct MarchingCubes;
+
+impl CpuSectorMesher for MarchingCubes {
+    fn mesh_sector(&self, map: &TsdfMap, key: SectorKey, lod: u8, min_weight: f32) -> Mesh {
+        let _ = lod;
+        occlude_core::mesh::mesh_sector(map, key, min_weight)
+    }
+}
+
+/// The CPU backend: `occlude_core`'s `TsdfMap` and `Integrator`, meshing through a
+/// [`CpuSectorMesher`] in parallel over sectors (rayon).
+#[derive(Debug)]
+pub struct CpuBackend {
+    map: TsdfMap,
+    integrator: Integrator,
+    mesher: Box<dyn CpuSectorMesher>,
+    min_weight: f32,
+}
+
+impl CpuBackend {
+    /// Empty map with the built-in marching cubes.
+    pub fn new(map: occlude_core::MapConfig, fusion: occlude_core::FusionConfig) -> Result<Self> {
+        Ok(CpuBackend {
+            map: TsdfMap::new(map)?,
+            integrator: Integrator::new(fusion)?,
+            mesher: Box::new(MarchingCubes),
+            min_weight: fusion.min_weight_for_mesh,
+        })
+    }
+    /// Replace the meshing stage.
+    pub fn with_mesher(mut self, mesher: Box<dyn CpuSectorMesher>) -> Self {
+        self.mesher = mesher;
+        self
+    }
+    /// The map (read-only), for tools and tests.
+    pub fn map(&self) -> &TsdfMap {
+        &self.map
+    }
+}
+
+impl FusionBackend for CpuBackend {
+    fn name(&self) -> &'static str {
+        "cpu"
+    }
+    fn map_config(&self) -> occlude_core::MapConfig {
+        *self.map.config()
+    }
+    fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats> {
+        Ok(self.integrator.integrate_depth(&mut self.map, frame)?)
+    }
+    fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats> {
+        Ok(self.integrator.integrate_points(&mut self.map, cloud)?)
+    }
+    fn dirty_sectors(&self) -> Vec<SectorKey> {
+        self.map.dirty(Consumer::Mesh)
+    }
+    fn sector_keys(&self) -> Vec<SectorKey> {
+        self.map.sector_keys()
+    }
+    fn sector_bricks(&self, key: SectorKey) -> usize {
+        self.map.sector(key).map_or(0, |s| s.bricks.len())
+    }
+    fn sector_version(&self, key: SectorKey) -> u64 {
+        self.map.sector(key).map_or(0, |s| s.version)
+    }
+    fn mesh_sectors(&mut self, keys: &[(SectorKey, u8)]) -> Vec<MeshedSector> {
+        // The engine is the only consumer of this map: clear every bit so that empty
+        // sector bookkeeping is dropped.
+        for &(k, _) in keys {
+            for c in [Consumer::Mesh, Consumer::Stream, Consumer::Persist] {
+                self.map.clear_dirty(k, c);
+            }
+        }
+        let map = &self.map;
+        let mesher = &*self.mesher;
+        let min_w = self.min_weight;
+        keys.par_iter()
+            .map(|&(key, lod)| MeshedSector {
+                key,
+                lod,
+                map_version: map.sector(key).map_or(0, |s| s.version),
+                mesh: mesher.mesh_sector(map, key, lod, min_w),
+            })
+            .collect()
+    }
+    fn read_sector(&self, key: SectorKey) -> Option<SectorVoxels> {
+        let sec = self.map.sector(key)?;
+        if sec.bricks.is_empty() {
+            return None;
+        }
+        let mut slots: Vec<(BrickKey, u32)> = sec.bricks.iter().map(|&s| (self.map.pool.keys[s as usize], s)).collect();
+        slots.sort_unstable();
+        let mut voxels = Vec::with_capacity(slots.len() * BRICK_VOXELS);
+        for &(_, s) in &slots {
+            voxels.extend_from_slice(self.map.pool.brick(s));
+        }
+        Some(SectorVoxels { key, bricks: slots.into_iter().map(|(k, _)| k).collect(), voxels })
+    }
+    fn write_sector(&mut self, data: &SectorVoxels) -> Result<()> {
+        if data.voxels.len() != data.bricks.len() * BRICK_VOXELS {
+            return Err(EngineError::Format {
+                what: format!("sector {:?}", data.key.0.to_array()),
+                reason: format!("{} voxel words for {} bricks", data.voxels.len(), data.bricks.len()),
+            });
+        }
+        let n = self.map.config().sector_bricks;
+        if let Some(b) = data.bricks.iter().find(|b| b.sector(n) != data.key) {
+            return Err(EngineError::Format {
+                what: format!("sector {:?}", data.key.0.to_array()),
+                reason: format!("brick {:?} lies outside the sector", b.0.to_array()),
+            });
+        }
+        if self.sector_bricks(data.key) != 0 {
+            return Err(EngineError::Backend {
+                backend: "cpu",
+                message: format!("write_sector: sector {:?} is already resident", data.key.0.to_array()),
+            });
+        }
+        for (i, &bk) in data.bricks.iter().enumerate() {
+            let (slot, _) = self.map.allocate(bk);
+            self.map.pool.brick_mut(slot).copy_from_slice(&data.voxels[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS]);
+            self.map.mark_changed(bk);
+        }
+        Ok(())
+    }
+    fn remove_sector(&mut self, key: SectorKey) -> bool {
+        let Some(sec) = self.map.sector(key) else { return false };
+        let keys: Vec<BrickKey> = sec.bricks.iter().map(|&s| self.map.pool.keys[s as usize]).collect();
+        if keys.is_empty() {
+            return false;
+        }
+        for k in keys {
+            self.map.remove(k);
+        }
+        for c in [Consumer::Mesh, Consumer::Stream, Consumer::Persist] {
+            self.map.clear_dirty(key, c);
+        }
+        true
+    }
+    fn memory(&self) -> BackendMemory {
+        let m = self.map.memory();
+        // Pool length, not capacity: reserved but untouched capacity is not resident.
+        let touched = self.map.pool.voxels.len() * 4;
+        BackendMemory {
+            host_bytes: touched + m.overhead_bytes,
+            live_voxel_bytes: m.live_voxels_bytes,
+            overhead_bytes: m.overhead_bytes,
+            device_bytes: 0,
+        }
+    }
+    fn reserve_voxel_bytes(&mut self, bytes: usize) {
+        let words = bytes / 4;
+        let v = &mut self.map.pool.voxels;
+        if words > v.capacity() {
+            v.reserve_exact(words - v.len());
+        }
+    }
+}
