@@ -20,8 +20,28 @@ pub enum Noise {
     Kinect,
 }
 
+#[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
+pub enum DemoScene {
+    /// The synthetic room (6 × 2.7 × 5 m).
+    Room,
+    /// A 2,160 m² office floor with 32 rooms and corridors, through the real-time engine.
+    Building,
+    /// A walking person, a door swinging open and a hand: ghosts and their removal.
+    Dynamic,
+}
+
 #[derive(Args, Debug)]
 pub struct DemoArgs {
+    /// Which built-in world to scan.
+    #[arg(long, value_enum, default_value_t = DemoScene::Room)]
+    pub scene: DemoScene,
+    /// Run through the real-time engine with this budget per tick, ms (the building
+    /// always does; default there 8).
+    #[arg(long)]
+    pub budget_ms: Option<f64>,
+    /// RAM budget of the engine, MiB (with the engine; default 1024).
+    #[arg(long, default_value_t = 1024)]
+    pub ram_budget_mb: usize,
     /// Folder for the mesh (PLY and GLB) and the JSON report.
     #[arg(long, default_value = "occlude-demo")]
     pub out: PathBuf,
@@ -47,6 +67,35 @@ pub struct DemoArgs {
 
 pub fn run(a: DemoArgs) -> Result<()> {
     std::fs::create_dir_all(&a.out).with_context(|| format!("creating {}", a.out.display()))?;
+    let write = |json: String| -> Result<()> {
+        std::fs::write(a.out.join("report.json"), &json)?;
+        if let Some(r) = &a.report {
+            std::fs::write(r, &json).with_context(|| format!("writing {}", r.display()))?;
+        }
+        Ok(())
+    };
+    if a.scene == DemoScene::Dynamic {
+        println!("occlude demo --scene dynamic: {:.0} mm voxels, change detection on", a.voxel_size * 1e3);
+        let r = crate::ghosts::run(a.voxel_size, a.downscale.max(2), &a.out)?;
+        crate::ghosts::print(&r);
+        return write(serde_json::to_string_pretty(&r)?);
+    }
+    if a.scene == DemoScene::Building || a.budget_ms.is_some() {
+        if a.backend == BackendArg::Gpu {
+            eprintln!("note: the real-time engine runs on the CPU backend in this build");
+        }
+        let o = crate::realtime::RealtimeOptions {
+            building: a.scene == DemoScene::Building,
+            voxel_size_m: a.voxel_size,
+            seconds: if a.scene == DemoScene::Building && a.seconds == 6.0 { 60.0 } else { a.seconds },
+            budget_ms: a.budget_ms.unwrap_or(8.0),
+            ram_budget_mb: a.ram_budget_mb,
+            downscale: a.downscale,
+        };
+        let r = crate::realtime::run(&o, &a.out)?;
+        crate::realtime::print(&r);
+        return write(serde_json::to_string_pretty(&r)?);
+    }
     let scene = ShapeScene::room();
     let mut camera = DepthCamera::kinect();
     camera.intrinsics = camera.intrinsics.downscaled(a.downscale.max(1));

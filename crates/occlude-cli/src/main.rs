@@ -3,10 +3,13 @@
 
 mod bench;
 mod demo;
+mod ghosts;
 mod plot;
 mod preview;
+mod realtime;
 mod reconstruct;
 mod report;
+mod serve;
 mod simulate;
 
 use clap::{Parser, Subcommand};
@@ -35,6 +38,8 @@ enum Command {
     Eval(simulate::EvalArgs),
     /// Run the benchmark scenarios (JSON, optional Open3D side by side, HTML report).
     Bench(bench::BenchArgs),
+    /// Stream the live room reconstruction to a browser viewer over WebSocket.
+    Serve(serve::ServeArgs),
 }
 
 fn main() {
@@ -45,6 +50,7 @@ fn main() {
         Command::Simulate(a) => simulate::run(a),
         Command::Eval(a) => simulate::eval(a),
         Command::Bench(a) => bench::run(a),
+        Command::Serve(a) => serve::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");

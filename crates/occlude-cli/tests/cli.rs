@@ -90,3 +90,23 @@ fn bench_quick_rays_scenario_writes_json_and_report() {
     assert_eq!(series.as_array().unwrap().len(), 3);
     assert!(std::fs::read_to_string(out.join("report/index.html")).unwrap().contains("<img"));
 }
+
+#[test]
+fn demo_building_through_the_engine_reports_budgets_and_latency() {
+    let out = tmp("building");
+    let st = occlude()
+        .args(["demo", "--scene", "building", "--seconds", "0.5", "--downscale", "4", "--out"])
+        .arg(&out)
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let r: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
+    for q in ["p50", "p95", "p99", "max"] {
+        assert!(r["timings_ms"]["tick"][q].is_number(), "timings_ms.tick.{q}");
+    }
+    assert!(r["latency_ms"]["p50"].is_number() && r["latency_ms"]["p99"].is_number());
+    assert!(r["frames_dropped"].is_number() && r["sectors_evicted"].is_number() && r["sectors_restored"].is_number());
+    assert!(r["memory_bytes"]["disk_bytes"].is_number() && r["memory_bytes"]["device_bytes"].is_number());
+    assert!(r["triangles"].as_u64().unwrap() > 0);
+}

@@ -274,6 +274,90 @@ pub fn ghost_area_m2(
         .sum()
 }
 
+/// Ghosts are measured as mesh farther than this many voxels from every current surface.
+pub const GHOST_DIST_VOXELS: f32 = 2.0;
+/// A vacated spot counts as clear when less than this much ghost area remains (20 cm²).
+pub const CLEAR_AREA_M2: f64 = 0.002;
+
+/// What one run of a dynamic world measured.
+#[derive(Debug)]
+pub struct DynamicRun {
+    /// The reconstruction at the end.
+    pub recon: occlude_core::Reconstruction,
+    /// Observed static ground-truth samples.
+    pub coverage: crate::eval::Coverage,
+    /// Per frame: (time s, ghost area m² anywhere in the mesh, visible or not).
+    pub ghost_area_m2: Vec<(f64, f64)>,
+    /// Per vacated spot: seconds from the mover leaving until the ghost the sensor can
+    /// see there stayed under [`CLEAR_AREA_M2`] (None: never within the run).
+    pub time_to_clear_s: Vec<(String, Option<f64>)>,
+}
+
+impl DynamicWorld {
+    /// Scan the world with `camera` at 30 Hz, re-meshing after every frame. With
+    /// `with_movers` false only the static part is shown (the reference run).
+    pub fn run(
+        &self,
+        camera: &crate::sensor::DepthCamera,
+        map: occlude_core::MapConfig,
+        fusion: occlude_core::FusionConfig,
+        with_movers: bool,
+    ) -> occlude_core::Result<DynamicRun> {
+        let mut recon = occlude_core::Reconstruction::new(map, fusion)?;
+        let ghost_dist = GHOST_DIST_VOXELS * map.voxel_size_m;
+        let mut coverage = crate::eval::Coverage::new(&self.static_scene, 60_000, 11);
+        let frames = (self.duration_s * 30.0) as usize;
+        let mut clear_since: Vec<Option<f64>> = vec![None; self.vacated.len()];
+        let mut ghost_series = Vec::new();
+        for i in 0..frames {
+            let t = i as f64 / 30.0;
+            let truth = if with_movers { self.at(t) } else { self.static_scene.clone() };
+            let pose = self.camera(t);
+            let (frame, clean) = camera.capture(&truth, pose, t, 0, i as u64);
+            recon.integrate(&frame)?;
+            coverage.observe(&camera.intrinsics, &pose, &clean, fusion.max_depth_m, 0.01);
+            recon.update_mesh();
+            if !with_movers {
+                continue;
+            }
+            let mesh = recon.mesher.merged();
+            ghost_series.push((t, ghost_area_m2(&mesh, &truth, ghost_dist, None, None)));
+            let view = View { intrinsics: &camera.intrinsics, world_from_camera: &pose, clean_depth: &clean };
+            for (k, v) in self.vacated.iter().enumerate() {
+                if t < v.left_s {
+                    continue;
+                }
+                // Only what the sensor can see now can be expected to clear.
+                if ghost_area_m2(&mesh, &truth, ghost_dist, Some(&v.shape), Some(view)) >= CLEAR_AREA_M2 {
+                    clear_since[k] = None;
+                } else if clear_since[k].is_none() {
+                    clear_since[k] = Some(t);
+                }
+            }
+        }
+        let time_to_clear_s = self
+            .vacated
+            .iter()
+            .zip(&clear_since)
+            .map(|(v, c)| (v.name.clone(), c.map(|c| (c - v.left_s).max(0.0))))
+            .collect();
+        Ok(DynamicRun { recon, coverage, ghost_area_m2: ghost_series, time_to_clear_s })
+    }
+
+    /// Static-scene quality of a run: the mesh away from where movers went (2 voxels
+    /// margin) against the static ground truth, over observed samples away from it too.
+    pub fn static_metrics(&self, run: &DynamicRun) -> crate::eval::SurfaceMetrics {
+        let voxel = run.recon.map.voxel_size_m();
+        let margin = GHOST_DIST_VOXELS * voxel;
+        let mesh = self.static_part_of(&run.recon.mesh(), margin);
+        let mut coverage = run.coverage.clone();
+        for (p, o) in coverage.samples.iter().zip(coverage.observed.iter_mut()) {
+            *o = *o && self.swept_distance(*p) > margin;
+        }
+        crate::eval::evaluate(&mesh, &self.static_scene, &coverage, voxel)
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

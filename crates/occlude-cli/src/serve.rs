@@ -1,0 +1,110 @@
+//! `occlude serve`: the built-in room walk-through run through the engine, its sector
+//! meshes streamed over WebSocket to the browser viewer (`web/`).
+
+use anyhow::{Context, Result};
+use clap::Args;
+use occlude_serve::{default_web_dir, live, Hub, LiveConfig, Server, ServerConfig, StaticFiles};
+use std::net::SocketAddr;
+use std::path::PathBuf;
+use std::sync::atomic::AtomicBool;
+use std::sync::Arc;
+
+#[derive(Copy, Clone, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum SceneArg {
+    /// The built-in synthetic room (6 × 2.7 × 5 m).
+    Room,
+}
+
+#[derive(Args, Debug)]
+pub struct ServeArgs {
+    /// Address to listen on. Anything but loopback needs --token.
+    #[arg(long, default_value = "127.0.0.1:8765")]
+    pub bind: SocketAddr,
+    /// Access token clients must present (`?token=` on the page URL or the socket).
+    #[arg(long)]
+    pub token: Option<String>,
+    /// Scene to scan.
+    #[arg(long, value_enum, default_value_t = SceneArg::Room)]
+    pub scene: SceneArg,
+    /// Length of the walk-through in seconds (30 stereo frames per second).
+    #[arg(long, default_value_t = 12.0)]
+    pub seconds: f32,
+    /// Start the walk again when it ends.
+    #[arg(long = "loop")]
+    pub looping: bool,
+    /// Voxel edge length in metres.
+    #[arg(long, default_value_t = 0.03)]
+    pub voxel_size: f32,
+    /// Render the simulated cameras at 1/K of 640×480.
+    #[arg(long, default_value_t = 2)]
+    pub downscale: u32,
+    /// Engine tick budget in milliseconds.
+    #[arg(long, default_value_t = 8.0)]
+    pub budget_ms: f64,
+    /// Run the walk as fast as the machine renders instead of at 30 Hz.
+    #[arg(long)]
+    pub fast: bool,
+    /// Folder with the built page (default: $OCCLUDE_WEB_DIR, ./web/dist, or the source
+    /// tree's web/dist; build it with `npm ci && npm run build` in web/).
+    #[arg(long)]
+    pub web_dir: Option<PathBuf>,
+    /// Stop after serving this many seconds (default: until interrupted).
+    #[arg(long)]
+    pub exit_after: Option<f64>,
+}
+
+pub fn run(a: ServeArgs) -> Result<()> {
+    let SceneArg::Room = a.scene;
+    let live_config = LiveConfig {
+        seconds: a.seconds,
+        looping: a.looping,
+        voxel_size_m: a.voxel_size,
+        downscale: a.downscale.max(1),
+        tick_budget_ms: a.budget_ms,
+        realtime: !a.fast,
+        noise: true,
+    };
+    let files = match a.web_dir.clone().or_else(default_web_dir) {
+        Some(dir) => StaticFiles::load(&dir).with_context(|| format!("loading the page from {}", dir.display()))?,
+        None => {
+            eprintln!("occlude serve: the viewer page is not built (npm ci && npm run build in web/); serving a stub");
+            StaticFiles::default()
+        }
+    };
+    let hub = Arc::new(Hub::new(
+        live_config.voxel_size_m,
+        live_config.sector_size_m(),
+        occlude_serve::protocol::DEFAULT_MAX_SECTOR_MESSAGE,
+    ));
+    let config = ServerConfig { bind: a.bind, token: a.token.clone(), files };
+    let mut server = Server::start(config, hub.clone())?;
+    let addr = server.local_addr();
+    let query = if a.token.is_some() { "?token=<token>" } else { "" };
+    println!("occlude serve: http://{addr}/{query}  (WebSocket at ws://{addr}/ws)");
+    let stop = Arc::new(AtomicBool::new(false));
+    let engine = live::spawn_room(hub.clone(), live_config, stop.clone());
+    let t0 = std::time::Instant::now();
+    let mut reported = false;
+    loop {
+        std::thread::sleep(std::time::Duration::from_millis(100));
+        if engine.is_finished() && !reported {
+            reported = true;
+            let s = hub.stats();
+            println!(
+                "occlude serve: walk-through done, {} sectors, {} triangles (still serving)",
+                s.sectors, s.triangles
+            );
+        }
+        if a.exit_after.is_some_and(|s| t0.elapsed().as_secs_f64() >= s) {
+            break;
+        }
+    }
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    hub.close();
+    server.stop();
+    match engine.join() {
+        Ok(r) => r.context("engine")?,
+        Err(_) => anyhow::bail!("the engine thread panicked"),
+    }
+    Ok(())
+}
