@@ -8,6 +8,7 @@ mod plot;
 mod preview;
 mod realtime;
 mod reconstruct;
+mod render;
 mod report;
 mod serve;
 mod simulate;
@@ -40,6 +41,9 @@ enum Command {
     Bench(bench::BenchArgs),
     /// Stream the live room reconstruction to a browser viewer over WebSocket.
     Serve(serve::ServeArgs),
+    /// AR occlusion: scan the room, render holograms hidden by the reconstruction (optical
+    /// and video see-through, masks, debug views) and measure occlusion correctness.
+    Render(render::RenderArgs),
 }
 
 fn main() {
@@ -51,6 +55,7 @@ fn main() {
         Command::Eval(a) => simulate::eval(a),
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Render(a) => render::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");

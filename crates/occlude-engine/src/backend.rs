@@ -45,8 +45,32 @@ pub struct BackendMemory {
     pub live_voxel_bytes: usize,
     /// Of `host_bytes`, bookkeeping (hash maps, sector index, slot lists).
     pub overhead_bytes: usize,
-    /// Device (GPU) memory.
+    /// Device (GPU) memory: every buffer the backend holds.
     pub device_bytes: usize,
+    /// Of `device_bytes`, what live data occupies (voxels of live bricks plus sector mesh
+    /// buffers in use); the GPU budget is enforced on this figure, since pools keep their
+    /// capacity.
+    pub device_live_bytes: usize,
+}
+
+/// One sector to mesh: its level of detail and the levels of its 26 neighbours.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct MeshJob {
+    /// The sector.
+    pub key: SectorKey,
+    /// Level of detail: cells of `2^lod` voxels (0 = full resolution).
+    pub lod: u8,
+    /// Levels of the 3×3×3 block of sectors around `key` (index
+    /// `(dx+1) + 3(dy+1) + 9(dz+1)`, the centre is `lod`); [`crate::lod::ABSENT`] for
+    /// sectors without bricks. Neighbours differ from `lod` by at most one.
+    pub neighbours: [u8; 27],
+}
+
+impl MeshJob {
+    /// A job at full resolution with every neighbour at full resolution.
+    pub fn full(key: SectorKey) -> Self {
+        MeshJob { key, lod: 0, neighbours: [0; 27] }
+    }
 }
 
 /// One meshed sector.
@@ -60,6 +84,9 @@ pub struct MeshedSector {
     pub map_version: u64,
     /// The mesh (may be empty).
     pub mesh: Mesh,
+    /// Time spent on this sector, ms (one thread's time; a backend meshing a batch at
+    /// once splits the batch time).
+    pub mesh_ms: f64,
 }
 
 /// A map plus its fusion and meshing kernels. See the module docs for the contract.
@@ -80,11 +107,11 @@ pub trait FusionBackend: Send + std::fmt::Debug {
     fn sector_bricks(&self, key: SectorKey) -> usize;
     /// Version of a sector (bumped whenever a brick its mesh reads changes).
     fn sector_version(&self, key: SectorKey) -> u64;
-    /// Mesh the given sectors at the given LoDs (`(key, lod)`, unique keys) and clear
-    /// their mesh-dirty bits. Output order follows the input.
-    fn mesh_sectors(&mut self, keys: &[(SectorKey, u8)]) -> Vec<MeshedSector>;
+    /// Mesh the given sectors at their LoDs (unique keys) and clear their mesh-dirty
+    /// bits. Output order follows the input.
+    fn mesh_sectors(&mut self, jobs: &[MeshJob]) -> Result<Vec<MeshedSector>>;
     /// Copy out a sector's voxels (`None` when it holds no bricks).
-    fn read_sector(&self, key: SectorKey) -> Option<SectorVoxels>;
+    fn read_sector(&self, key: SectorKey) -> Result<Option<SectorVoxels>>;
     /// Allocate and fill a sector's bricks (the sector must hold none).
     fn write_sector(&mut self, data: &SectorVoxels) -> Result<()>;
     /// Free a sector's bricks; returns whether it held any.
@@ -102,17 +129,30 @@ pub trait FusionBackend: Send + std::fmt::Debug {
 pub trait CpuSectorMesher: Send + Sync + std::fmt::Debug {
     /// Mesh sector `key` at level of detail `lod`, ignoring voxels under `min_weight`.
     fn mesh_sector(&self, map: &TsdfMap, key: SectorKey, lod: u8, min_weight: f32) -> Mesh;
+    /// Mesh a job (a sector, its level and its neighbours' levels, for crack-free LoD
+    /// borders). The default ignores the neighbours and calls [`Self::mesh_sector`].
+    fn mesh_job(&self, map: &TsdfMap, job: &MeshJob, min_weight: f32) -> Mesh {
+        self.mesh_sector(map, job.key, job.lod, min_weight)
+    }
 }
 
-/// The built-in CPU mesher: seamless marching cubes from `occlude_core::mesh`
-/// (full resolution; the engine asks for LoD 0 only, see the crate docs).
+/// The built-in CPU mesher: seamless marching cubes from `occlude_core::mesh` at full
+/// resolution, and the crack-free LoD mesher of [`crate::lod`] at coarser levels.
 #[derive(Copy, Clone, Debug, Default)]
 pub struct MarchingCubes;
 
 impl CpuSectorMesher for MarchingCubes {
     fn mesh_sector(&self, map: &TsdfMap, key: SectorKey, lod: u8, min_weight: f32) -> Mesh {
-        let _ = lod;
-        occlude_core::mesh::mesh_sector(map, key, min_weight)
+        let mut n = [lod; 27];
+        n[13] = lod;
+        self.mesh_job(map, &MeshJob { key, lod, neighbours: n }, min_weight)
+    }
+    fn mesh_job(&self, map: &TsdfMap, job: &MeshJob, min_weight: f32) -> Mesh {
+        if job.lod == 0 {
+            occlude_core::mesh::mesh_sector(map, job.key, min_weight)
+        } else {
+            crate::lod::mesh_sector_lod(map, job, min_weight)
+        }
     }
 }
 
@@ -172,30 +212,36 @@ impl FusionBackend for CpuBackend {
     fn sector_version(&self, key: SectorKey) -> u64 {
         self.map.sector(key).map_or(0, |s| s.version)
     }
-    fn mesh_sectors(&mut self, keys: &[(SectorKey, u8)]) -> Vec<MeshedSector> {
+    fn mesh_sectors(&mut self, jobs: &[MeshJob]) -> Result<Vec<MeshedSector>> {
         // The engine is the only consumer of this map: clear every bit so that empty
         // sector bookkeeping is dropped.
-        for &(k, _) in keys {
+        for j in jobs {
             for c in [Consumer::Mesh, Consumer::Stream, Consumer::Persist] {
-                self.map.clear_dirty(k, c);
+                self.map.clear_dirty(j.key, c);
             }
         }
         let map = &self.map;
         let mesher = &*self.mesher;
         let min_w = self.min_weight;
-        keys.par_iter()
-            .map(|&(key, lod)| MeshedSector {
-                key,
-                lod,
-                map_version: map.sector(key).map_or(0, |s| s.version),
-                mesh: mesher.mesh_sector(map, key, lod, min_w),
+        Ok(jobs
+            .par_iter()
+            .map(|j| {
+                let t = std::time::Instant::now();
+                let mesh = mesher.mesh_job(map, j, min_w);
+                MeshedSector {
+                    key: j.key,
+                    lod: j.lod,
+                    map_version: map.sector(j.key).map_or(0, |s| s.version),
+                    mesh,
+                    mesh_ms: t.elapsed().as_secs_f64() * 1e3,
+                }
             })
-            .collect()
+            .collect())
     }
-    fn read_sector(&self, key: SectorKey) -> Option<SectorVoxels> {
-        let sec = self.map.sector(key)?;
+    fn read_sector(&self, key: SectorKey) -> Result<Option<SectorVoxels>> {
+        let Some(sec) = self.map.sector(key) else { return Ok(None) };
         if sec.bricks.is_empty() {
-            return None;
+            return Ok(None);
         }
         let mut slots: Vec<(BrickKey, u32)> = sec.bricks.iter().map(|&s| (self.map.pool.keys[s as usize], s)).collect();
         slots.sort_unstable();
@@ -203,28 +249,10 @@ impl FusionBackend for CpuBackend {
         for &(_, s) in &slots {
             voxels.extend_from_slice(self.map.pool.brick(s));
         }
-        Some(SectorVoxels { key, bricks: slots.into_iter().map(|(k, _)| k).collect(), voxels })
+        Ok(Some(SectorVoxels { key, bricks: slots.into_iter().map(|(k, _)| k).collect(), voxels }))
     }
     fn write_sector(&mut self, data: &SectorVoxels) -> Result<()> {
-        if data.voxels.len() != data.bricks.len() * BRICK_VOXELS {
-            return Err(EngineError::Format {
-                what: format!("sector {:?}", data.key.0.to_array()),
-                reason: format!("{} voxel words for {} bricks", data.voxels.len(), data.bricks.len()),
-            });
-        }
-        let n = self.map.config().sector_bricks;
-        if let Some(b) = data.bricks.iter().find(|b| b.sector(n) != data.key) {
-            return Err(EngineError::Format {
-                what: format!("sector {:?}", data.key.0.to_array()),
-                reason: format!("brick {:?} lies outside the sector", b.0.to_array()),
-            });
-        }
-        if self.sector_bricks(data.key) != 0 {
-            return Err(EngineError::Backend {
-                backend: "cpu",
-                message: format!("write_sector: sector {:?} is already resident", data.key.0.to_array()),
-            });
-        }
+        check_sector_data(data, self.map.config().sector_bricks, "cpu", self.sector_bricks(data.key))?;
         for (i, &bk) in data.bricks.iter().enumerate() {
             let (slot, _) = self.map.allocate(bk);
             self.map.pool.brick_mut(slot).copy_from_slice(&data.voxels[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS]);
@@ -255,6 +283,7 @@ impl FusionBackend for CpuBackend {
             live_voxel_bytes: m.live_voxels_bytes,
             overhead_bytes: m.overhead_bytes,
             device_bytes: 0,
+            device_live_bytes: 0,
         }
     }
     fn reserve_voxel_bytes(&mut self, bytes: usize) {
@@ -264,4 +293,32 @@ impl FusionBackend for CpuBackend {
             v.reserve_exact(words - v.len());
         }
     }
+}
+
+/// Validate a sector to be written: word count, bricks inside the sector, not resident.
+pub(crate) fn check_sector_data(
+    data: &SectorVoxels,
+    sector_bricks: i32,
+    backend: &'static str,
+    resident: usize,
+) -> Result<()> {
+    if data.voxels.len() != data.bricks.len() * BRICK_VOXELS {
+        return Err(EngineError::Format {
+            what: format!("sector {:?}", data.key.0.to_array()),
+            reason: format!("{} voxel words for {} bricks", data.voxels.len(), data.bricks.len()),
+        });
+    }
+    if let Some(b) = data.bricks.iter().find(|b| b.sector(sector_bricks) != data.key) {
+        return Err(EngineError::Format {
+            what: format!("sector {:?}", data.key.0.to_array()),
+            reason: format!("brick {:?} lies outside the sector", b.0.to_array()),
+        });
+    }
+    if resident != 0 {
+        return Err(EngineError::Backend {
+            backend,
+            message: format!("write_sector: sector {:?} is already resident", data.key.0.to_array()),
+        });
+    }
+    Ok(())
 }

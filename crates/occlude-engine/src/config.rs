@@ -44,9 +44,14 @@ pub struct EngineConfig {
     /// Hard budget for engine-held RAM (map voxels incl. free pool slots, map
     /// bookkeeping, meshes, compressed cache); bytes. Default 1 GiB.
     pub ram_budget_bytes: usize,
-    /// Budget for device memory (GPU backends); bytes. Default 1 GiB. The CPU backend
-    /// holds none.
+    /// Budget for device memory (GPU backends), enforced on live device bytes (voxels of
+    /// live bricks plus sector mesh buffers in use); bytes. Default 1 GiB. The CPU
+    /// backend holds none.
     pub gpu_budget_bytes: usize,
+    /// Level of detail by distance (see [`crate::lod`]). Default `None`: every sector is
+    /// meshed at full resolution.
+    #[serde(default)]
+    pub lod: Option<crate::lod::LodConfig>,
     /// Compressed (RAM tier) sectors above this many bytes spill to the disk store,
     /// oldest first; bytes. Default 64 MiB. Counted inside `ram_budget_bytes`.
     pub ram_cache_bytes: usize,
@@ -77,6 +82,7 @@ impl Default for EngineConfig {
             near_range_m: 3.0,
             ram_budget_bytes: 1 << 30,
             gpu_budget_bytes: 1 << 30,
+            lod: None,
             ram_cache_bytes: 64 << 20,
             store_path: None,
             max_residency_moves_per_tick: 16,
@@ -119,6 +125,9 @@ impl EngineConfig {
         }
         if !(0.0..0.9).contains(&self.budget_margin) {
             return bad(format!("budget_margin must be in [0, 0.9), got {}", self.budget_margin));
+        }
+        if let Some(l) = &self.lod {
+            l.validate().map_err(EngineError::InvalidConfig)?;
         }
         if self.ram_cache_bytes > self.ram_budget_bytes {
             return bad(format!(

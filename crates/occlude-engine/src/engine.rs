@@ -2,11 +2,12 @@
 //! budgets, re-meshes dirty sectors by priority under the frame budget and moves sectors
 //! between the backend (GPU or RAM), a compressed RAM tier and the disk store.
 
-use crate::backend::{CpuBackend, FusionBackend, SectorVoxels};
+use crate::backend::{CpuBackend, FusionBackend, MeshJob, SectorVoxels};
 use crate::codec;
 use crate::config::{BackPressure, EngineConfig};
 use crate::error::{EngineError, Result};
 use crate::events::{MeshEvent, MeshEventKind};
+use crate::lod::{nbr_index, ABSENT};
 use crate::passes::{PassContext, PostMeshPass};
 use crate::scheduler::{CostModel, Priority};
 use crate::store::SectorStore;
@@ -112,8 +113,13 @@ pub struct LodStats {
     pub sectors: usize,
     /// Triangles currently held at this level.
     pub triangles: usize,
-    /// Meshing wall time spent on this level in the tick, ms (batch time split by bricks).
+    /// Meshing wall time spent on this level in the tick, ms (each batch's wall time
+    /// split in proportion to the measured per-sector times).
     pub mesh_ms: f64,
+    /// Sectors meshed at this level in the tick.
+    pub meshed: usize,
+    /// Triangles produced at this level in the tick.
+    pub triangles_meshed: usize,
 }
 
 /// What one tick did.
@@ -165,6 +171,8 @@ pub struct TickReport {
     /// True when the RAM budget could not be met without evicting sectors in view
     /// (they are kept; the frame never fails).
     pub over_ram_budget: bool,
+    /// Same for the GPU budget (live device bytes; GPU backends only).
+    pub over_gpu_budget: bool,
     /// Mesh events produced.
     pub events: usize,
     /// Memory after the tick.
@@ -236,6 +244,14 @@ pub struct Engine {
     tick_ms: Vec<f64>,
     fuse_ms_per_frame: f64,
     last_fused: BTreeMap<u32, u64>,
+    /// Level each resident sector asks for from its distance (with hysteresis).
+    lod_desired: FxHashMap<SectorKey, u8>,
+    /// Level each resident sector is meshed at (balanced: neighbours differ by ≤ 1).
+    lod_level: FxHashMap<SectorKey, u8>,
+    /// Backend fallback reason, when a GPU engine was asked for and the CPU one runs.
+    fallback_reason: Option<String>,
+    /// Errors from places without a report at hand (eviction readback), for the next report.
+    deferred_errors: Vec<String>,
 }
 
 impl Engine {
@@ -276,7 +292,117 @@ impl Engine {
             tick_ms: Vec::new(),
             fuse_ms_per_frame: 0.0,
             last_fused: BTreeMap::new(),
+            lod_desired: FxHashMap::default(),
+            lod_level: FxHashMap::default(),
+            fallback_reason: None,
+            deferred_errors: Vec::new(),
         })
+    }
+
+    /// An engine over the GPU backend (wgpu), or over the CPU backend when no adapter
+    /// can be used or the config needs a feature the GPU kernels lack; the reason for a
+    /// fallback is printed once, returned, and kept ([`Self::fallback_reason`]). Config
+    /// errors are returned, never hidden behind a fallback.
+    pub fn gpu(config: EngineConfig, device: &occlude_gpu::DeviceConfig) -> Result<(Self, Option<String>)> {
+        use occlude_gpu::GpuError;
+        config.validate()?;
+        match occlude_gpu::GpuReconstruction::new(config.map, config.fusion, device) {
+            Ok(g) => {
+                let backend = crate::gpu_backend::GpuBackend::new(g);
+                Ok((Self::new(config, Box::new(backend))?, None))
+            }
+            Err(e @ (GpuError::NoAdapter(_) | GpuError::Device(_) | GpuError::Unsupported(_))) => {
+                let reason = e.to_string();
+                eprintln!("occlude-engine: falling back to the CPU backend: {reason}");
+                let mut eng = Self::cpu(config)?;
+                eng.fallback_reason = Some(reason.clone());
+                Ok((eng, Some(reason)))
+            }
+            Err(GpuError::Core(c)) => Err(c.into()),
+            Err(e) => Err(EngineError::Backend { backend: "gpu", message: e.to_string() }),
+        }
+    }
+
+    /// Why a GPU engine runs on the CPU backend (`None`: it does not, or none was asked).
+    pub fn fallback_reason(&self) -> Option<&str> {
+        self.fallback_reason.as_deref()
+    }
+
+    /// Level of detail a sector is (or will be) meshed at.
+    pub fn sector_lod(&self, key: SectorKey) -> u8 {
+        self.lod_level.get(&key).copied().unwrap_or(0)
+    }
+
+    /// The mesh job of a sector under the current levels.
+    fn job(&self, key: SectorKey) -> MeshJob {
+        let lod = self.sector_lod(key);
+        let mut neighbours = [ABSENT; 27];
+        for dz in -1..=1 {
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let d = glam::IVec3::new(dx, dy, dz);
+                    let k = SectorKey(key.0 + d);
+                    if d == glam::IVec3::ZERO {
+                        neighbours[nbr_index(d)] = lod;
+                    } else if self.backend.sector_bricks(k) > 0 {
+                        neighbours[nbr_index(d)] = self.sector_lod(k);
+                    }
+                }
+            }
+        }
+        MeshJob { key, lod, neighbours }
+    }
+
+    /// Pick every resident sector's level from its distance to the nearest camera
+    /// (hysteresis), balance levels, and queue the sectors whose mesh depends on a
+    /// level that changed (the sector itself and coarser neighbours, whose transition
+    /// cells face it). Sectors that appeared or left count as level changes.
+    fn update_lods(&mut self) {
+        let Some(cfg) = self.config.lod else { return };
+        let anchors = self.anchors();
+        let keys = self.backend.sector_keys();
+        let mut desired: FxHashMap<SectorKey, u8> = FxHashMap::default();
+        for &k in &keys {
+            let prev = self.lod_desired.get(&k).copied();
+            let l = if anchors.is_empty() {
+                prev.unwrap_or(0)
+            } else {
+                cfg.next_level(prev, Self::nearest_anchor_m(&anchors, &self.sector_box(k)))
+            };
+            desired.insert(k, l);
+        }
+        let level = crate::lod::balance(&desired);
+        let mut changed: Vec<(SectorKey, u8, u8)> = Vec::new();
+        for (&k, &l) in &level {
+            let old = self.lod_level.get(&k).copied().unwrap_or(ABSENT);
+            if old != l {
+                changed.push((k, old, l));
+            }
+        }
+        for (&k, &old) in &self.lod_level {
+            if !level.contains_key(&k) {
+                changed.push((k, old, ABSENT));
+            }
+        }
+        self.lod_desired = desired;
+        self.lod_level = level;
+        let tick = self.tick;
+        for (k, old, new) in changed {
+            if old != ABSENT && new != ABSENT {
+                self.pending.entry(k).or_insert(tick);
+            }
+            let finer = old.min(new);
+            for dz in -1..=1 {
+                for dy in -1..=1 {
+                    for dx in -1..=1 {
+                        let n = SectorKey(k.0 + glam::IVec3::new(dx, dy, dz));
+                        if n != k && self.lod_level.get(&n).is_some_and(|&ln| ln > finer) {
+                            self.pending.entry(n).or_insert(tick);
+                        }
+                    }
+                }
+            }
+        }
     }
 
     /// An engine over the CPU backend.
@@ -476,6 +602,7 @@ impl Engine {
         for k in self.backend.dirty_sectors() {
             self.pending.entry(k).or_insert(tick_now);
         }
+        self.update_lods();
 
         // 2. Hard RAM budget.
         let tb = Instant::now();
@@ -499,6 +626,7 @@ impl Engine {
         r.memory = self.memory();
         r.lod = self.lod_stats(r.lod);
         r.events = self.events.len() - events_before;
+        r.errors.append(&mut self.deferred_errors);
         r.total_ms = elapsed(&t0);
         self.tick_ms.push(r.total_ms);
         r
@@ -509,6 +637,7 @@ impl Engine {
             s.sectors = 0;
             s.triangles = 0;
         }
+        // (mesh_ms, meshed, triangles_meshed were filled while meshing.)
         for st in self.sectors.values() {
             if let Some(m) = &st.mesh {
                 let i = (st.lod as usize).min(2);
@@ -603,7 +732,14 @@ impl Engine {
 
     /// Move a resident sector to the RAM tier (and its mesh out of the engine).
     fn evict(&mut self, key: SectorKey) -> bool {
-        let Some(data) = self.backend.read_sector(key) else { return false };
+        let data = match self.backend.read_sector(key) {
+            Ok(Some(d)) => d,
+            Ok(None) => return false,
+            Err(e) => {
+                self.deferred_errors.push(format!("evicting sector {:?}: {e}", key.0.to_array()));
+                return false;
+            }
+        };
         let blob = codec::encode(&data);
         let crc = codec::stored_crc(&blob).unwrap_or_default();
         self.backend.remove_sector(key);
@@ -723,6 +859,9 @@ impl Engine {
     /// budget. Sectors in some camera's view are never evicted for the budget.
     fn enforce_ram_budget(&mut self, r: &mut TickReport) {
         let budget = self.config.ram_budget_bytes;
+        if self.backend.memory().device_live_bytes > self.config.gpu_budget_bytes {
+            self.enforce_gpu_budget(r);
+        }
         if self.accounted_ram() <= budget {
             return;
         }
@@ -769,6 +908,34 @@ impl Engine {
         r.over_ram_budget |= self.accounted_ram() > budget;
     }
 
+    /// Evict sectors (farthest first, never one in view) while the backend's live device
+    /// bytes exceed the GPU budget, down to 90 % of it.
+    fn enforce_gpu_budget(&mut self, r: &mut TickReport) {
+        let target = self.config.gpu_budget_bytes / 10 * 9;
+        let anchors = self.anchors();
+        let frusta: Vec<_> = self.cameras.values().map(|c| c.frustum()).collect();
+        let mut cand: Vec<(f32, SectorKey)> = self
+            .backend
+            .sector_keys()
+            .into_iter()
+            .filter_map(|k| {
+                let b = self.sector_box(k);
+                (!frusta.iter().any(|f| f.intersects(&b))).then(|| (Self::nearest_anchor_m(&anchors, &b), k))
+            })
+            .collect();
+        cand.sort_unstable_by(|a, b| b.0.total_cmp(&a.0).then(a.1.cmp(&b.1)));
+        for (_, k) in cand {
+            if self.backend.memory().device_live_bytes <= target {
+                break;
+            }
+            if self.evict(k) {
+                r.evicted += 1;
+                r.evicted_for_budget += 1;
+            }
+        }
+        r.over_gpu_budget |= self.backend.memory().device_live_bytes > self.config.gpu_budget_bytes;
+    }
+
     /// Priority of a dirty sector.
     fn priority(&self, key: SectorKey, since: u64, anchors: &[Vec3], frusta: &[crate::view::Frustum]) -> Priority {
         let b = self.sector_box(key);
@@ -806,19 +973,29 @@ impl Engine {
         }
         // Dirty sectors without bricks (emptied ones, or neighbours a border change
         // touched) cost nothing: settle them first, outside the budget.
-        let empty: Vec<(SectorKey, u8)> = {
+        let empty: Vec<MeshJob> = {
             let mut v: Vec<SectorKey> =
                 self.pending.keys().copied().filter(|&k| self.backend.sector_bricks(k) == 0).collect();
             v.sort_unstable();
-            v.into_iter().map(|k| (k, 0)).collect()
+            v.into_iter().map(|k| self.job(k)).collect()
         };
         if !empty.is_empty() {
-            for (k, _) in &empty {
-                self.pending.remove(k);
+            for j in &empty {
+                self.pending.remove(&j.key);
             }
-            for m in self.backend.mesh_sectors(&empty) {
-                if self.sectors.get(&m.key).is_some_and(|s| s.mesh.is_some()) {
-                    self.publish(m.key, m.lod, m.map_version, m.mesh);
+            match self.backend.mesh_sectors(&empty) {
+                Ok(meshed) => {
+                    for m in meshed {
+                        if self.sectors.get(&m.key).is_some_and(|s| s.mesh.is_some()) {
+                            self.publish(m.key, m.lod, m.map_version, m.mesh);
+                        }
+                    }
+                }
+                Err(e) => {
+                    r.errors.push(format!("meshing: {e}"));
+                    for j in &empty {
+                        self.pending.insert(j.key, self.tick);
+                    }
                 }
             }
         }
@@ -873,11 +1050,21 @@ impl Engine {
             }
             let pred = self.cost.predict_batch(bricks_sum, bricks_max, threads);
             let tb = Instant::now();
-            let keys: Vec<(SectorKey, u8)> = batch.iter().map(|&(k, l, _)| (k, l)).collect();
-            for (k, _) in &keys {
-                self.pending.remove(k);
+            let keys: Vec<MeshJob> = batch.iter().map(|&(k, _, _)| self.job(k)).collect();
+            for j in &keys {
+                self.pending.remove(&j.key);
             }
-            let meshed = self.backend.mesh_sectors(&keys);
+            let meshed = match self.backend.mesh_sectors(&keys) {
+                Ok(m) => m,
+                Err(e) => {
+                    r.errors.push(format!("meshing: {e}"));
+                    for j in &keys {
+                        self.pending.insert(j.key, self.tick);
+                    }
+                    break;
+                }
+            };
+            let sector_ms: f64 = meshed.iter().map(|m| m.mesh_ms).sum();
             let meshed = self.run_passes(meshed);
             let ms = tb.elapsed().as_secs_f64() * 1e3;
             self.cost.observe(ms, bricks_sum, bricks_max, threads);
@@ -888,11 +1075,15 @@ impl Engine {
             for m in meshed {
                 r.triangles_meshed += m.mesh.triangle_count();
                 let lvl = (m.lod as usize).min(2);
-                r.lod[lvl].mesh_ms += if bricks_sum > 0 {
+                r.lod[lvl].mesh_ms += if sector_ms > 0.0 {
+                    ms * m.mesh_ms / sector_ms
+                } else if bricks_sum > 0 {
                     ms * self.backend.sector_bricks(m.key) as f64 / bricks_sum as f64
                 } else {
                     0.0
                 };
+                r.lod[lvl].meshed += 1;
+                r.lod[lvl].triangles_meshed += m.mesh.triangle_count();
                 self.publish(m.key, m.lod, m.map_version, m.mesh);
             }
             self.totals.sectors_meshed += keys.len() as u64;
@@ -1111,7 +1302,7 @@ impl Engine {
 
     /// Voxels of any sector, wherever it lives (decoded and CRC-checked when cold).
     pub fn sector_voxels(&self, key: SectorKey) -> Result<Option<SectorVoxels>> {
-        if let Some(d) = self.backend.read_sector(key) {
+        if let Some(d) = self.backend.read_sector(key)? {
             return Ok(Some(d));
         }
         let Some(c) = self.cold.get(&key) else { return Ok(None) };
@@ -1198,7 +1389,7 @@ impl Engine {
     pub(crate) fn encoded_sectors(&self) -> Result<Vec<EncodedSector>> {
         let mut out = Vec::new();
         for k in self.all_sectors() {
-            if let Some(d) = self.backend.read_sector(k) {
+            if let Some(d) = self.backend.read_sector(k)? {
                 let rev = self.sectors.get(&k).map_or(0, |s| s.revision);
                 out.push((k, rev, Arc::new(codec::encode(&d))));
             } else if let Some(c) = self.cold.get(&k) {

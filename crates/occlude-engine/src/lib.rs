@@ -11,8 +11,11 @@
 //! - [`Engine::save`] / [`Engine::load`]: versioned, checksummed, atomic map files.
 //! - [`PostMeshPass`]: user stages after meshing ([`passes::QuantizeSimplify`] ships).
 //!
-//! Level of detail: the engine meshes every sector at full resolution (LoD 0); the
-//! event and report fields for LoD are in place, the downsampled pyramid is not yet.
+//! - Backends: [`Engine::cpu`], or [`Engine::gpu`] ([`GpuBackend`], wgpu) which falls
+//!   back to the CPU backend with the reason when no adapter can be used.
+//! - Level of detail ([`lod`], opt-in through `EngineConfig::lod`): three levels (cells
+//!   of 1, 2 and 4 voxels) meshed from a downsampled TSDF pyramid, crack-free across
+//!   level borders, chosen by camera distance with hysteresis.
 
 pub mod backend;
 pub mod codec;
@@ -20,6 +23,8 @@ pub mod config;
 pub mod engine;
 pub mod error;
 pub mod events;
+pub mod gpu_backend;
+pub mod lod;
 pub mod passes;
 pub mod persist;
 pub mod scheduler;
@@ -27,12 +32,15 @@ pub mod store;
 pub mod view;
 
 pub use backend::{
-    BackendMemory, CpuBackend, CpuSectorMesher, FusionBackend, MarchingCubes, MeshedSector, SectorVoxels,
+    BackendMemory, CpuBackend, CpuSectorMesher, FusionBackend, MarchingCubes, MeshJob, MeshedSector, SectorVoxels,
 };
 pub use config::{BackPressure, EngineConfig};
 pub use engine::{DrawItem, Engine, EngineMemory, EngineTotals, LodStats, TickReport};
 pub use error::{EngineError, Result};
 pub use events::{MeshEvent, MeshEventKind};
+pub use gpu_backend::GpuBackend;
+pub use lod::{LodConfig, Pyramid};
+pub use occlude_gpu::DeviceConfig;
 pub use passes::{PassContext, PostMeshPass, QuantizeSimplify};
 pub use persist::{MapFileHeader, SaveReport, FORMAT_VERSION};
 pub use scheduler::{CostModel, Priority};

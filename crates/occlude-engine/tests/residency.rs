@@ -42,7 +42,7 @@ fn evict_to_ram_and_disk_then_restore_is_bit_exact() {
     }
     assert!(e.cold_sectors().is_empty());
     for (k, b) in keys.iter().zip(&before) {
-        assert_eq!(&e.backend().read_sector(*k).unwrap(), b, "sector {k:?} differs after restore");
+        assert_eq!(&e.backend().read_sector(*k).unwrap().unwrap(), b, "sector {k:?} differs after restore");
     }
     assert_eq!(e.content_digest().unwrap(), digest);
     assert_eq!(e.totals().restored_verified, keys.len() as u64);

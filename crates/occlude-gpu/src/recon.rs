@@ -818,6 +818,24 @@ impl GpuReconstruction {
     pub fn update_mesh(&mut self) -> Result<MeshUpdate, GpuError> {
         let t0 = Instant::now();
         let dirty = self.map.take_dirty(Consumer::Mesh);
+        self.mesh_list(dirty, t0)
+    }
+
+    /// Re-mesh exactly the given sectors (a scheduler's pick), clearing their mesh dirty
+    /// bits; other dirty sectors stay dirty. Same kernels and publishing as
+    /// [`Self::update_mesh`].
+    pub fn update_mesh_sectors(&mut self, keys: &[SectorKey]) -> Result<MeshUpdate, GpuError> {
+        let t0 = Instant::now();
+        let mut keys = keys.to_vec();
+        keys.sort_unstable();
+        keys.dedup();
+        for &k in &keys {
+            self.map.clear_dirty(k, Consumer::Mesh);
+        }
+        self.mesh_list(keys, t0)
+    }
+
+    fn mesh_list(&mut self, dirty: Vec<SectorKey>, t0: Instant) -> Result<MeshUpdate, GpuError> {
         let mut up = MeshUpdate::default();
         if dirty.is_empty() {
             up.ms = t0.elapsed().as_secs_f64() * 1e3;
@@ -1078,6 +1096,13 @@ impl GpuReconstruction {
     /// sector order.
     pub fn sector_meshes(&mut self) -> Result<Vec<(SectorKey, Mesh)>, GpuError> {
         let keys = self.sector_keys();
+        self.sector_meshes_of(&keys)
+    }
+
+    /// Read back the published meshes of the given sectors (one batched copy and map),
+    /// unwelded, in the given order; sectors without a published mesh are left out.
+    pub fn sector_meshes_of(&mut self, keys: &[SectorKey]) -> Result<Vec<(SectorKey, Mesh)>, GpuError> {
+        let keys: Vec<SectorKey> = keys.iter().copied().filter(|k| self.sectors.contains_key(k)).collect();
         let vbytes = |t: u32| t as u64 * 3 * size_of::<GpuVertex>() as u64;
         let total: u64 = keys.iter().map(|k| vbytes(self.sectors[k].tris)).sum();
         if total == 0 {
@@ -1136,6 +1161,100 @@ impl GpuReconstruction {
         let mut bytes = Vec::new();
         read_mapped(&self.ctx.device, &rb.buf, n, &mut bytes)?;
         Ok(bytemuck::cast_slice(&bytes).to_vec())
+    }
+
+    /// Read the voxel words of the given allocated bricks back from the GPU pool:
+    /// `keys.len() × 512` words in key order (one batched copy into a temporary buffer).
+    /// Unallocated keys are an error.
+    pub fn read_bricks(&self, keys: &[BrickKey]) -> Result<Vec<u32>, GpuError> {
+        let n = keys.len() as u64 * SLOT_BYTES;
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let d = &self.ctx.device;
+        let rb = make(d, "occlude brick readback", n, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
+        let mut enc = d.create_command_encoder(&Default::default());
+        for (i, &k) in keys.iter().enumerate() {
+            let slot = self
+                .map
+                .slot(k)
+                .ok_or_else(|| GpuError::Readback(format!("brick {:?} is not allocated", k.0.to_array())))?;
+            enc.copy_buffer_to_buffer(
+                &self.bufs.voxels,
+                slot as u64 * SLOT_BYTES,
+                &rb,
+                i as u64 * SLOT_BYTES,
+                SLOT_BYTES,
+            );
+        }
+        self.ctx.queue.submit([enc.finish()]);
+        let mut bytes = Vec::new();
+        read_mapped(d, &rb, n, &mut bytes)?;
+        Ok(bytemuck::cast_slice(&bytes).to_vec())
+    }
+
+    /// Copy the given bricks' GPU voxels into the CPU map's pool (so CPU consumers can
+    /// read just those bricks; cheaper than [`Self::sync_voxels_to_map`]).
+    pub fn sync_bricks_to_map(&mut self, keys: &[BrickKey]) -> Result<(), GpuError> {
+        let keys: Vec<BrickKey> = keys.iter().copied().filter(|&k| self.map.slot(k).is_some()).collect();
+        let v = self.read_bricks(&keys)?;
+        for (i, k) in keys.iter().enumerate() {
+            if let Some(slot) = self.map.slot(*k) {
+                self.map.pool.brick_mut(slot).copy_from_slice(&v[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS]);
+            }
+        }
+        Ok(())
+    }
+
+    /// Allocate bricks and upload their voxel words (`keys.len() × 512`, key order) into
+    /// the GPU pool, bit-exactly (residency restore). Each brick is marked changed.
+    pub fn write_bricks(&mut self, keys: &[BrickKey], voxels: &[u32]) -> Result<(), GpuError> {
+        if voxels.len() != keys.len() * BRICK_VOXELS {
+            return Err(GpuError::Unsupported(format!(
+                "write_bricks: {} voxel words for {} bricks",
+                voxels.len(),
+                keys.len()
+            )));
+        }
+        let slots: Vec<u32> = keys.iter().map(|&k| self.map.allocate(k).0).collect();
+        self.ensure_slots(self.map.pool.capacity())?;
+        for (i, (&k, &slot)) in keys.iter().zip(&slots).enumerate() {
+            let words = &voxels[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS];
+            // The CPU mirror gets the words too (cheap, and keeps it meaningful).
+            self.map.pool.brick_mut(slot).copy_from_slice(words);
+            self.gpu_keys[slot as usize] = Some(k);
+            let q = &self.ctx.queue;
+            q.write_buffer(&self.bufs.slot_keys, slot as u64 * 16, bytemuck::cast_slice(&[k.0.x, k.0.y, k.0.z, 0]));
+            q.write_buffer(&self.bufs.voxels, slot as u64 * SLOT_BYTES, bytemuck::cast_slice(words));
+            self.map.mark_changed(k);
+        }
+        Ok(())
+    }
+
+    /// Free bricks (residency eviction): their slots return to the pool and will be
+    /// cleared on reuse. Returns how many were allocated.
+    pub fn remove_bricks(&mut self, keys: &[BrickKey]) -> usize {
+        let mut n = 0;
+        for &k in keys {
+            if let Some(slot) = self.map.slot(k) {
+                self.gpu_keys[slot as usize] = None;
+                self.map.remove(k);
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// Drop a sector's published GPU mesh (its buffers go back to the pool); returns
+    /// whether it had one.
+    pub fn release_sector_mesh(&mut self, key: SectorKey) -> bool {
+        match self.sectors.remove(&key) {
+            Some(s) => {
+                self.pool.give(s.entry);
+                true
+            }
+            None => false,
+        }
     }
 
     /// Copy the GPU voxels into the CPU map (for persistence, the CPU mesher, tests).

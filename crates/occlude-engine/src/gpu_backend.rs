@@ -1,0 +1,200 @@
+//! The GPU implementation of [`FusionBackend`] over `occlude_gpu::GpuReconstruction`.
+//!
+//! - Fusion and full-resolution meshing run in the WGSL kernels; the map's brick keys,
+//!   slots and dirty bits stay on the CPU (the reconstruction's authoritative map).
+//! - Meshes are read back per batch (one copy and map) and welded per sector, so the
+//!   engine publishes the same indexed meshes as on the CPU backend.
+//! - Coarser levels of detail are meshed on the CPU by [`crate::lod`] from a readback of
+//!   just the bricks the sector's mesh reads (the sector and a one-brick ring).
+//! - Residency: `read_sector` reads a sector's bricks back from the GPU pool,
+//!   `write_sector` uploads them into fresh slots, `remove_sector` frees the slots and
+//!   the sector's GPU mesh buffers. Both directions are bit-exact.
+
+use crate::backend::{check_sector_data, BackendMemory, FusionBackend, MeshJob, MeshedSector, SectorVoxels};
+use crate::error::{EngineError, Result};
+use glam::IVec3;
+use occlude_core::keys::{BrickKey, SectorKey, BRICK_VOXELS};
+use occlude_core::{Consumer, DepthFrame, IntegrateStats, Mesh, PointCloud};
+use occlude_gpu::{GpuError, GpuReconstruction};
+use rayon::prelude::*;
+use std::time::Instant;
+
+fn gpu_err(e: GpuError) -> EngineError {
+    match e {
+        GpuError::Core(c) => EngineError::Core(c),
+        e => EngineError::Backend { backend: "gpu", message: e.to_string() },
+    }
+}
+
+/// The GPU backend.
+#[derive(Debug)]
+pub struct GpuBackend {
+    recon: GpuReconstruction,
+    min_weight: f32,
+}
+
+impl GpuBackend {
+    /// Wrap an open GPU reconstruction.
+    pub fn new(recon: GpuReconstruction) -> Self {
+        let min_weight = recon.fusion_config().min_weight_for_mesh;
+        GpuBackend { recon, min_weight }
+    }
+    /// The reconstruction (adapter info, drawable sector buffers, counters).
+    pub fn recon(&self) -> &GpuReconstruction {
+        &self.recon
+    }
+
+    fn sector_brick_keys(&self, key: SectorKey) -> Vec<BrickKey> {
+        let map = &self.recon.map;
+        let mut v: Vec<BrickKey> = map
+            .sector(key)
+            .map(|s| s.bricks.iter().map(|&sl| map.pool.keys[sl as usize]).collect())
+            .unwrap_or_default();
+        v.sort_unstable();
+        v
+    }
+
+    /// Allocated bricks a sector's mesh reads: its own plus a one-brick ring.
+    fn apron_bricks(&self, key: SectorKey) -> Vec<BrickKey> {
+        let n = self.recon.map.config().sector_bricks;
+        let o = key.origin_brick(n).0;
+        let mut v = Vec::new();
+        for z in -1..=n {
+            for y in -1..=n {
+                for x in -1..=n {
+                    let k = BrickKey(o + IVec3::new(x, y, z));
+                    if self.recon.map.slot(k).is_some() {
+                        v.push(k);
+                    }
+                }
+            }
+        }
+        v
+    }
+}
+
+impl FusionBackend for GpuBackend {
+    fn name(&self) -> &'static str {
+        "gpu"
+    }
+    fn map_config(&self) -> occlude_core::MapConfig {
+        *self.recon.map.config()
+    }
+    fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats> {
+        self.recon.integrate(frame).map_err(gpu_err)
+    }
+    fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats> {
+        self.recon.integrate_points(cloud).map_err(gpu_err)
+    }
+    fn dirty_sectors(&self) -> Vec<SectorKey> {
+        self.recon.map.dirty(Consumer::Mesh)
+    }
+    fn sector_keys(&self) -> Vec<SectorKey> {
+        self.recon.map.sector_keys()
+    }
+    fn sector_bricks(&self, key: SectorKey) -> usize {
+        self.recon.map.sector(key).map_or(0, |s| s.bricks.len())
+    }
+    fn sector_version(&self, key: SectorKey) -> u64 {
+        self.recon.map.sector(key).map_or(0, |s| s.version)
+    }
+    fn mesh_sectors(&mut self, jobs: &[MeshJob]) -> Result<Vec<MeshedSector>> {
+        let versions: Vec<u64> = jobs.iter().map(|j| self.sector_version(j.key)).collect();
+        let full: Vec<SectorKey> = jobs.iter().filter(|j| j.lod == 0).map(|j| j.key).collect();
+        let coarse: Vec<&MeshJob> = jobs.iter().filter(|j| j.lod > 0).collect();
+        let mut out: rustc_hash::FxHashMap<SectorKey, (Mesh, f64)> = rustc_hash::FxHashMap::default();
+        if !full.is_empty() {
+            let t = Instant::now();
+            self.recon.update_mesh_sectors(&full).map_err(gpu_err)?;
+            let meshes = self.recon.sector_meshes_of(&full).map_err(gpu_err)?;
+            let mut meshes: Vec<(SectorKey, Mesh)> = meshes.into_par_iter().map(|(k, m)| (k, m.welded())).collect();
+            let ms = t.elapsed().as_secs_f64() * 1e3;
+            // Batch time split by bricks.
+            let total: usize = full.iter().map(|&k| self.sector_bricks(k)).sum::<usize>().max(1);
+            for k in &full {
+                let share = ms * self.sector_bricks(*k) as f64 / total as f64;
+                out.insert(*k, (Mesh::default(), share));
+            }
+            for (k, m) in meshes.drain(..) {
+                if let Some(e) = out.get_mut(&k) {
+                    e.0 = m;
+                }
+            }
+        }
+        if !coarse.is_empty() {
+            let t = Instant::now();
+            let mut need: Vec<BrickKey> = coarse.iter().flat_map(|j| self.apron_bricks(j.key)).collect();
+            need.sort_unstable();
+            need.dedup();
+            self.recon.sync_bricks_to_map(&need).map_err(gpu_err)?;
+            let sync_ms = t.elapsed().as_secs_f64() * 1e3 / coarse.len() as f64;
+            for j in &coarse {
+                // The GPU's full-resolution buffers of this sector are stale now.
+                self.recon.release_sector_mesh(j.key);
+                self.recon.map.clear_dirty(j.key, Consumer::Mesh);
+            }
+            let map = &self.recon.map;
+            let min_w = self.min_weight;
+            let meshed: Vec<(SectorKey, Mesh, f64)> = coarse
+                .par_iter()
+                .map(|j| {
+                    let t = Instant::now();
+                    let m = crate::lod::mesh_sector_lod(map, j, min_w);
+                    (j.key, m, t.elapsed().as_secs_f64() * 1e3 + sync_ms)
+                })
+                .collect();
+            for (k, m, ms) in meshed {
+                out.insert(k, (m, ms));
+            }
+        }
+        for j in jobs {
+            for c in [Consumer::Mesh, Consumer::Stream, Consumer::Persist] {
+                self.recon.map.clear_dirty(j.key, c);
+            }
+        }
+        Ok(jobs
+            .iter()
+            .zip(versions)
+            .map(|(j, v)| {
+                let (mesh, ms) = out.remove(&j.key).unwrap_or_default();
+                MeshedSector { key: j.key, lod: j.lod, map_version: v, mesh, mesh_ms: ms }
+            })
+            .collect())
+    }
+    fn read_sector(&self, key: SectorKey) -> Result<Option<SectorVoxels>> {
+        let bricks = self.sector_brick_keys(key);
+        if bricks.is_empty() {
+            return Ok(None);
+        }
+        let voxels = self.recon.read_bricks(&bricks).map_err(gpu_err)?;
+        debug_assert_eq!(voxels.len(), bricks.len() * BRICK_VOXELS);
+        Ok(Some(SectorVoxels { key, bricks, voxels }))
+    }
+    fn write_sector(&mut self, data: &SectorVoxels) -> Result<()> {
+        check_sector_data(data, self.recon.map.config().sector_bricks, "gpu", self.sector_bricks(data.key))?;
+        self.recon.write_bricks(&data.bricks, &data.voxels).map_err(gpu_err)
+    }
+    fn remove_sector(&mut self, key: SectorKey) -> bool {
+        let bricks = self.sector_brick_keys(key);
+        let removed = self.recon.remove_bricks(&bricks) > 0;
+        self.recon.release_sector_mesh(key);
+        for c in [Consumer::Mesh, Consumer::Stream, Consumer::Persist] {
+            self.recon.map.clear_dirty(key, c);
+        }
+        removed
+    }
+    fn memory(&self) -> BackendMemory {
+        let g = self.recon.memory();
+        let live = self.recon.map.brick_count() * BRICK_VOXELS * 4;
+        // The map keeps a host mirror of the voxel array (slot-indexed, touched), so the
+        // live voxels count against the RAM budget too.
+        let touched = self.recon.map.pool.voxels.len() * 4;
+        BackendMemory {
+            host_bytes: touched + g.cpu.overhead_bytes,
+            live_voxel_bytes: live,
+            overhead_bytes: g.cpu.overhead_bytes,
+            device_bytes: g.gpu_total_bytes() as usize,
+            device_live_bytes: live + g.gpu_mesh_bytes as usize,
+        }
+    }
+}

@@ -1,0 +1,30 @@
+//! Occlude's network viewer back end: sector mesh events streamed to browsers.
+//!
+//! - [`protocol`]: the versioned little-endian binary messages (`PROTOCOL.md`).
+//! - [`hub`]: the latest version of every sector and camera, shared by all clients,
+//!   so a (re)connecting client gets a full snapshot and then live deltas.
+//! - [`server`]: HTTP (the page) and WebSocket (`/ws`) on std::net threads, loopback by
+//!   default, a token for anything else, bounded message sizes.
+//! - [`live`]: the built-in room walk-through run through the engine as a source.
+
+pub mod hub;
+pub mod live;
+pub mod protocol;
+pub mod server;
+
+pub use hub::{Hub, HubStats};
+pub use live::{run_room, spawn_room, LiveConfig};
+pub use server::{ServeError, Server, ServerConfig, StaticFiles};
+
+use std::path::PathBuf;
+
+/// Where the built page is looked for when no folder is given: `$OCCLUDE_WEB_DIR`,
+/// `./web/dist`, then the source tree's `web/dist` (as built by `npm run build`).
+pub fn default_web_dir() -> Option<PathBuf> {
+    let candidates = [
+        std::env::var_os("OCCLUDE_WEB_DIR").map(PathBuf::from),
+        Some(PathBuf::from("web/dist")),
+        Some(PathBuf::from(concat!(env!("CARGO_MANIFEST_DIR"), "/../../web/dist"))),
+    ];
+    candidates.into_iter().flatten().find(|p| p.join("index.html").is_file())
+}

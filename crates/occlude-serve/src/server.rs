@@ -1,0 +1,525 @@
+//! HTTP + WebSocket server on std::net, one thread per connection.
+//!
+//! - `GET /` and the page's files: from an in-memory copy of the web folder (loaded once
+//!   at start; only files found there are served, so no path ever reaches the disk).
+//! - `GET /ws` with a WebSocket upgrade: Hello, a full snapshot, then live deltas.
+//!
+//! Security: loopback by default; any other bind address needs a token. With a token,
+//! a client presents it as `?token=` on `/ws` or as an `Auth` first message within
+//! [`AUTH_TIMEOUT`], or is closed (1008). Cross-origin WebSocket requests (an `Origin`
+//! whose host is not the `Host` header) are refused unless they carry the token in the
+//! URL, so another site open in the browser cannot read the map; without a token the
+//! `Host` must be a loopback name (no DNS rebinding). Incoming messages over
+//! [`MAX_CLIENT_MESSAGE`] close the connection (1009); request heads over 8 KiB get 431.
+
+use crate::hub::{Batch, Hub};
+use crate::protocol::{self, Message, MAX_CLIENT_MESSAGE};
+use std::collections::HashMap;
+use std::io::{self, Read, Write};
+use std::net::{SocketAddr, TcpListener, TcpStream};
+use std::path::Path;
+use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::Arc;
+use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
+use tungstenite::handshake::server::{Request, Response};
+use tungstenite::protocol::frame::coding::CloseCode;
+use tungstenite::protocol::{CloseFrame, WebSocketConfig};
+use tungstenite::WebSocket;
+
+/// How long a client without a URL token has to send `Auth`.
+pub const AUTH_TIMEOUT: Duration = Duration::from_secs(5);
+/// Largest HTTP request head read, bytes.
+pub const MAX_REQUEST_HEAD: usize = 8 * 1024;
+/// Most simultaneous connections; more get 503.
+pub const MAX_CONNECTIONS: usize = 64;
+
+/// Server errors.
+#[derive(Debug, thiserror::Error)]
+pub enum ServeError {
+    /// A non-loopback bind address without a token.
+    #[error(
+        "refusing to bind {0} without a token: it is reachable from other machines. \
+         Pass --token (clients then need it), or bind 127.0.0.1 / [::1]"
+    )]
+    TokenRequired(SocketAddr),
+    /// Token unusable.
+    #[error("invalid token: {0}")]
+    BadToken(&'static str),
+    /// Socket error.
+    #[error("{0}")]
+    Io(#[from] io::Error),
+}
+
+/// Static files of the page, by URL path.
+#[derive(Debug, Default, Clone)]
+pub struct StaticFiles {
+    files: HashMap<String, (Vec<u8>, &'static str)>,
+}
+
+fn content_type(name: &str) -> &'static str {
+    match name.rsplit('.').next().unwrap_or("") {
+        "html" => "text/html; charset=utf-8",
+        "js" | "mjs" => "text/javascript; charset=utf-8",
+        "css" => "text/css; charset=utf-8",
+        "json" | "map" => "application/json",
+        "png" => "image/png",
+        "svg" => "image/svg+xml",
+        _ => "application/octet-stream",
+    }
+}
+
+const FALLBACK_PAGE: &str = "<!doctype html><meta charset=utf-8><title>occlude serve</title>\
+<p>The viewer page is not built. Run <code>npm ci &amp;&amp; npm run build</code> in <code>web/</code> \
+(or pass <code>--web-dir</code>). The WebSocket stream is at <code>/ws</code>.";
+
+impl StaticFiles {
+    /// Load every file under `dir` (recursively, at most 64 MiB in all).
+    pub fn load(dir: &Path) -> io::Result<Self> {
+        let mut s = StaticFiles::default();
+        let mut total = 0usize;
+        let mut stack = vec![dir.to_path_buf()];
+        while let Some(d) = stack.pop() {
+            for entry in std::fs::read_dir(&d)? {
+                let p = entry?.path();
+                if p.is_dir() {
+                    stack.push(p);
+                    continue;
+                }
+                let rel = p.strip_prefix(dir).map_err(io::Error::other)?;
+                let url = format!("/{}", rel.to_string_lossy().replace('\\', "/"));
+                let bytes = std::fs::read(&p)?;
+                total += bytes.len();
+                if total > 64 << 20 {
+                    return Err(io::Error::other(format!("{} holds more than 64 MiB", dir.display())));
+                }
+                s.files.insert(url.clone(), (bytes, content_type(&url)));
+            }
+        }
+        Ok(s)
+    }
+    /// Add one file.
+    pub fn insert(&mut self, url: &str, bytes: Vec<u8>) {
+        self.files.insert(url.to_owned(), (bytes, content_type(url)));
+    }
+    /// Whether `index.html` is there.
+    pub fn has_page(&self) -> bool {
+        self.files.contains_key("/index.html")
+    }
+    fn get(&self, path: &str) -> Option<(&[u8], &'static str)> {
+        let path = if path == "/" { "/index.html" } else { path };
+        match self.files.get(path) {
+            Some((b, t)) => Some((b, t)),
+            None if path == "/index.html" => Some((FALLBACK_PAGE.as_bytes(), "text/html; charset=utf-8")),
+            None => None,
+        }
+    }
+}
+
+/// Server settings.
+#[derive(Debug, Clone)]
+pub struct ServerConfig {
+    /// Address to listen on (port 0 picks a free one).
+    pub bind: SocketAddr,
+    /// Access token; required for non-loopback addresses.
+    pub token: Option<String>,
+    /// The page.
+    pub files: StaticFiles,
+}
+
+impl ServerConfig {
+    /// Check the bind / token rules.
+    pub fn validate(&self) -> Result<(), ServeError> {
+        if let Some(t) = &self.token {
+            if t.is_empty() || t.len() > protocol::MAX_TOKEN_LEN {
+                return Err(ServeError::BadToken("must be 1 to 256 bytes"));
+            }
+            if !t.bytes().all(|b| b.is_ascii_graphic() && b != b'&' && b != b'#' && b != b'%') {
+                return Err(ServeError::BadToken("use printable ASCII without spaces, '&', '#' or '%'"));
+            }
+        } else if !self.bind.ip().is_loopback() {
+            return Err(ServeError::TokenRequired(self.bind));
+        }
+        Ok(())
+    }
+}
+
+/// A running server.
+#[derive(Debug)]
+pub struct Server {
+    addr: SocketAddr,
+    stop: Arc<AtomicBool>,
+    thread: Option<JoinHandle<()>>,
+}
+
+impl Server {
+    /// Bind and start accepting connections in a background thread.
+    pub fn start(config: ServerConfig, hub: Arc<Hub>) -> Result<Server, ServeError> {
+        config.validate()?;
+        let listener = TcpListener::bind(config.bind)?;
+        let addr = listener.local_addr()?;
+        listener.set_nonblocking(true)?;
+        let stop = Arc::new(AtomicBool::new(false));
+        let shared = Arc::new(Shared { hub, token: config.token, files: config.files, active: AtomicUsize::new(0) });
+        let stop2 = stop.clone();
+        let thread = std::thread::Builder::new().name("occlude-serve-accept".into()).spawn(move || {
+            while !stop2.load(Ordering::Relaxed) {
+                match listener.accept() {
+                    Ok((stream, peer)) => {
+                        let shared = shared.clone();
+                        let stop = stop2.clone();
+                        let _ = std::thread::Builder::new().name("occlude-serve-conn".into()).spawn(move || {
+                            if let Err(e) = handle(stream, &shared, &stop) {
+                                if !matches!(e.kind(), io::ErrorKind::ConnectionReset | io::ErrorKind::BrokenPipe) {
+                                    eprintln!("occlude serve: {peer}: {e}");
+                                }
+                            }
+                        });
+                    }
+                    Err(e) if e.kind() == io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(20)),
+                    Err(e) => {
+                        eprintln!("occlude serve: accept: {e}");
+                        std::thread::sleep(Duration::from_millis(100));
+                    }
+                }
+            }
+        })?;
+        Ok(Server { addr, stop, thread: Some(thread) })
+    }
+
+    /// The bound address.
+    pub fn local_addr(&self) -> SocketAddr {
+        self.addr
+    }
+
+    /// Stop accepting (connections end when the hub closes).
+    pub fn stop(&mut self) {
+        self.stop.store(true, Ordering::Relaxed);
+        if let Some(t) = self.thread.take() {
+            let _ = t.join();
+        }
+    }
+}
+
+impl Drop for Server {
+    fn drop(&mut self) {
+        self.stop();
+    }
+}
+
+#[derive(Debug)]
+struct Shared {
+    hub: Arc<Hub>,
+    token: Option<String>,
+    files: StaticFiles,
+    active: AtomicUsize,
+}
+
+struct ActiveGuard<'a>(&'a AtomicUsize);
+impl Drop for ActiveGuard<'_> {
+    fn drop(&mut self) {
+        self.0.fetch_sub(1, Ordering::Relaxed);
+    }
+}
+
+/// A stream that first replays bytes already read (the request head) to tungstenite.
+#[derive(Debug)]
+struct Replay {
+    prefix: Vec<u8>,
+    pos: usize,
+    inner: TcpStream,
+}
+
+impl Read for Replay {
+    fn read(&mut self, buf: &mut [u8]) -> io::Result<usize> {
+        if self.pos < self.prefix.len() {
+            let n = buf.len().min(self.prefix.len() - self.pos);
+            buf[..n].copy_from_slice(&self.prefix[self.pos..self.pos + n]);
+            self.pos += n;
+            return Ok(n);
+        }
+        self.inner.read(buf)
+    }
+}
+
+impl Write for Replay {
+    fn write(&mut self, buf: &[u8]) -> io::Result<usize> {
+        self.inner.write(buf)
+    }
+    fn flush(&mut self) -> io::Result<()> {
+        self.inner.flush()
+    }
+}
+
+fn respond(stream: &mut TcpStream, status: &str, ctype: &str, body: &[u8], head_only: bool) -> io::Result<()> {
+    let head = format!(
+        "HTTP/1.1 {status}\r\nContent-Type: {ctype}\r\nContent-Length: {}\r\nCache-Control: no-cache\r\n\
+         X-Content-Type-Options: nosniff\r\nReferrer-Policy: no-referrer\r\nConnection: close\r\n\r\n",
+        body.len()
+    );
+    stream.write_all(head.as_bytes())?;
+    if !head_only {
+        stream.write_all(body)?;
+    }
+    stream.flush()
+}
+
+/// Constant-time token comparison.
+fn token_eq(a: &str, b: &str) -> bool {
+    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+}
+
+/// `127.x.x.x[:port]`, `localhost[:port]` or `[::1][:port]`.
+fn is_loopback_host(host: &str) -> bool {
+    let name = if let Some(rest) = host.strip_prefix('[') {
+        rest.split(']').next().unwrap_or("")
+    } else {
+        host.rsplit_once(':').map_or(host, |(h, _)| h)
+    };
+    name.eq_ignore_ascii_case("localhost") || name.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
+}
+
+fn query_param<'a>(query: &'a str, name: &str) -> Option<&'a str> {
+    query.split('&').find_map(|kv| kv.strip_prefix(name).and_then(|r| r.strip_prefix('=')))
+}
+
+fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool) -> io::Result<()> {
+    stream.set_nonblocking(false)?;
+    stream.set_read_timeout(Some(Duration::from_secs(10)))?;
+    stream.set_write_timeout(Some(Duration::from_secs(10)))?;
+    let _ = stream.set_nodelay(true);
+    // Read the request head (bounded).
+    let mut head = Vec::with_capacity(1024);
+    let mut buf = [0u8; 2048];
+    let end = loop {
+        if let Some(i) = head.windows(4).position(|w| w == b"\r\n\r\n") {
+            break i + 4;
+        }
+        if head.len() > MAX_REQUEST_HEAD {
+            return respond(
+                &mut stream,
+                "431 Request Header Fields Too Large",
+                "text/plain",
+                b"request head too large\n",
+                false,
+            );
+        }
+        let n = stream.read(&mut buf)?;
+        if n == 0 {
+            return Ok(());
+        }
+        head.extend_from_slice(&buf[..n]);
+    };
+    let text = String::from_utf8_lossy(&head[..end]).into_owned();
+    let mut lines = text.split("\r\n");
+    let mut parts = lines.next().unwrap_or("").split(' ');
+    let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
+    let headers: Vec<(String, String)> = lines
+        .filter_map(|l| l.split_once(':'))
+        .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_owned()))
+        .collect();
+    let header = |name: &str| headers.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str());
+    let (path, query) = target.split_once('?').unwrap_or((target, ""));
+    if method != "GET" && method != "HEAD" {
+        return respond(&mut stream, "405 Method Not Allowed", "text/plain", b"GET only\n", false);
+    }
+    let head_only = method == "HEAD";
+    let upgrade = header("upgrade").is_some_and(|v| v.eq_ignore_ascii_case("websocket"));
+    if path != "/ws" {
+        return match shared.files.get(path) {
+            Some((body, ctype)) => respond(&mut stream, "200 OK", ctype, body, head_only),
+            None => respond(&mut stream, "404 Not Found", "text/plain", b"not found\n", head_only),
+        };
+    }
+    if !upgrade {
+        return respond(&mut stream, "426 Upgrade Required", "text/plain", b"WebSocket endpoint\n", false);
+    }
+    let url_token = query_param(query, "token");
+    let url_token_ok = match (&shared.token, url_token) {
+        (Some(t), Some(given)) => token_eq(t, given),
+        _ => false,
+    };
+    // DNS rebinding: without a token, only loopback host names may reach the stream.
+    if shared.token.is_none() && !header("host").is_some_and(is_loopback_host) {
+        return respond(&mut stream, "403 Forbidden", "text/plain", b"Host must be a loopback name\n", false);
+    }
+    if let (Some(origin), Some(host)) = (header("origin"), header("host")) {
+        let origin_host = origin.split_once("://").map(|(_, h)| h).unwrap_or(origin);
+        if !origin_host.eq_ignore_ascii_case(host) && !url_token_ok {
+            return respond(&mut stream, "403 Forbidden", "text/plain", b"cross-origin WebSocket refused\n", false);
+        }
+    }
+    if shared.active.fetch_add(1, Ordering::Relaxed) >= MAX_CONNECTIONS {
+        shared.active.fetch_sub(1, Ordering::Relaxed);
+        return respond(&mut stream, "503 Service Unavailable", "text/plain", b"too many connections\n", false);
+    }
+    let _guard = ActiveGuard(&shared.active);
+    let config = WebSocketConfig {
+        max_message_size: Some(MAX_CLIENT_MESSAGE),
+        max_frame_size: Some(MAX_CLIENT_MESSAGE),
+        ..Default::default()
+    };
+    let replay = Replay { prefix: head, pos: 0, inner: stream.try_clone()? };
+    let ws = tungstenite::accept_hdr_with_config(replay, |_: &Request, r: Response| Ok(r), Some(config))
+        .map_err(|e| io::Error::other(format!("handshake: {e}")))?;
+    let mut client = Client { ws, stream };
+    let result = client.run(shared, url_token, stop);
+    if let Err(reason) = &result {
+        client.close(reason.0, &reason.1);
+    }
+    Ok(())
+}
+
+struct Client {
+    ws: WebSocket<Replay>,
+    stream: TcpStream,
+}
+
+type CloseReason = (CloseCode, String);
+
+fn io_close(e: impl std::fmt::Display) -> CloseReason {
+    (CloseCode::Away, format!("{e}"))
+}
+
+impl Client {
+    fn close(&mut self, code: CloseCode, reason: &str) {
+        if code != CloseCode::Away {
+            eprintln!("occlude serve: closing client ({code}): {reason}");
+        }
+        let mut reason = reason.to_owned();
+        reason.truncate(100);
+        let _ = self.stream.set_read_timeout(Some(Duration::from_millis(500)));
+        let _ = self.ws.close(Some(CloseFrame { code, reason: reason.into() }));
+        // Let the close handshake finish (bounded), then drop the socket.
+        let t0 = Instant::now();
+        while t0.elapsed() < Duration::from_secs(1) {
+            if self.ws.read().is_err() {
+                break;
+            }
+        }
+    }
+
+    fn send(&mut self, bytes: &[u8]) -> Result<(), CloseReason> {
+        self.ws.write(tungstenite::Message::Binary(bytes.to_vec())).map_err(io_close)
+    }
+
+    fn send_batch(&mut self, batch: &Batch) -> Result<(), CloseReason> {
+        for m in &batch.messages {
+            self.send(m)?;
+        }
+        self.ws.flush().map_err(io_close)
+    }
+
+    /// Read what the client sent within `wait`. Ok(Some(msg)) for a protocol message.
+    fn poll(&mut self, wait: Duration) -> Result<Option<Message>, CloseReason> {
+        self.stream.set_read_timeout(Some(wait.max(Duration::from_millis(1)))).map_err(io_close)?;
+        match self.ws.read() {
+            Ok(tungstenite::Message::Binary(b)) => match protocol::decode(&b, MAX_CLIENT_MESSAGE) {
+                Ok(m) => Ok(Some(m)),
+                Err(e) => Err((CloseCode::Protocol, format!("bad message: {e}"))),
+            },
+            Ok(tungstenite::Message::Text(_)) => {
+                Err((CloseCode::Unsupported, "text messages are not part of the protocol".into()))
+            }
+            Ok(_) => Ok(None),
+            Err(tungstenite::Error::Io(e))
+                if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut) =>
+            {
+                Ok(None)
+            }
+            Err(tungstenite::Error::Capacity(e)) => {
+                Err((CloseCode::Size, format!("message over {MAX_CLIENT_MESSAGE} bytes: {e}")))
+            }
+            Err(e) => Err(io_close(e)),
+        }
+    }
+
+    fn run(&mut self, shared: &Shared, url_token: Option<&str>, stop: &AtomicBool) -> Result<(), CloseReason> {
+        if let Some(expected) = &shared.token {
+            match url_token {
+                Some(t) if token_eq(expected, t) => {}
+                Some(_) => return Err((CloseCode::Policy, "wrong token".into())),
+                None => {
+                    let deadline = Instant::now() + AUTH_TIMEOUT;
+                    loop {
+                        let left = deadline.saturating_duration_since(Instant::now());
+                        if left.is_zero() {
+                            return Err((CloseCode::Policy, "token required".into()));
+                        }
+                        match self.poll(left)? {
+                            Some(Message::Auth { token }) if token_eq(expected, &token) => break,
+                            Some(_) => return Err((CloseCode::Policy, "wrong or missing token".into())),
+                            None => {}
+                        }
+                    }
+                }
+            }
+        }
+        let hub = &shared.hub;
+        self.send(&protocol::encode(&Message::Hello(hub.hello())).map_err(io_close)?)?;
+        let snap = hub.snapshot();
+        let begin = Message::SnapshotBegin { sectors: snap.sectors, cameras: snap.cameras, seq: snap.seq };
+        self.send(&protocol::encode(&begin).map_err(io_close)?)?;
+        self.send_batch(&snap)?;
+        self.send(&protocol::encode(&Message::SnapshotEnd { seq: snap.seq }).map_err(io_close)?)?;
+        self.ws.flush().map_err(io_close)?;
+        let mut seq = snap.seq;
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Err((CloseCode::Away, "server stopping".into()));
+            }
+            // Client messages (pings, close, anything oversize) between updates.
+            if let Some(m) = self.poll(Duration::from_millis(5))? {
+                if !matches!(m, Message::Auth { .. }) {
+                    return Err((CloseCode::Protocol, "unexpected message from client".into()));
+                }
+            }
+            match hub.changes_since(seq, Duration::from_millis(50)) {
+                None => return Err((CloseCode::Away, "server stopping".into())),
+                Some(batch) => {
+                    seq = batch.seq;
+                    if !batch.messages.is_empty() {
+                        self.send_batch(&batch)?;
+                    }
+                }
+            }
+        }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn non_loopback_needs_token() {
+        let mut c = ServerConfig { bind: "0.0.0.0:0".parse().unwrap(), token: None, files: StaticFiles::default() };
+        assert!(matches!(c.validate(), Err(ServeError::TokenRequired(_))));
+        c.bind = "[::]:0".parse().unwrap();
+        assert!(matches!(c.validate(), Err(ServeError::TokenRequired(_))));
+        c.token = Some("abc".into());
+        assert!(c.validate().is_ok());
+        c.token = Some("a b".into());
+        assert!(matches!(c.validate(), Err(ServeError::BadToken(_))));
+        let ok = ServerConfig { bind: "127.0.0.1:0".parse().unwrap(), token: None, files: StaticFiles::default() };
+        assert!(ok.validate().is_ok());
+        let v6 = ServerConfig { bind: "[::1]:0".parse().unwrap(), ..ok };
+        assert!(v6.validate().is_ok());
+    }
+
+    #[test]
+    fn query_and_token_helpers() {
+        assert_eq!(query_param("a=1&token=xy", "token"), Some("xy"));
+        assert_eq!(query_param("tokens=1", "token"), None);
+        assert!(token_eq("abc", "abc"));
+        assert!(!token_eq("abc", "abd"));
+        assert!(!token_eq("abc", "abcd"));
+        for h in ["127.0.0.1:8765", "localhost:1", "[::1]:9", "127.1.2.3", "LOCALHOST"] {
+            assert!(is_loopback_host(h), "{h}");
+        }
+        for h in ["evil.example:8765", "10.0.0.1:80", "[fe80::1]:1", "localhost.evil.example"] {
+            assert!(!is_loopback_host(h), "{h}");
+        }
+    }
+}
