@@ -81,9 +81,6 @@ pub fn run(a: DemoArgs) -> Result<()> {
         return write(serde_json::to_string_pretty(&r)?);
     }
     if a.scene == DemoScene::Building || a.budget_ms.is_some() {
-        if a.backend == BackendArg::Gpu {
-            eprintln!("note: the real-time engine runs on the CPU backend in this build");
-        }
         let o = crate::realtime::RealtimeOptions {
             building: a.scene == DemoScene::Building,
             voxel_size_m: a.voxel_size,
@@ -91,6 +88,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
             budget_ms: a.budget_ms.unwrap_or(8.0),
             ram_budget_mb: a.ram_budget_mb,
             downscale: a.downscale,
+            gpu: a.backend == BackendArg::Gpu,
         };
         let r = crate::realtime::run(&o, &a.out)?;
         crate::realtime::print(&r);

@@ -27,6 +27,7 @@ pub struct RealtimeOptions {
     pub budget_ms: f64,
     pub ram_budget_mb: usize,
     pub downscale: u32,
+    pub gpu: bool,
 }
 
 #[derive(Debug, Serialize)]
@@ -87,7 +88,15 @@ pub fn run(o: &RealtimeOptions, out: &Path) -> Result<RealtimeReport> {
         ..Default::default()
     };
     config.map.voxel_size_m = o.voxel_size_m;
-    let mut engine = Engine::cpu(config)?;
+    let mut engine = if o.gpu {
+        let (e, fallback) = Engine::gpu(config, &occlude_gpu::DeviceConfig::default())?;
+        if let Some(why) = fallback {
+            println!("  GPU backend unavailable, running on the CPU: {why}");
+        }
+        e
+    } else {
+        Engine::cpu(config)?
+    };
     println!(
         "  stereo rig {}×{} at 30 Hz, {} s, {:.0} mm voxels, budget {} ms per tick, RAM budget {} MiB",
         camera.intrinsics.width,
@@ -133,6 +142,9 @@ pub fn run(o: &RealtimeOptions, out: &Path) -> Result<RealtimeReport> {
         pb.inc(1);
     }
     pb.finish_and_clear();
+    // Publish what is still deferred (not counted in the tick statistics above).
+    engine.tick(f64::INFINITY);
+    engine.drain_events();
     let totals = engine.totals();
     let mesh = engine.merged_mesh();
     occlude_core::export::save(&mesh, &out.join(format!("{name}.ply"))).context("writing the mesh")?;
