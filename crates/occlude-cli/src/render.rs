@@ -9,9 +9,7 @@ use occlude_core::{Intrinsics, Pose};
 use occlude_render::demo::{room_holograms, room_views, scan_room};
 use occlude_render::image::{synthetic_colour, write_png};
 use occlude_render::metrics::{error_rgba, truth_depth};
-use occlude_render::{
-    Camera, DebugView, Occluder, OcclusionMetrics, RenderSettings, Renderer, SeeThrough, ViewInput,
-};
+use occlude_render::{Camera, DebugView, Occluder, OcclusionMetrics, RenderSettings, Renderer, SeeThrough, ViewInput};
 use occlude_sim::scene::ShapeScene;
 use occlude_sim::sensor::DepthCamera;
 use occlude_sim::trajectory::orbit;
@@ -167,8 +165,9 @@ pub fn run(a: RenderArgs) -> Result<()> {
                 debug: vec![DebugView::Normal, DebugView::Lod, DebugView::Sector],
                 ..Default::default()
             };
-            let vout =
-                renderer.render(&[ViewInput { camera: *cam, live_depth: None, colour: Some(&colour) }], &video)?.remove(0);
+            let vout = renderer
+                .render(&[ViewInput { camera: *cam, live_depth: None, colour: Some(&colour) }], &video)?
+                .remove(0);
             let mut put = |name: String, rgba: &[u8]| -> Result<()> {
                 let p = a.out.join(name);
                 write_png(&p, out.width, out.height, rgba)?;

@@ -5,7 +5,9 @@
 use crate::camera::Camera;
 use crate::hologram::Hologram;
 use crate::raster::{barycentric, rasterise, NO_TRIANGLE};
-use crate::view::{composite_pixel, headlight, hybrid_depth, DebugView, Occluder, RenderSettings, ViewInput, ViewOutput};
+use crate::view::{
+    composite_pixel, headlight, hybrid_depth, DebugView, Occluder, RenderSettings, ViewInput, ViewOutput,
+};
 use crate::Result;
 use glam::Vec3;
 use occlude_core::Mesh;
@@ -84,12 +86,8 @@ impl CpuRenderer {
         let mut composite = vec![0u8; n * 4];
         let mut mask = vec![0u8; n];
         let mut occ_z = vec![f32::INFINITY; n];
-        composite
-            .par_chunks_mut(w * 4)
-            .zip(mask.par_chunks_mut(w))
-            .zip(occ_z.par_chunks_mut(w))
-            .enumerate()
-            .for_each(|(y, ((crow, mrow), zrow))| {
+        composite.par_chunks_mut(w * 4).zip(mask.par_chunks_mut(w)).zip(occ_z.par_chunks_mut(w)).enumerate().for_each(
+            |(y, ((crow, mrow), zrow))| {
                 for x in 0..w {
                     let i = y * w + x;
                     let live = view.live_depth.map(|d| d[i]).unwrap_or(0.0);
@@ -111,7 +109,8 @@ impl CpuRenderer {
                     crow[x * 4..x * 4 + 4].copy_from_slice(&px);
                     mrow[x] = m;
                 }
-            });
+            },
+        );
         let ofirst = firsts_of(occ_meshes.iter().copied());
         let debug = s
             .debug

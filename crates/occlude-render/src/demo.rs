@@ -93,7 +93,8 @@ pub struct DemoComposite {
 /// camera image of `scene_truth`, the occlusion mask and the normal debug view. Uses the
 /// CPU renderer (no adapter needed), 640×480. Returns the files written.
 pub fn write_demo_composites(mesh: &Mesh, scene_truth: &ShapeScene, out_dir: &Path) -> Result<Vec<PathBuf>> {
-    std::fs::create_dir_all(out_dir).map_err(|source| RenderError::Io { path: out_dir.display().to_string(), source })?;
+    std::fs::create_dir_all(out_dir)
+        .map_err(|source| RenderError::Io { path: out_dir.display().to_string(), source })?;
     let k = DepthCamera::kinect().intrinsics;
     let mut r = CpuRenderer::new();
     r.set_occluders(&[Occluder::whole(mesh.clone())]);

@@ -127,7 +127,14 @@ pub struct GpuRenderer {
     targets: Option<Targets>,
 }
 
-fn tex(device: &wgpu::Device, label: &str, w: u32, h: u32, format: wgpu::TextureFormat, usage: wgpu::TextureUsages) -> wgpu::Texture {
+fn tex(
+    device: &wgpu::Device,
+    label: &str,
+    w: u32,
+    h: u32,
+    format: wgpu::TextureFormat,
+    usage: wgpu::TextureUsages,
+) -> wgpu::Texture {
     device.create_texture(&wgpu::TextureDescriptor {
         label: Some(label),
         size: wgpu::Extent3d { width: w, height: h, depth_or_array_layers: 1 },
@@ -264,7 +271,9 @@ impl GpuRenderer {
             step_mode: wgpu::VertexStepMode::Vertex,
             attributes: &holo_attrs,
         };
-        let target = |f: wgpu::TextureFormat| Some(wgpu::ColorTargetState { format: f, blend: None, write_mask: wgpu::ColorWrites::ALL });
+        let target = |f: wgpu::TextureFormat| {
+            Some(wgpu::ColorTargetState { format: f, blend: None, write_mask: wgpu::ColorWrites::ALL })
+        };
         let pipe = |label: &str,
                     layout: &wgpu::PipelineLayout,
                     vs: &str,
@@ -302,8 +311,14 @@ impl GpuRenderer {
             Some(("hologram_fs", &[target(RGBA), target(R32)])),
             depth(true),
         );
-        let debug_pipe =
-            pipe("debug", &l_debug, "debug_vs", &[Some(GpuVertex::layout())], Some(("debug_fs", &[target(RGBA)])), depth(true));
+        let debug_pipe = pipe(
+            "debug",
+            &l_debug,
+            "debug_vs",
+            &[Some(GpuVertex::layout())],
+            Some(("debug_fs", &[target(RGBA)])),
+            depth(true),
+        );
         let composite_pipe = pipe(
             "composite",
             &l_comp,
@@ -695,9 +710,7 @@ impl GpuRenderer {
             let _ = tx.send(r);
         });
         self.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| RenderError::Wgpu(e.to_string()))?;
-        rx.recv()
-            .map_err(|e| RenderError::Wgpu(e.to_string()))?
-            .map_err(|e| RenderError::Wgpu(e.to_string()))?;
+        rx.recv().map_err(|e| RenderError::Wgpu(e.to_string()))?.map_err(|e| RenderError::Wgpu(e.to_string()))?;
         let data = slice.get_mapped_range().map_err(|e| RenderError::Wgpu(e.to_string()))?;
         let unpad = |slot: usize, bpp: usize| -> Vec<u8> {
             let (off, row) = offsets[slot];
@@ -738,5 +751,27 @@ impl GpuRenderer {
             debug,
             render_ms: t0.elapsed().as_secs_f64() * 1e3,
         })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn wgsl_validates_with_naga() {
+        let module = naga::front::wgsl::parse_str(SHADER).expect("WGSL parses");
+        naga::valid::Validator::new(naga::valid::ValidationFlags::all(), naga::valid::Capabilities::empty())
+            .validate(&module)
+            .expect("WGSL validates");
+    }
+
+    #[test]
+    fn uniform_layouts_match_the_shader() {
+        assert_eq!(std::mem::size_of::<ViewUniform>(), 160);
+        assert_eq!(std::mem::offset_of!(ViewUniform, params), 128);
+        assert_eq!(std::mem::offset_of!(ViewUniform, flags), 144);
+        assert_eq!(std::mem::size_of::<DrawUniform>(), 32);
+        assert_eq!(std::mem::size_of::<HoloVertex>(), 40);
     }
 }

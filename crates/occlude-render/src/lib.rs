@@ -33,7 +33,7 @@ pub use cpu::CpuRenderer;
 pub use demo::{scan_room, write_demo_composites, DemoComposite};
 pub use gpu::{ExternalOccluder, GpuRenderer};
 pub use hologram::Hologram;
-pub use metrics::{OcclusionMetrics, EdgeStats};
+pub use metrics::{EdgeStats, OcclusionMetrics};
 pub use view::{
     composite_pixel, DebugView, Occluder, RenderSettings, SeeThrough, ViewInput, ViewOutput, MASK_HIDDEN, MASK_NONE,
     MASK_VISIBLE,

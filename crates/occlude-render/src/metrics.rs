@@ -205,10 +205,8 @@ impl OcclusionMetrics {
         let cap = ((w * w + h * h) as f32).sqrt();
         let dt_truth = distance_transform(&te, w, h);
         let dt_pred = distance_transform(&pe, w, h);
-        let mut edge_dists: Vec<f32> =
-            (0..w * h).filter(|&i| pe[i]).map(|i| dt_truth[i].min(cap)).collect();
-        let mut truth_dists: Vec<f32> =
-            (0..w * h).filter(|&i| te[i]).map(|i| dt_pred[i].min(cap)).collect();
+        let mut edge_dists: Vec<f32> = (0..w * h).filter(|&i| pe[i]).map(|i| dt_truth[i].min(cap)).collect();
+        let mut truth_dists: Vec<f32> = (0..w * h).filter(|&i| te[i]).map(|i| dt_pred[i].min(cap)).collect();
         edge_dists.sort_by(f32::total_cmp);
         truth_dists.sort_by(f32::total_cmp);
         let mut m = OcclusionMetrics {
@@ -295,8 +293,8 @@ mod tests {
         let d = distance_transform(&s, w, h);
         for y in 0..h {
             for x in 0..w {
-                let a = (((x as f32 - 4.0).powi(2) + (y as f32 - 3.0).powi(2)) as f32).sqrt();
-                let b = (((x as f32 - 15.0).powi(2) + (y as f32 - 9.0).powi(2)) as f32).sqrt();
+                let a = ((x as f32 - 4.0).powi(2) + (y as f32 - 3.0).powi(2)).sqrt();
+                let b = ((x as f32 - 15.0).powi(2) + (y as f32 - 9.0).powi(2)).sqrt();
                 assert!((d[y * w + x] - a.min(b)).abs() < 1e-4, "{x},{y}: {} vs {}", d[y * w + x], a.min(b));
             }
         }

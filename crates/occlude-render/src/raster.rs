@@ -64,17 +64,15 @@ pub fn rasterise(cam: &Camera, proj: &Projection, meshes: &[&Mesh]) -> VisBuffer
         }
     }
     let mut out = VisBuffer { z: vec![f32::INFINITY; w * h], id: vec![NO_TRIANGLE; w * h] };
-    out.z
-        .par_chunks_mut(w * BAND_ROWS)
-        .zip(out.id.par_chunks_mut(w * BAND_ROWS))
-        .enumerate()
-        .for_each(|(b, (zs, ids))| {
+    out.z.par_chunks_mut(w * BAND_ROWS).zip(out.id.par_chunks_mut(w * BAND_ROWS)).enumerate().for_each(
+        |(b, (zs, ids))| {
             let v0 = (b * BAND_ROWS) as i32;
             let v1 = v0 + (zs.len() / w) as i32 - 1;
             for &ti in &bins[b] {
                 raster_tri(&tris[ti as usize], v0, v1, w, proj, zs, ids);
             }
-        });
+        },
+    );
     out
 }
 
@@ -148,7 +146,8 @@ fn raster_tri(t: &ScreenTri, v0: i32, v1: i32, w: usize, proj: &Projection, zs: 
         (u[a], v[a], u[b] - u[a], v[b] - v[a])
     };
     let edges = [e(0), e(1), e(2)];
-    let bias: [bool; 3] = [top_left(edges[0].2, edges[0].3), top_left(edges[1].2, edges[1].3), top_left(edges[2].2, edges[2].3)];
+    let bias: [bool; 3] =
+        [top_left(edges[0].2, edges[0].3), top_left(edges[1].2, edges[1].3), top_left(edges[2].2, edges[2].3)];
     let (ya, yb) = (t.bbox[2].max(v0), t.bbox[3].min(v1));
     let (near, far) = (proj.near_m, proj.far_m);
     for y in ya..=yb {

@@ -192,7 +192,7 @@ fn both_backends(f: impl Fn(&mut RenderFn, &str)) {
 
 #[test]
 fn hybrid_live_depth_hides_hologram_behind_unmeshed_object() {
-    both_backends(&|render: &mut RenderFn, tag: &str| {
+    both_backends(|render: &mut RenderFn, tag: &str| {
         let (cam, _, _) = wall_setup();
         // A "hand" 1 m away, present in the live depth only, covering the left part.
         let hand = ShapeScene {
@@ -205,8 +205,7 @@ fn hybrid_live_depth_hides_hologram_behind_unmeshed_object() {
         }
         let inputs = [ViewInput { camera: cam, live_depth: Some(&live), colour: None }];
         let hyb = render(&inputs, &RenderSettings::default()).remove(0);
-        let mesh_only =
-            render(&inputs, &RenderSettings { hybrid_tolerance_m: None, ..Default::default() }).remove(0);
+        let mesh_only = render(&inputs, &RenderSettings { hybrid_tolerance_m: None, ..Default::default() }).remove(0);
         let mut hidden_by_hand = 0;
         for i in 0..live.len() {
             if hyb.hologram_depth[i] < 2.5 {
@@ -228,7 +227,7 @@ fn hybrid_live_depth_hides_hologram_behind_unmeshed_object() {
 
 #[test]
 fn hybrid_live_depth_reveals_hologram_where_mesh_has_a_ghost() {
-    both_backends(&|render: &mut RenderFn, tag: &str| {
+    both_backends(|render: &mut RenderFn, tag: &str| {
         let (cam, _, _) = wall_setup();
         // Live depth says the wall moved away (5 m): the sphere at 4 m becomes visible.
         let live = vec![5.0f32; cam.intrinsics.pixels()];
@@ -246,7 +245,7 @@ fn hybrid_live_depth_reveals_hologram_where_mesh_has_a_ghost() {
 
 #[test]
 fn optical_see_through_paints_occluded_pixels_black() {
-    both_backends(&|render: &mut RenderFn, tag: &str| {
+    both_backends(|render: &mut RenderFn, tag: &str| {
         let (cam, _, _) = wall_setup();
         let out = render(&[ViewInput::new(cam)], &RenderSettings::default()).remove(0);
         let (mut vis, mut hid) = (0, 0);
@@ -268,7 +267,7 @@ fn optical_see_through_paints_occluded_pixels_black() {
 
 #[test]
 fn video_see_through_composites_over_the_camera_image() {
-    both_backends(&|render: &mut RenderFn, tag: &str| {
+    both_backends(|render: &mut RenderFn, tag: &str| {
         let (cam, _, _) = wall_setup();
         let n = cam.intrinsics.pixels();
         let colour: Vec<u8> = (0..n).flat_map(|i| [(i % 251) as u8, 100, 200, 255]).collect();
@@ -373,4 +372,12 @@ fn synthetic_camera_image_is_consistent_with_truth_depth() {
     for (a, b) in depth.iter().zip(&truth) {
         assert!((a - b).abs() < 1e-4);
     }
+}
+
+#[test]
+fn demo_composites_are_written() {
+    let dir = out_dir().join("demo");
+    let files = occlude_render::write_demo_composites(&room().mesh(), &ShapeScene::room(), &dir).expect("composites");
+    assert_eq!(files.len(), 8, "{files:?}");
+    assert!(files.iter().all(|f| std::fs::metadata(f).map(|m| m.len() > 1000).unwrap_or(false)));
 }
