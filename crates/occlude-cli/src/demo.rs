@@ -155,6 +155,9 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let view = occlude_core::Pose::look_at(Vec3::new(2.8, 2.5, -2.4), Vec3::new(-0.3, 0.5, 0.4), Vec3::Y);
     let truth = crate::preview::render_scene(&scene, &|p| scene.sdf(p), &view_k, &view);
     let ours = crate::preview::render_mesh(&mesh, &view_k, &view);
+    // Holograms behind and in front of the real furniture, occluded by the mesh.
+    let composites = occlude_render::write_demo_composites(&mesh, &scene, &a.out)?;
+    println!("  AR composites: {} images in {} (ar_view*_optical.png, …)", composites.len(), a.out.display());
     let png = a.out.join("preview.png");
     crate::preview::save_png(&crate::preview::side_by_side(&truth, &ours), &png)?;
     report.mesh_file = Some(format!("{} (and demo.glb; picture {})", ply.display(), png.display()));
