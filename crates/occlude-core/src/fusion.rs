@@ -102,6 +102,7 @@ impl Integrator {
         let t0 = Instant::now();
         frame.validate()?;
         let cfg = self.config;
+        check_frame_extent(map.config(), &cfg, frame)?;
         let k = frame.intrinsics;
         let (w, h) = (k.width as usize, k.height as usize);
         // Convert to metres once, masking invalid samples with 0 (NaN fails every test)
@@ -379,37 +380,12 @@ impl Integrator {
     /// ray-distance TSDF. Points are grouped by brick and each brick is owned by one task,
     /// so updates are race-free and deterministic.
     pub fn integrate_points(&mut self, map: &mut TsdfMap, cloud: &PointCloud) -> Result<IntegrateStats> {
-        cloud.validate()?;
         let cfg = self.config;
         let vs = map.voxel_size_m();
         let trunc = cfg.truncation_m(map.config());
         let o = cloud.origin;
         let t0 = Instant::now();
-        self.pairs.clear();
-        let mut valid = 0;
-        for (i, p) in cloud.points.iter().enumerate() {
-            let r = (*p - o).length();
-            if !(r >= cfg.min_depth_m && r <= cfg.max_depth_m) {
-                continue;
-            }
-            valid += 1;
-            let dir = (*p - o) / r;
-            let a = o + dir * (r - trunc).max(0.0);
-            let b = o + dir * (r + trunc);
-            // Brick grid coordinates: voxel centres at integers, bricks of 8 voxels.
-            let to_grid = |x: Vec3| (x / vs + 0.5) / BRICK_SIDE as f32;
-            let mut last = None;
-            traverse_grid(to_grid(a), to_grid(b), |c| {
-                let key = BrickKey(c);
-                if last != Some(key) {
-                    self.pairs.push((key, i as u32));
-                    last = Some(key);
-                }
-            });
-        }
-        if valid == 0 {
-            return Err(Error::NoValidDepth { pixels: cloud.points.len() });
-        }
+        let valid = cloud_brick_pairs(map.config(), &cfg, cloud, &mut self.pairs)?;
         self.pairs.sort_unstable();
         let mut allocated = 0;
         self.visit.clear();
@@ -808,6 +784,77 @@ pub fn traverse_grid(a: Vec3, b: Vec3, mut f: impl FnMut(IVec3)) {
             cell.z += step.z;
             t_max.z += t_delta.z;
         }
+    }
+}
+
+/// Reject a frame whose camera, plus the depth range and truncation band, reaches past
+/// the map's addressable extent (see [`MapConfig::extent_m`]).
+pub fn check_frame_extent(map: &crate::config::MapConfig, cfg: &FusionConfig, frame: &DepthFrame) -> Result<()> {
+    let reach = cfg.max_depth_m + cfg.truncation_m(map) + map.brick_size_m();
+    let t = frame.world_from_camera.translation;
+    if map.within_extent(t, reach) {
+        Ok(())
+    } else {
+        Err(crate::error::Error::InvalidPose(format!(
+            "camera at {t} m (plus {reach} m of depth range) lies outside the map extent of ±{} m",
+            map.extent_m()
+        )))
+    }
+}
+
+/// Validate a point cloud and list, for each point in range, the bricks its ray crosses
+/// within the truncation band around the hit, as (brick, point index) pairs — the
+/// grouping that makes ray integration race-free on the CPU and the GPU alike. Returns
+/// the number of points in range; none is an error and nothing was touched.
+pub fn cloud_brick_pairs(
+    map: &crate::config::MapConfig,
+    cfg: &FusionConfig,
+    cloud: &PointCloud,
+    pairs: &mut Vec<(BrickKey, u32)>,
+) -> Result<usize> {
+    cloud.validate()?;
+    check_cloud_extent(map, cfg, cloud)?;
+    let vs = map.voxel_size_m;
+    let trunc = cfg.truncation_m(map);
+    let o = cloud.origin;
+    pairs.clear();
+    let mut valid = 0;
+    for (i, p) in cloud.points.iter().enumerate() {
+        let r = (*p - o).length();
+        if !(r >= cfg.min_depth_m && r <= cfg.max_depth_m) {
+            continue;
+        }
+        valid += 1;
+        let dir = (*p - o) / r;
+        let a = o + dir * (r - trunc).max(0.0);
+        let b = o + dir * (r + trunc);
+        // Brick grid coordinates: voxel centres at integers, bricks of 8 voxels.
+        let to_grid = |x: Vec3| (x / vs + 0.5) / BRICK_SIDE as f32;
+        let mut last = None;
+        traverse_grid(to_grid(a), to_grid(b), |c| {
+            let key = BrickKey(c);
+            if last != Some(key) {
+                pairs.push((key, i as u32));
+                last = Some(key);
+            }
+        });
+    }
+    if valid == 0 {
+        return Err(Error::NoValidDepth { pixels: cloud.points.len() });
+    }
+    Ok(valid)
+}
+
+/// Reject a point cloud whose origin or points (plus the truncation band) lie past the
+/// map's addressable extent (see [`MapConfig::extent_m`]).
+pub fn check_cloud_extent(map: &crate::config::MapConfig, cfg: &FusionConfig, cloud: &PointCloud) -> Result<()> {
+    let reach = cfg.truncation_m(map) + map.brick_size_m();
+    match std::iter::once(&cloud.origin).chain(&cloud.points).find(|p| !map.within_extent(**p, reach)) {
+        None => Ok(()),
+        Some(p) => Err(crate::error::Error::InvalidPointCloud(format!(
+            "point {p} m lies outside the map extent of ±{} m",
+            map.extent_m()
+        ))),
     }
 }
 

@@ -8,12 +8,11 @@ use crate::layout::{
 use crate::pool::{MeshBufferConfig, MeshEntry, MeshPool};
 use crate::{shaders, GpuError};
 use glam::{IVec3, Vec3};
-use occlude_core::fusion::traverse_grid;
-use occlude_core::keys::{BRICK_SIDE, BRICK_VOXELS};
+use occlude_core::keys::BRICK_VOXELS;
 use occlude_core::mc_tables::{tri_table, EDGE_CORNERS};
 use occlude_core::stats::StageTimes;
 use occlude_core::{
-    BrickKey, Consumer, DepthFrame, Error, FusionConfig, IntegrateStats, Integrator, MapConfig, MemoryReport, Mesh,
+    BrickKey, Consumer, DepthFrame, FusionConfig, IntegrateStats, Integrator, MapConfig, MemoryReport, Mesh,
     MeshUpdate, PointCloud, SectorKey, TsdfMap, Weighting,
 };
 use rustc_hash::FxHashMap;
@@ -632,38 +631,13 @@ impl GpuReconstruction {
     /// (brick, ray) pairs run on the CPU exactly as in the core; the GPU applies each
     /// brick's rays in one invocation (race-free by ownership, see fusion_points.wgsl).
     pub fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats, GpuError> {
-        cloud.validate()?;
         let t0 = Instant::now();
         let cfg = self.fusion;
         let vs = self.map.voxel_size_m();
         let trunc = cfg.truncation_m(self.map.config());
         let o = cloud.origin;
         let s = &mut self.scratch;
-        s.pairs.clear();
-        let mut valid = 0;
-        for (i, p) in cloud.points.iter().enumerate() {
-            let r = (*p - o).length();
-            if !(r >= cfg.min_depth_m && r <= cfg.max_depth_m) {
-                continue;
-            }
-            valid += 1;
-            let dir = (*p - o) / r;
-            let a = o + dir * (r - trunc).max(0.0);
-            let b = o + dir * (r + trunc);
-            let to_grid = |x: Vec3| (x / vs + 0.5) / BRICK_SIDE as f32;
-            let mut last = None;
-            let pairs = &mut s.pairs;
-            traverse_grid(to_grid(a), to_grid(b), |c| {
-                let key = BrickKey(c);
-                if last != Some(key) {
-                    pairs.push((key, i as u32));
-                    last = Some(key);
-                }
-            });
-        }
-        if valid == 0 {
-            return Err(Error::NoValidDepth { pixels: cloud.points.len() }.into());
-        }
+        let valid = occlude_core::fusion::cloud_brick_pairs(self.map.config(), &cfg, cloud, &mut s.pairs)?;
         s.pairs.sort_unstable();
         s.groups.clear();
         s.rays.clear();
