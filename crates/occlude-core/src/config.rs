@@ -27,6 +27,17 @@ impl MapConfig {
     pub fn brick_size_m(&self) -> f32 {
         self.voxel_size_m * crate::keys::BRICK_SIDE as f32
     }
+    /// Half-width of the cube around the world origin the map can address, metres
+    /// (±2²⁰ voxels per axis). Beyond it voxel indices overflow `i32` arithmetic and the
+    /// 21-bit packed keys, and `f32` positions lose sub-voxel precision, so fusion rejects
+    /// input that would reach past it.
+    pub fn extent_m(&self) -> f32 {
+        self.voxel_size_m * (1u32 << 20) as f32
+    }
+    /// True when every point within `reach_m` of `p` lies inside [`Self::extent_m`].
+    pub fn within_extent(&self, p: glam::Vec3, reach_m: f32) -> bool {
+        p.is_finite() && p.abs().max_element() + reach_m.max(0.0) < self.extent_m()
+    }
     /// Check ranges.
     pub fn validate(&self) -> Result<()> {
         if !(self.voxel_size_m.is_finite() && self.voxel_size_m >= 0.001 && self.voxel_size_m <= 1.0) {
