@@ -93,6 +93,12 @@ pub fn decode(blob: &[u8]) -> Result<SectorVoxels> {
         bricks.push(BrickKey(IVec3::new(c(0), c(1), c(2))));
     }
     let n = nb * BRICK_VOXELS;
+    // The LZ4 block states its own decompressed size; check it before decompressing so a
+    // damaged blob cannot make us allocate up to 4 GiB.
+    match blob.get(keys_end..keys_end + 4) {
+        Some(b) if u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize == n * 4 => {}
+        _ => return Err(fail("decompressed size mismatch")),
+    }
     let shuffled = lz4_flex::decompress_size_prepended(&blob[keys_end..]).map_err(|e| EngineError::Format {
         what: format!("sector {:?}", key.0.to_array()),
         reason: format!("lz4: {e}"),

@@ -452,7 +452,8 @@ impl Engine {
     /// Queue a depth frame. Invalid frames are rejected here, before touching anything.
     /// The camera's pose is updated at once (it drives activation and priorities).
     pub fn submit(&mut self, frame: DepthFrame) -> Result<()> {
-        if let Err(e) = frame.validate() {
+        let (map, fusion) = (&self.config.map, &self.config.fusion);
+        if let Err(e) = frame.validate().and_then(|_| occlude_core::fusion::check_frame_extent(map, fusion, &frame)) {
             self.totals.frames_rejected += 1;
             return Err(e.into());
         }
@@ -469,7 +470,8 @@ impl Engine {
 
     /// Queue a point cloud from sensor `camera_id` (its origin drives activation).
     pub fn submit_points(&mut self, cloud: PointCloud, camera_id: u32) -> Result<()> {
-        if let Err(e) = cloud.validate() {
+        let (map, fusion) = (&self.config.map, &self.config.fusion);
+        if let Err(e) = cloud.validate().and_then(|_| occlude_core::fusion::check_cloud_extent(map, fusion, &cloud)) {
             self.totals.frames_rejected += 1;
             return Err(e.into());
         }
@@ -575,8 +577,18 @@ impl Engine {
             self.last_fused.insert(input.camera_id(), self.tick);
             let t_frame = Instant::now();
             let tr = Instant::now();
-            self.restore_for_input(&input, &mut r);
+            let restored_all = self.restore_for_input(&input, &mut r);
             residency_in_fusion += elapsed(&tr);
+            if !restored_all {
+                // Fusing now would allocate fresh bricks beside a sector's cold copy and
+                // fork it: skip the frame instead (the map stays consistent).
+                r.frames_failed += 1;
+                r.errors.push(format!(
+                    "frame from camera {} skipped: sectors it touches could not be restored",
+                    input.camera_id()
+                ));
+                continue;
+            }
             let res = match &input {
                 Input::Depth(f) => self.backend.integrate_depth(f),
                 Input::Points { cloud, .. } => self.backend.integrate_points(cloud),
@@ -648,10 +660,11 @@ impl Engine {
         l
     }
 
-    /// Restore every cold sector a queued input may touch (before fusion sees it).
-    fn restore_for_input(&mut self, input: &Input, r: &mut TickReport) {
+    /// Restore every cold sector a queued input may touch (before fusion sees it); false
+    /// when some could not be restored.
+    fn restore_for_input(&mut self, input: &Input, r: &mut TickReport) -> bool {
         if self.cold.is_empty() {
-            return;
+            return true;
         }
         let need: Vec<SectorKey> = match input {
             Input::Depth(f) => {
@@ -677,13 +690,16 @@ impl Engine {
         };
         let mut need = need;
         need.sort_unstable();
+        let mut all = true;
         for k in need {
             if let Err(e) = self.restore(k) {
                 r.errors.push(e.to_string());
+                all &= !self.cold.contains_key(&k);
             } else {
                 r.restored += 1;
             }
         }
+        all
     }
 
     /// Bring a cold sector back into the backend, bit-exact (CRC-verified).
@@ -717,7 +733,15 @@ impl Engine {
                 })
             }
         };
-        self.backend.write_sector(&data)?;
+        if let Err(e) = self.backend.write_sector(&data) {
+            // The backend refused it (e.g. device out of memory): keep the sector cold,
+            // nothing is lost.
+            if let ColdTier::Ram(b) = &cold.tier {
+                self.cold_ram_bytes += b.len();
+            }
+            self.cold.insert(key, cold);
+            return Err(e);
+        }
         if matches!(cold.tier, ColdTier::Disk { .. }) {
             if let Some(s) = &self.store {
                 s.remove(key)?;
@@ -1404,7 +1428,19 @@ impl Engine {
             what: format!("sector {:?}", key.0.to_array()),
             reason: "bad blob header".into(),
         })?;
-        let raw_bytes = codec::decode(&blob)?.voxel_bytes();
+        let data = codec::decode(&blob)?;
+        let n = self.config.map.sector_bricks;
+        let fail = |reason: String| EngineError::Format { what: format!("sector {:?}", key.0.to_array()), reason };
+        if self.cold.contains_key(&key) || self.backend.sector_bricks(key) != 0 {
+            return Err(fail("the sector appears twice".into()));
+        }
+        if let Some(b) = data.bricks.iter().find(|b| b.sector(n) != key) {
+            return Err(fail(format!("brick {:?} lies outside the sector", b.0.to_array())));
+        }
+        if data.bricks.windows(2).any(|w| w[0] >= w[1]) {
+            return Err(fail("brick keys are not sorted and unique".into()));
+        }
+        let raw_bytes = data.voxel_bytes();
         self.cold_ram_bytes += blob.len();
         self.cold.insert(
             key,

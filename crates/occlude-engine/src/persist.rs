@@ -173,7 +173,8 @@ pub fn read_map_file(path: &Path) -> Result<(MapFileHeader, Vec<SectorRecord>)> 
     let hjson = body.get(16..16 + hlen).ok_or_else(|| fail("header runs past the end".into()))?;
     let header: MapFileHeader = serde_json::from_slice(hjson).map_err(|e| fail(format!("header: {e}")))?;
     let mut at = 16 + hlen;
-    let mut records = Vec::with_capacity(header.sectors as usize);
+    // The header's count is untrusted: never reserve more records than the body can hold.
+    let mut records = Vec::with_capacity((header.sectors as usize).min(body.len() / 12));
     while at < body.len() {
         let rev = body
             .get(at..at + 8)

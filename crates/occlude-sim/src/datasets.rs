@@ -46,6 +46,9 @@ pub const TUM_MAX_POSE_GAP_S: f64 = 0.02;
 pub const TUM_DEFAULT_INTRINSICS: Intrinsics =
     Intrinsics { width: 640, height: 480, fx: 517.3, fy: 516.5, cx: 318.6, cy: 255.3 };
 
+/// Largest depth image [`read_depth_png`] decodes, pixels (8192 × 8192).
+pub const MAX_DEPTH_PNG_PIXELS: u64 = 1 << 26;
+
 /// Frame rate assumed for datasets without timestamps (7-Scenes, Replica, ICL-NUIM).
 const NOMINAL_FPS: f64 = 30.0;
 
@@ -240,8 +243,13 @@ impl Dataset {
 
 /// Read a 16-bit single-channel PNG: `(width, height, row-major samples)`.
 pub fn read_depth_png(path: &Path) -> Result<(u32, u32, Vec<u16>)> {
-    let invalid = |message: String| DatasetError::Invalid { path: path.to_path_buf(), message };
     let bytes = std::fs::read(path).map_err(|e| io_error(path, e, "depth image"))?;
+    read_depth_png_bytes(&bytes, path)
+}
+
+/// [`read_depth_png`] on a PNG held in memory; `path` is only used in error messages.
+pub fn read_depth_png_bytes(bytes: &[u8], path: &Path) -> Result<(u32, u32, Vec<u16>)> {
+    let invalid = |message: String| DatasetError::Invalid { path: path.to_path_buf(), message };
     let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
     decoder.set_transformations(png::Transformations::IDENTITY);
     let mut reader = decoder.read_info().map_err(|e| invalid(format!("not a readable PNG: {e}")))?;
@@ -250,6 +258,14 @@ pub fn read_depth_png(path: &Path) -> Result<(u32, u32, Vec<u16>)> {
         return Err(invalid(format!(
             "expected a 16-bit single-channel (grayscale) depth PNG, found {color:?} with {} bits per sample",
             depth as u8
+        )));
+    }
+    // The header's size is untrusted: a 50-byte file may claim 7454 × 505 M pixels.
+    // Refuse such sizes before allocating the output buffer (allocation failure aborts).
+    let (hw, hh) = reader.info().size();
+    if hw as u64 * hh as u64 > MAX_DEPTH_PNG_PIXELS {
+        return Err(invalid(format!(
+            "PNG claims {hw}x{hh} pixels, more than the {MAX_DEPTH_PNG_PIXELS} a depth image may have"
         )));
     }
     let mut buf = vec![0u8; reader.output_buffer_size()];

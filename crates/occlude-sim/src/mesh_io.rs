@@ -604,6 +604,9 @@ fn read_ply_body<R: ValueReader>(
                     }
                 }
             }
+            // An element without properties holds no data, whatever its count says: do
+            // not loop `count` (up to 2⁶⁴) times over nothing.
+            _ if el.props.is_empty() => {}
             _ => {
                 for e in 0..el.count {
                     for prop in &el.props {
