@@ -97,7 +97,10 @@ fn screenshot(chromium: &Path, url: &str, out: &Path, budget_ms: u32) {
             assert!(out.is_file(), "chromium ({status}) wrote no screenshot; stderr:\n{err}");
             break;
         }
-        assert!(t0.elapsed() < Duration::from_secs(120), "chromium did not finish in 120 s");
+        // Hang guard, not a speed check: a wedged browser must not stall CI.
+        if t0.elapsed() > Duration::from_secs(120) {
+            panic!("chromium did not finish within the 120 s hang guard");
+        }
         std::thread::sleep(Duration::from_millis(100));
     }
     let _ = std::fs::remove_dir_all(&profile);

@@ -211,11 +211,11 @@ fn seeds_are_valid_and_corpus_replays_cleanly() {
         }
     }
     // A PLY element with no properties and a count of 2.6·10¹⁷ used to loop that many
-    // times over nothing (a hang in unoptimised builds).
-    let t = std::time::Instant::now();
+    // times over nothing (a hang in unoptimised builds); now it is skipped at once and
+    // the file is rejected for what it lacks. A regression hangs this test.
     let ply = b"ply\nformat ascii 1.0\nelement ex 255632532464584477\nend_header\n03\n";
-    assert!(TriMesh::from_ply_bytes(ply, Path::new("x.ply")).is_err());
-    assert!(t.elapsed().as_secs_f64() < 5.0);
+    let e = TriMesh::from_ply_bytes(ply, Path::new("x.ply")).unwrap_err().to_string();
+    assert!(e.contains("no vertex element"), "{e}");
     let huge = corpus_dir("depth_png").join("../../regressions/depth_png/huge-dimensions.png");
     if let Ok(b) = std::fs::read(&huge) {
         let e = read_depth_png_bytes(&b, &huge).unwrap_err().to_string();
@@ -300,3 +300,4 @@ proptest! {
         exercise("dataset", &b);
     }
 }
+
