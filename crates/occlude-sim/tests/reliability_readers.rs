@@ -20,8 +20,11 @@ fn corpus_dir(target: &str) -> PathBuf {
 }
 
 fn png_bytes(w: u32, h: u32, data: &[u16]) -> Vec<u8> {
+    // Tests run in parallel threads of one process: every call gets its own file.
+    static NEXT: std::sync::atomic::AtomicU64 = std::sync::atomic::AtomicU64::new(0);
+    let n = NEXT.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
     let dir = tempfile_dir();
-    let p = dir.join(format!("p{w}x{h}-{}.png", data.len()));
+    let p = dir.join(format!("p{w}x{h}-{n}.png"));
     write_depth_png(&p, w, h, data).unwrap();
     let b = std::fs::read(&p).unwrap();
     let _ = std::fs::remove_file(&p);
