@@ -303,4 +303,3 @@ proptest! {
         exercise("dataset", &b);
     }
 }
-
