@@ -69,6 +69,31 @@ impl Mesh {
             })
             .sum()
     }
+    /// Check that the mesh (as indexed; weld first for sector unions) is a closed,
+    /// consistently oriented 2-manifold: no degenerate triangle, every half-edge used
+    /// once and matched by its twin. Returns the Euler characteristic V − E + F, or what
+    /// is wrong.
+    pub fn closed_manifold_euler(&self) -> Result<i64, String> {
+        let mut half: FxHashMap<(u32, u32), u32> = FxHashMap::default();
+        for t in self.indices.chunks_exact(3) {
+            for k in 0..3 {
+                let (a, b) = (t[k], t[(k + 1) % 3]);
+                if a == b {
+                    return Err(format!("degenerate triangle {t:?}"));
+                }
+                *half.entry((a, b)).or_default() += 1;
+            }
+        }
+        for (&(a, b), &n) in &half {
+            if n != 1 {
+                return Err(format!("half-edge {a}->{b} used {n} times (non-manifold)"));
+            }
+            if half.get(&(b, a)) != Some(&1) {
+                return Err(format!("half-edge {a}->{b} has no twin: hole, crack or flipped face"));
+            }
+        }
+        Ok(self.positions.len() as i64 - half.len() as i64 / 2 + self.triangle_count() as i64)
+    }
     /// Axis-aligned bounds (min, max); `None` for an empty mesh.
     pub fn bounds(&self) -> Option<(Vec3, Vec3)> {
         let first = *self.positions.first()?;
@@ -418,23 +443,8 @@ mod tests {
         fill_sdf(&mut map, c - 0.3, c + 0.3, 0.08, |p| (p - c).length() - 0.2);
         let mesh = extract_mesh(&map, 0.5);
         assert!(mesh.triangle_count() > 500);
-        let mut edges: FxHashMap<(u32, u32), i32> = FxHashMap::default();
-        for t in mesh.indices.chunks_exact(3) {
-            for k in 0..3 {
-                let (a, b) = (t[k], t[(k + 1) % 3]);
-                assert_ne!(a, b, "degenerate triangle");
-                *edges.entry((a, b)).or_default() += 1;
-            }
-        }
-        for (&(a, b), &n) in &edges {
-            assert_eq!(n, 1, "half-edge {a}->{b} used {n} times");
-            assert_eq!(edges.get(&(b, a)), Some(&1), "half-edge {a}->{b} has no twin: hole or flipped face");
-        }
-        // Euler characteristic of a sphere.
-        let v = mesh.positions.len() as i64;
-        let e = edges.len() as i64 / 2;
-        let f = mesh.triangle_count() as i64;
-        assert_eq!(v - e + f, 2);
+        // Closed and manifold, with the Euler characteristic of a sphere.
+        assert_eq!(mesh.closed_manifold_euler(), Ok(2));
         for (p, n) in mesh.positions.iter().zip(&mesh.normals) {
             assert!(((*p - c).length() - 0.2).abs() < 0.002, "vertex off the sphere");
             assert!(n.dot((*p - c).normalize()) > 0.95, "normal points outward");

@@ -74,21 +74,7 @@ fn mesh_with_levels(map: &TsdfMap, levels: &FxHashMap<SectorKey, u8>) -> Mesh {
 fn assert_closed_manifold(what: &str, mesh: &Mesh) -> i64 {
     let m = mesh.welded();
     assert!(m.triangle_count() > 100, "{what}: too few triangles ({})", m.triangle_count());
-    let mut half: FxHashMap<(u32, u32), u32> = FxHashMap::default();
-    for t in m.indices.chunks_exact(3) {
-        for k in 0..3 {
-            let (a, b) = (t[k], t[(k + 1) % 3]);
-            assert_ne!(a, b, "{what}: degenerate triangle (welded vertices)");
-            *half.entry((a, b)).or_default() += 1;
-        }
-    }
-    for (&(a, b), &n) in &half {
-        assert_eq!(n, 1, "{what}: half-edge {a}->{b} used {n} times (non-manifold)");
-        assert_eq!(half.get(&(b, a)), Some(&1), "{what}: half-edge {a}->{b} has no twin: crack or flipped face");
-    }
-    let v = m.positions.len() as i64;
-    let e = half.len() as i64 / 2;
-    v - e + m.triangle_count() as i64
+    m.closed_manifold_euler().unwrap_or_else(|e| panic!("{what}: {e}"))
 }
 
 #[test]

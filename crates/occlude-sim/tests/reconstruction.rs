@@ -8,7 +8,6 @@ use occlude_sim::eval::{evaluate, Coverage, MeshScene};
 use occlude_sim::scene::{Scene, Shape, ShapeScene};
 use occlude_sim::sensor::{DepthCamera, NoiseModel, RaySensor, StereoRig};
 use occlude_sim::trajectory::orbit;
-use rustc_hash::FxHashMap;
 
 fn shared_data() -> Option<std::path::PathBuf> {
     let p = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
@@ -78,15 +77,8 @@ fn analytic_sphere_box_plane_accuracy() {
 }
 
 fn assert_closed_manifold(mesh: &occlude_core::Mesh) {
-    let mut edges: FxHashMap<(u32, u32), u32> = FxHashMap::default();
-    for t in mesh.indices.chunks_exact(3) {
-        for k in 0..3 {
-            *edges.entry((t[k], t[(k + 1) % 3])).or_default() += 1;
-        }
-    }
-    for (&(a, b), &n) in &edges {
-        assert_eq!(n, 1, "half-edge {a}->{b} used {n} times (non-manifold)");
-        assert_eq!(edges.get(&(b, a)), Some(&1), "edge {a}-{b} is a border (hole or crack)");
+    if let Err(e) = mesh.closed_manifold_euler() {
+        panic!("not a closed manifold: {e}");
     }
 }
 
