@@ -1,6 +1,7 @@
 //! Python bindings for Occlude: `occlude.Reconstruction` over
-//! [`occlude_core::Reconstruction`], numpy arrays in and out, and a Python exception
-//! hierarchy carrying the Rust error messages.
+//! [`occlude_core::Reconstruction`], `occlude.Engine` over [`occlude_engine::Engine`]
+//! (see `engine.rs`), numpy arrays in and out, and a Python exception hierarchy carrying
+//! the Rust error messages.
 //!
 //! Input arrays are read in place through `PyReadonlyArray` (any strides, no
 //! Python-side copy) whenever their dtype is one the core takes (`uint16` or `float32`
@@ -25,6 +26,10 @@ pyo3::create_exception!(occlude, NoValidDepth, OccludeError, "A depth frame had 
 pyo3::create_exception!(occlude, InvalidConfig, OccludeError, "A configuration value was out of range.");
 pyo3::create_exception!(occlude, InvalidPointCloud, OccludeError, "A point cloud had non-finite values.");
 pyo3::create_exception!(occlude, IoError, OccludeError, "Reading or writing a file failed.");
+pyo3::create_exception!(occlude, FormatError, OccludeError, "A map file or stored sector is corrupt or incompatible.");
+pyo3::create_exception!(occlude, BackendError, OccludeError, "The fusion backend failed (e.g. a GPU device was lost).");
+
+mod engine;
 
 /// Map a core error to its Python exception; the message is the Rust `Display` text and
 /// structured fields become attributes (`what`/`got`/`expected`, `pixels`, `path`).
@@ -128,6 +133,144 @@ fn fill<T: numpy::Element + Copy>(a: &PyReadonlyArray2<'_, T>, out: &mut Vec<T>)
         Ok(s) => out.extend_from_slice(s),
         Err(_) => out.extend(a.as_array().iter().copied()),
     }
+}
+
+/// Read an HxW depth array into `DepthData`: `uint16` (metres = value × `depth_scale`,
+/// default 0.001) or `float32` metres are read in place through the buffer protocol (any
+/// strides); other dtypes are converted once (`converted` = true). The samples land in
+/// `u16_buf` / `f32_buf` (taken, so the caller can hand them back for reuse). Returns
+/// `(depth, width, height, converted)`.
+fn read_depth(
+    py: Python<'_>,
+    depth: &Bound<'_, PyAny>,
+    depth_scale: Option<f32>,
+    u16_buf: &mut Vec<u16>,
+    f32_buf: &mut Vec<f32>,
+) -> PyResult<(DepthData, usize, usize, bool)> {
+    let np = py.import("numpy")?;
+    let mut converted = false;
+    // Borrow uint16/float32 arrays in place; convert anything else once.
+    let mut arr = depth.clone();
+    if !arr.is_instance_of::<numpy::PyUntypedArray>() {
+        arr = np.call_method1("asarray", (&arr,))?;
+        converted = true;
+    }
+    let untyped = arr.cast::<numpy::PyUntypedArray>().map_err(|e| PyTypeError::new_err(e.to_string()))?;
+    if untyped.ndim() != 2 {
+        return Err(BufferSizeError::new_err(format!(
+            "depth must be a 2-D HxW array, got shape {:?}",
+            untyped.shape()
+        )));
+    }
+    let (h, w) = (untyped.shape()[0], untyped.shape()[1]);
+    let kind = if arr.cast::<PyArray2<u16>>().is_ok() {
+        Depth::U16
+    } else if arr.cast::<PyArray2<f32>>().is_ok() {
+        Depth::F32
+    } else {
+        let dt = untyped.dtype();
+        let target = if dt.kind() == b'f' {
+            "float32"
+        } else if dt.kind() == b'u' || dt.kind() == b'i' {
+            "uint16"
+        } else {
+            return Err(PyTypeError::new_err(format!(
+                "depth dtype {dt} is not supported: use uint16 (with depth_scale) or float32 metres"
+            )));
+        };
+        if target == "uint16" {
+            let (lo, hi): (i64, i64) = (arr.call_method0("min")?.extract()?, arr.call_method0("max")?.extract()?);
+            if lo < 0 || hi > u16::MAX as i64 {
+                return Err(BufferSizeError::new_err(format!(
+                    "integer depth values must lie in [0, 65535], got [{lo}, {hi}]"
+                )));
+            }
+        }
+        arr = arr.call_method1("astype", (target,))?;
+        converted = true;
+        if target == "uint16" {
+            Depth::U16
+        } else {
+            Depth::F32
+        }
+    };
+    let data = match kind {
+        Depth::U16 => {
+            let a: PyReadonlyArray2<'_, u16> = arr.extract()?;
+            fill(&a, u16_buf);
+            DepthData::U16 { data: std::mem::take(u16_buf), scale_m: depth_scale.unwrap_or(0.001) }
+        }
+        Depth::F32 => {
+            let a: PyReadonlyArray2<'_, f32> = arr.extract()?;
+            fill(&a, f32_buf);
+            if let Some(s) = depth_scale {
+                f32_buf.iter_mut().for_each(|d| *d *= s);
+            }
+            DepthData::F32(std::mem::take(f32_buf))
+        }
+    };
+    Ok((data, w, h, converted))
+}
+
+/// A depth frame from read depth, `(fx, fy, cx, cy)` and a pose (not yet validated).
+#[allow(clippy::too_many_arguments)]
+fn depth_frame(
+    depth: DepthData,
+    w: usize,
+    h: usize,
+    k: [f64; 4],
+    pose: Pose,
+    timestamp: f64,
+    camera_id: u32,
+) -> PyResult<DepthFrame> {
+    let to_u32 = |n: usize, what: &str| {
+        u32::try_from(n).map_err(|_| BufferSizeError::new_err(format!("depth {what} {n} is too large")))
+    };
+    let [fx, fy, cx, cy] = k;
+    Ok(DepthFrame {
+        intrinsics: Intrinsics {
+            width: to_u32(w, "width")?,
+            height: to_u32(h, "height")?,
+            fx: fx as f32,
+            fy: fy as f32,
+            cx: cx as f32,
+            cy: cy as f32,
+        },
+        depth,
+        world_from_camera: pose,
+        timestamp_s: timestamp,
+        camera_id,
+    })
+}
+
+/// Read an Nx3 point array into `out` (float32 in place, float64 converted per element,
+/// anything else converted once with `numpy.asarray`); returns whether it was converted.
+fn read_points(py: Python<'_>, points: &Bound<'_, PyAny>, out: &mut Vec<Vec3>) -> PyResult<bool> {
+    let mut converted = false;
+    let mut arr = points.clone();
+    if arr.cast::<PyArray2<f32>>().is_err() && arr.cast::<PyArray2<f64>>().is_err() {
+        arr = py.import("numpy")?.call_method1("asarray", (&arr, "float64"))?;
+        converted = true;
+    }
+    let shape = arr.cast::<numpy::PyUntypedArray>().map_err(|e| PyTypeError::new_err(e.to_string()))?.shape();
+    if shape.len() != 2 || shape[1] != 3 {
+        return Err(BufferSizeError::new_err(format!("points must be an Nx3 array, got shape {shape:?}")));
+    }
+    out.clear();
+    if let Ok(a) = arr.extract::<PyReadonlyArray2<'_, f32>>() {
+        match a.as_slice() {
+            Ok(s) => out.extend_from_slice(bytemuck::cast_slice::<f32, Vec3>(s)),
+            Err(_) => {
+                let v = a.as_array();
+                out.extend(v.rows().into_iter().map(|r| Vec3::new(r[0], r[1], r[2])));
+            }
+        }
+    } else {
+        let a: PyReadonlyArray2<'_, f64> = arr.extract()?;
+        let v = a.as_array();
+        out.extend(v.rows().into_iter().map(|r| Vec3::new(r[0] as f32, r[1] as f32, r[2] as f32)));
+    }
+    Ok(converted)
 }
 
 fn stats_dict<'py>(py: Python<'py>, s: &IntegrateStats, converted: bool) -> PyResult<Bound<'py, PyDict>> {
@@ -240,85 +383,8 @@ impl Reconstruction {
     ) -> PyResult<Bound<'py, PyDict>> {
         let [fx, fy, cx, cy] = parse_intrinsics(py, intrinsics)?;
         let pose = parse_pose(py, world_from_camera)?;
-        let np = py.import("numpy")?;
-        let mut converted = false;
-        // Borrow uint16/float32 arrays in place; convert anything else once.
-        let mut arr = depth.clone();
-        if !arr.is_instance_of::<numpy::PyUntypedArray>() {
-            arr = np.call_method1("asarray", (&arr,))?;
-            converted = true;
-        }
-        let untyped = arr.cast::<numpy::PyUntypedArray>().map_err(|e| PyTypeError::new_err(e.to_string()))?;
-        if untyped.ndim() != 2 {
-            return Err(BufferSizeError::new_err(format!(
-                "depth must be a 2-D HxW array, got shape {:?}",
-                untyped.shape()
-            )));
-        }
-        let (h, w) = (untyped.shape()[0], untyped.shape()[1]);
-        let kind = if arr.cast::<PyArray2<u16>>().is_ok() {
-            Depth::U16
-        } else if arr.cast::<PyArray2<f32>>().is_ok() {
-            Depth::F32
-        } else {
-            let dt = untyped.dtype();
-            let target = if dt.kind() == b'f' {
-                "float32"
-            } else if dt.kind() == b'u' || dt.kind() == b'i' {
-                "uint16"
-            } else {
-                return Err(PyTypeError::new_err(format!(
-                    "depth dtype {dt} is not supported: use uint16 (with depth_scale) or float32 metres"
-                )));
-            };
-            if target == "uint16" {
-                let (lo, hi): (i64, i64) = (arr.call_method0("min")?.extract()?, arr.call_method0("max")?.extract()?);
-                if lo < 0 || hi > u16::MAX as i64 {
-                    return Err(BufferSizeError::new_err(format!(
-                        "integer depth values must lie in [0, 65535], got [{lo}, {hi}]"
-                    )));
-                }
-            }
-            arr = arr.call_method1("astype", (target,))?;
-            converted = true;
-            if target == "uint16" {
-                Depth::U16
-            } else {
-                Depth::F32
-            }
-        };
-        let data = match kind {
-            Depth::U16 => {
-                let a: PyReadonlyArray2<'_, u16> = arr.extract()?;
-                fill(&a, &mut self.u16_buf);
-                DepthData::U16 { data: std::mem::take(&mut self.u16_buf), scale_m: depth_scale.unwrap_or(0.001) }
-            }
-            Depth::F32 => {
-                let a: PyReadonlyArray2<'_, f32> = arr.extract()?;
-                fill(&a, &mut self.f32_buf);
-                if let Some(s) = depth_scale {
-                    self.f32_buf.iter_mut().for_each(|d| *d *= s);
-                }
-                DepthData::F32(std::mem::take(&mut self.f32_buf))
-            }
-        };
-        let to_u32 = |n: usize, what: &str| {
-            u32::try_from(n).map_err(|_| BufferSizeError::new_err(format!("depth {what} {n} is too large")))
-        };
-        let frame = DepthFrame {
-            intrinsics: Intrinsics {
-                width: to_u32(w, "width")?,
-                height: to_u32(h, "height")?,
-                fx: fx as f32,
-                fy: fy as f32,
-                cx: cx as f32,
-                cy: cy as f32,
-            },
-            depth: data,
-            world_from_camera: pose,
-            timestamp_s: timestamp,
-            camera_id,
-        };
+        let (data, w, h, converted) = read_depth(py, depth, depth_scale, &mut self.u16_buf, &mut self.f32_buf)?;
+        let frame = depth_frame(data, w, h, [fx, fy, cx, cy], pose, timestamp, camera_id)?;
         let inner = &mut self.inner;
         let result = py.detach(|| inner.integrate(&frame));
         match frame.depth {
@@ -340,30 +406,7 @@ impl Reconstruction {
         timestamp: f64,
     ) -> PyResult<Bound<'py, PyDict>> {
         let origin = parse_vec3(py, origin, "origin")?;
-        let mut converted = false;
-        let mut arr = points.clone();
-        if arr.cast::<PyArray2<f32>>().is_err() && arr.cast::<PyArray2<f64>>().is_err() {
-            arr = py.import("numpy")?.call_method1("asarray", (&arr, "float64"))?;
-            converted = true;
-        }
-        let shape = arr.cast::<numpy::PyUntypedArray>().map_err(|e| PyTypeError::new_err(e.to_string()))?.shape();
-        if shape.len() != 2 || shape[1] != 3 {
-            return Err(BufferSizeError::new_err(format!("points must be an Nx3 array, got shape {shape:?}")));
-        }
-        self.points_buf.clear();
-        if let Ok(a) = arr.extract::<PyReadonlyArray2<'_, f32>>() {
-            match a.as_slice() {
-                Ok(s) => self.points_buf.extend_from_slice(bytemuck::cast_slice::<f32, Vec3>(s)),
-                Err(_) => {
-                    let v = a.as_array();
-                    self.points_buf.extend(v.rows().into_iter().map(|r| Vec3::new(r[0], r[1], r[2])));
-                }
-            }
-        } else {
-            let a: PyReadonlyArray2<'_, f64> = arr.extract()?;
-            let v = a.as_array();
-            self.points_buf.extend(v.rows().into_iter().map(|r| Vec3::new(r[0] as f32, r[1] as f32, r[2] as f32)));
-        }
+        let converted = read_points(py, points, &mut self.points_buf)?;
         let cloud = PointCloud { points: std::mem::take(&mut self.points_buf), origin, timestamp_s: timestamp };
         let inner = &mut self.inner;
         let result = py.detach(|| inner.integrate_points(&cloud));
@@ -517,6 +560,9 @@ fn occlude_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("InvalidConfig", py.get_type::<InvalidConfig>())?;
     m.add("InvalidPointCloud", py.get_type::<InvalidPointCloud>())?;
     m.add("IoError", py.get_type::<IoError>())?;
+    m.add("FormatError", py.get_type::<FormatError>())?;
+    m.add("BackendError", py.get_type::<BackendError>())?;
+    engine::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

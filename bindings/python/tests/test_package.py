@@ -26,6 +26,17 @@ def test_stub_and_marker_installed():
     assert public == stubbed - {"__init__"}, public ^ (stubbed - {"__init__"})
 
 
+def test_engine_stubs_match_the_classes():
+    tree = ast.parse((package_dir() / "__init__.pyi").read_text())
+    classes = {n.name: n for n in tree.body if isinstance(n, ast.ClassDef)}
+    for name in ("Engine", "MeshEvent"):
+        body = classes[name].body
+        stubbed = {n.name for n in body if isinstance(n, ast.FunctionDef)}
+        stubbed |= {n.target.id for n in body if isinstance(n, ast.AnnAssign)}
+        public = {n for n in dir(getattr(occlude, name)) if not n.startswith("_")}
+        assert public == stubbed - {"__init__"}, (name, public ^ (stubbed - {"__init__"}))
+
+
 def test_stub_signature_matches_defaults():
     tree = ast.parse((package_dir() / "__init__.pyi").read_text())
     cls = next(n for n in tree.body if isinstance(n, ast.ClassDef) and n.name == "Reconstruction")

@@ -45,13 +45,25 @@ pub struct Integrator {
     /// change detection triggered in, or a neighbour of one.
     change_until: Vec<u32>,
     frame_index: u32,
-    triggered: Vec<bool>,
+    /// Bricks that triggered change detection in the pending frame.
+    triggered_keys: Vec<BrickKey>,
+    /// Visited (slot, key) pairs of the pending frame in slot order, and how many of
+    /// them are integrated.
+    slots: Vec<(u32, BrickKey)>,
+    cursor: usize,
+    pending: Option<PendingFrame>,
     row_keys: Vec<Vec<BrickKey>>,
     band: FxHashSet<BrickKey>,
     sorted: Vec<BrickKey>,
-    visit: Vec<bool>,
-    changed: Vec<bool>,
     pairs: Vec<(BrickKey, u32)>,
+}
+
+/// A depth frame allocated but not fully integrated yet.
+#[derive(Copy, Clone, Debug)]
+struct PendingFrame {
+    proj: Projection,
+    stats: IntegrateStats,
+    dynamic: bool,
 }
 
 /// Camera constants for the projective kernel.
@@ -77,12 +89,13 @@ impl Integrator {
             depth_min3: Vec::new(),
             change_until: Vec::new(),
             frame_index: 0,
-            triggered: Vec::new(),
+            triggered_keys: Vec::new(),
+            slots: Vec::new(),
+            cursor: 0,
+            pending: None,
             row_keys: Vec::new(),
             band: FxHashSet::default(),
             sorted: Vec::new(),
-            visit: Vec::new(),
-            changed: Vec::new(),
             pairs: Vec::new(),
         })
     }
@@ -248,16 +261,9 @@ impl Integrator {
         // Sorted allocation order makes slot assignment independent of thread count.
         self.sorted[..band_len].sort_unstable();
         let mut allocated = 0;
-        self.visit.clear();
         for &key in &self.sorted {
-            let (slot, new) = map.allocate(key);
-            allocated += new as usize;
-            if self.visit.len() <= slot as usize {
-                self.visit.resize(map.pool.capacity(), false);
-            }
-            self.visit[slot as usize] = true;
+            allocated += map.allocate(key).1 as usize;
         }
-        self.visit.resize(map.pool.capacity(), false);
         let allocate_ms = t0.elapsed().as_secs_f64() * 1e3;
         Ok(IntegrateStats {
             valid,
@@ -285,16 +291,23 @@ impl Integrator {
 
     /// Fuse one depth frame. Input is validated first; on error the map is unchanged.
     pub fn integrate_depth(&mut self, map: &mut TsdfMap, frame: &DepthFrame) -> Result<IntegrateStats> {
-        let IntegrateStats { valid, bricks_allocated: allocated, allocate_ms, .. } = self.allocate_depth(map, frame)?;
-        let cfg = self.config;
-        let k = frame.intrinsics;
-        let (w, h) = (k.width as usize, k.height as usize);
-        let vs = map.voxel_size_m();
-        let trunc = cfg.truncation_m(map.config());
-        let pose = frame.world_from_camera;
+        self.begin_depth(map, frame)?;
+        Ok(self.fuse_pending(map, usize::MAX).unwrap_or_default())
+    }
 
-        let t1 = Instant::now();
-        let cam = pose.inverse();
+    /// Start fusing a depth frame in slices (for time-sliced engines): validate and
+    /// allocate like [`Integrator::integrate_depth`], then leave the integration of the
+    /// visited bricks to [`Integrator::fuse_pending`]. A frame still pending is finished
+    /// first, so frames are always applied whole and in order. Each brick is updated by
+    /// exactly one slice, so a frame fused in any number of slices gives the same map as
+    /// one fused at once. On error the map is unchanged and nothing is pending.
+    pub fn begin_depth(&mut self, map: &mut TsdfMap, frame: &DepthFrame) -> Result<()> {
+        if self.pending.is_some() {
+            self.fuse_pending(map, usize::MAX);
+        }
+        let stats = self.allocate_depth(map, frame)?;
+        let k = frame.intrinsics;
+        let cam = frame.world_from_camera.inverse();
         let proj = Projection {
             rot: cam.rotation,
             trans: cam.translation,
@@ -302,77 +315,114 @@ impl Integrator {
             fy: k.fy,
             cx: k.cx,
             cy: k.cy,
-            width: w,
-            height: h,
+            width: k.width as usize,
+            height: k.height as usize,
         };
-        self.changed.clear();
-        self.changed.resize(map.pool.capacity(), false);
-        let keys = &map.pool.keys;
-        let visit = &self.visit;
-        let depth = &self.depth_m;
-        if cfg.dynamic.enabled() {
+        // Visit in slot order: slices then split the pool into disjoint bricks cheaply.
+        self.slots.clear();
+        self.slots.extend(self.sorted.iter().filter_map(|&key| map.slot(key).map(|s| (s, key))));
+        self.slots.sort_unstable_by_key(|&(s, _)| s);
+        let dynamic = self.config.dynamic.enabled();
+        if dynamic {
             self.frame_index = self.frame_index.wrapping_add(1);
-            let frame = self.frame_index;
-            self.change_until.resize(map.pool.capacity(), 0);
-            self.triggered.clear();
-            self.triggered.resize(map.pool.capacity(), false);
-            let (depth_min3, until) = (&self.depth_min3, &self.change_until);
-            map.pool
-                .voxels
-                .par_chunks_mut(BRICK_VOXELS)
-                .zip(self.changed.par_iter_mut().zip(self.triggered.par_iter_mut()))
-                .enumerate()
-                .for_each(|(slot, (vox, (changed, triggered)))| {
-                    if visit[slot] {
-                        let in_window = until[slot] >= frame && until[slot] != 0;
-                        (*changed, *triggered) = integrate_brick_dynamic(
-                            vox, keys[slot], vs, trunc, &proj, depth, depth_min3, in_window, &cfg,
-                        );
-                    }
-                });
+            self.triggered_keys.clear();
+        }
+        self.cursor = 0;
+        self.pending = Some(PendingFrame { proj, stats, dynamic });
+        Ok(())
+    }
+
+    /// Bricks of the pending frame not integrated yet (0 when no frame is pending).
+    pub fn pending_bricks(&self) -> usize {
+        if self.pending.is_some() {
+            self.slots.len() - self.cursor
+        } else {
+            0
+        }
+    }
+
+    /// Keys of the bricks the pending frame has still to integrate. They must stay
+    /// allocated until it completes: the engine pins their sectors against eviction.
+    pub fn pending_keys(&self) -> impl Iterator<Item = BrickKey> + '_ {
+        let rest = if self.pending.is_some() { &self.slots[self.cursor..] } else { &[][..] };
+        rest.iter().map(|&(_, key)| key)
+    }
+
+    /// Integrate up to `max_bricks` (at least one) bricks of the pending frame. Returns
+    /// the frame's stats when this slice completed it, `None` while bricks remain or
+    /// when nothing was pending. A brick whose slot no longer holds it (freed by the
+    /// caller in between, against the contract) is skipped rather than written.
+    pub fn fuse_pending(&mut self, map: &mut TsdfMap, max_bricks: usize) -> Option<IntegrateStats> {
+        let PendingFrame { proj, dynamic, .. } = *self.pending.as_ref()?;
+        let t1 = Instant::now();
+        let cfg = self.config;
+        let vs = map.voxel_size_m();
+        let trunc = cfg.truncation_m(map.config());
+        let end = self.cursor.saturating_add(max_bricks.max(1)).min(self.slots.len());
+        let slice = &self.slots[self.cursor..end];
+        let cap = map.pool.capacity();
+        if dynamic {
+            self.change_until.resize(cap, 0);
+        }
+        let depth = &self.depth_m;
+        let (depth_min3, until, frame) = (&self.depth_min3, &self.change_until, self.frame_index);
+        let keys = &map.pool.keys;
+        let live: Vec<(u32, BrickKey)> =
+            slice.iter().copied().filter(|&(s, key)| (s as usize) < cap && keys[s as usize] == key).collect();
+        let slots: Vec<u32> = live.iter().map(|&(s, _)| s).collect();
+        let bricks = split_bricks(&mut map.pool.voxels, &slots);
+        // (changed, triggered) per brick, in slot order.
+        let results: Vec<(bool, bool)> = bricks
+            .into_par_iter()
+            .zip(live.par_iter())
+            .map(|(vox, &(slot, key))| {
+                if dynamic {
+                    let u = until[slot as usize];
+                    let in_window = u >= frame && u != 0;
+                    integrate_brick_dynamic(vox, key, vs, trunc, &proj, depth, depth_min3, in_window, &cfg)
+                } else {
+                    (integrate_brick(vox, key, vs, trunc, &proj, depth, &cfg), false)
+                }
+            })
+            .collect();
+        let mut changed = 0;
+        for (&(_, key), &(c, t)) in live.iter().zip(&results) {
+            if c {
+                changed += 1;
+                map.mark_changed(key);
+            }
+            if t {
+                self.triggered_keys.push(key);
+            }
+        }
+        self.cursor = end;
+        let pending = self.pending.as_mut()?;
+        pending.stats.bricks_changed += changed;
+        pending.stats.integrate_ms += t1.elapsed().as_secs_f64() * 1e3;
+        if self.cursor < self.slots.len() {
+            return None;
+        }
+        let stats = pending.stats;
+        self.pending = None;
+        if dynamic {
             // A change window around each triggered brick: contradicted voxels there are
             // reset for a while, so remnants seen later (past a depth edge) clear too.
-            let window = cfg.dynamic.change_window_frames;
-            for slot in 0..self.triggered.len() {
-                if self.triggered[slot] {
-                    let key = map.pool.keys[slot];
-                    for dz in -1..=1 {
-                        for dy in -1..=1 {
-                            for dx in -1..=1 {
-                                if let Some(s) = map.slot(BrickKey(key.0 + IVec3::new(dx, dy, dz))) {
-                                    self.change_until[s as usize] = frame.wrapping_add(window);
-                                }
+            // Applied once the whole frame is in, exactly as an unsliced frame.
+            let until = frame.wrapping_add(cfg.dynamic.change_window_frames);
+            self.change_until.resize(map.pool.capacity(), 0);
+            for &key in &self.triggered_keys {
+                for dz in -1..=1 {
+                    for dy in -1..=1 {
+                        for dx in -1..=1 {
+                            if let Some(s) = map.slot(BrickKey(key.0 + IVec3::new(dx, dy, dz))) {
+                                self.change_until[s as usize] = until;
                             }
                         }
                     }
                 }
             }
-        } else {
-            map.pool.voxels.par_chunks_mut(BRICK_VOXELS).zip(self.changed.par_iter_mut()).enumerate().for_each(
-                |(slot, (vox, changed))| {
-                    if visit[slot] {
-                        *changed = integrate_brick(vox, keys[slot], vs, trunc, &proj, depth, &cfg);
-                    }
-                },
-            );
         }
-        let mut bricks_changed = 0;
-        for (slot, &c) in self.changed.iter().enumerate() {
-            if c {
-                bricks_changed += 1;
-                let key = map.pool.keys[slot];
-                map.mark_changed(key);
-            }
-        }
-        Ok(IntegrateStats {
-            valid,
-            invalid: w * h - valid,
-            bricks_allocated: allocated,
-            bricks_visited: self.sorted.len(),
-            bricks_changed,
-            allocate_ms,
-            integrate_ms: t1.elapsed().as_secs_f64() * 1e3,
-        })
+        Some(stats)
     }
 
     /// Fuse a point cloud along rays from its sensor origin (the thesis's ray sensor).
@@ -388,7 +438,6 @@ impl Integrator {
         let valid = cloud_brick_pairs(map.config(), &cfg, cloud, &mut self.pairs)?;
         self.pairs.sort_unstable();
         let mut allocated = 0;
-        self.visit.clear();
         let mut groups: Vec<(u32, usize, usize)> = Vec::new();
         let mut start = 0;
         while start < self.pairs.len() {
@@ -409,18 +458,12 @@ impl Integrator {
         groups.sort_unstable_by_key(|g| g.0);
         let pairs = &self.pairs;
         let points = &cloud.points;
-        let mut bricks: Vec<(&mut [u32], BrickKey, usize, usize)> = Vec::with_capacity(groups.len());
-        {
-            let mut it = map.pool.voxels.chunks_mut(BRICK_VOXELS).enumerate();
-            for &(slot, s, e) in &groups {
-                for (i, chunk) in it.by_ref() {
-                    if i == slot as usize {
-                        bricks.push((chunk, pairs[s].0, s, e));
-                        break;
-                    }
-                }
-            }
-        }
+        let slots: Vec<u32> = groups.iter().map(|g| g.0).collect();
+        let bricks: Vec<(&mut [u32], BrickKey, usize, usize)> = split_bricks(&mut map.pool.voxels, &slots)
+            .into_iter()
+            .zip(&groups)
+            .map(|(vox, &(_, s, e))| (vox, pairs[s].0, s, e))
+            .collect();
         let changed: Vec<(BrickKey, bool)> = bricks
             .into_par_iter()
             .map(|(vox, key, s, e)| {
@@ -448,6 +491,23 @@ impl Integrator {
             integrate_ms: t1.elapsed().as_secs_f64() * 1e3,
         })
     }
+}
+
+/// Disjoint mutable bricks of the pool for strictly ascending `slots`, in that order:
+/// O(slots), not O(pool).
+fn split_bricks<'a>(voxels: &'a mut [u32], slots: &[u32]) -> Vec<&'a mut [u32]> {
+    let mut out = Vec::with_capacity(slots.len());
+    let mut rest = voxels;
+    let mut base = 0usize;
+    for &s in slots {
+        let off = s as usize * BRICK_VOXELS - base;
+        let (_, tail) = std::mem::take(&mut rest).split_at_mut(off);
+        let (brick, tail) = tail.split_at_mut(BRICK_VOXELS);
+        out.push(brick);
+        rest = tail;
+        base = (s as usize + 1) * BRICK_VOXELS;
+    }
+    out
 }
 
 /// Floor without a libm call (baseline x86-64 has no SSE4.1 `roundss`).
@@ -861,6 +921,7 @@ pub fn check_cloud_extent(map: &crate::config::MapConfig, cfg: &FusionConfig, cl
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::config::DynamicConfig;
 
     #[test]
     fn traversal_is_connected_and_ends() {
@@ -871,5 +932,81 @@ mod tests {
         for w in cells.windows(2) {
             assert_eq!((w[1] - w[0]).abs().element_sum(), 1, "face-connected steps");
         }
+    }
+
+    /// A 64×48 view of a wall at 2 m with a box at 1.2 m in the middle (or not).
+    fn frame(with_box: bool, x: f32) -> DepthFrame {
+        use crate::types::{Intrinsics, Pose};
+        let (w, h) = (64u32, 48u32);
+        let k = Intrinsics { width: w, height: h, fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5 };
+        let depth = (0..w * h)
+            .map(|i| {
+                let (u, v) = (i % w, i / w);
+                if with_box && (20..44).contains(&u) && (14..34).contains(&v) {
+                    1.2
+                } else {
+                    2.0
+                }
+            })
+            .collect();
+        let pose = Pose::look_at(Vec3::new(x, 0.0, 0.0), Vec3::new(x, 0.0, 2.0), Vec3::Y);
+        DepthFrame {
+            intrinsics: k,
+            depth: DepthData::F32(depth),
+            world_from_camera: pose,
+            timestamp_s: 0.0,
+            camera_id: 0,
+        }
+    }
+
+    fn run(cfg: FusionConfig, slice: usize) -> (u64, usize) {
+        let mut map = TsdfMap::new(crate::config::MapConfig { voxel_size_m: 0.02, ..Default::default() }).unwrap();
+        let mut f = Integrator::new(cfg).unwrap();
+        let mut changed = 0;
+        // The box is seen, then gone: the dynamic path clears it across frames.
+        for (i, with_box) in [true, true, true, false, false, false].into_iter().enumerate() {
+            f.begin_depth(&mut map, &frame(with_box, 0.01 * i as f32)).unwrap();
+            let mut slices = 0;
+            let stats = loop {
+                slices += 1;
+                if let Some(s) = f.fuse_pending(&mut map, slice) {
+                    break s;
+                }
+                assert!(f.pending_bricks() > 0 && f.pending_keys().count() == f.pending_bricks());
+            };
+            assert_eq!(f.pending_bricks(), 0);
+            assert!(slice == usize::MAX || slices > 1, "slices of {slice} bricks should take several calls");
+            changed += stats.bricks_changed;
+        }
+        assert!(f.fuse_pending(&mut map, 1).is_none(), "nothing pending");
+        (map.content_digest(), changed)
+    }
+
+    #[test]
+    fn sliced_frames_equal_whole_frames() {
+        for dynamic in [DynamicConfig::default(), DynamicConfig::on()] {
+            let cfg = FusionConfig { dynamic, ..Default::default() };
+            let whole = run(cfg, usize::MAX);
+            for slice in [1, 7, 64] {
+                assert_eq!(run(cfg, slice), whole, "slice {slice}, dynamic {}", dynamic.enabled());
+            }
+            assert!(whole.1 > 0);
+        }
+    }
+
+    #[test]
+    fn begin_finishes_the_pending_frame_first() {
+        let cfg = FusionConfig::default();
+        let mut map = TsdfMap::new(crate::config::MapConfig { voxel_size_m: 0.02, ..Default::default() }).unwrap();
+        let mut f = Integrator::new(cfg).unwrap();
+        f.begin_depth(&mut map, &frame(true, 0.0)).unwrap();
+        f.fuse_pending(&mut map, 3);
+        f.begin_depth(&mut map, &frame(true, 0.01)).unwrap();
+        while f.fuse_pending(&mut map, 5).is_none() {}
+        let mut whole = TsdfMap::new(*map.config()).unwrap();
+        let mut g = Integrator::new(cfg).unwrap();
+        g.integrate_depth(&mut whole, &frame(true, 0.0)).unwrap();
+        g.integrate_depth(&mut whole, &frame(true, 0.01)).unwrap();
+        assert_eq!(map.content_digest(), whole.content_digest());
     }
 }

@@ -176,6 +176,10 @@ fn main() {
             samples.push(s);
         }
     }
+    // Finish what is queued or half-fused (time-sliced fusion can leave a frame pending).
+    while engine.queued() > 0 || engine.frame_in_progress() {
+        engine.tick(a.budget_ms);
+    }
     let soak_s = t0.elapsed().as_secs_f64();
     let tot = engine.totals();
     let tp = engine.tick_percentiles();
@@ -215,6 +219,8 @@ fn main() {
         ram_budget_bytes: 4 << 30,
         ram_cache_bytes: 1 << 30,
         active_range_m: 1e6,
+        // Whole frames: a zero-budget tick then fuses exactly one.
+        slice_fusion: false,
         ..config.clone()
     };
     let mut replay = Engine::cpu(replay_cfg).unwrap();

@@ -1,6 +1,7 @@
 //! Real-time walk-through: a simulated stereo rig walks through the built-in room or the
 //! office building; every frame is submitted and the engine ticks under a budget.
-//! Rendering the simulated depth is outside the tick and not timed.
+//! Rendering the simulated depth is outside the tick and not timed. `--whole-frames`
+//! turns time-sliced fusion off (every tick fuses at least one whole frame).
 //!
 //! ```text
 //! cargo run --release -p occlude-engine --example walkthrough -- \
@@ -15,6 +16,7 @@ use occlude_sim::building::BuildingScene;
 use occlude_sim::scene::{Scene, ShapeScene};
 use occlude_sim::sensor::{DepthCamera, NoiseModel, StereoRig};
 use occlude_sim::trajectory::{walk, TimedPose};
+use rayon::prelude::*;
 use std::time::Instant;
 
 struct Args {
@@ -27,6 +29,7 @@ struct Args {
     rate_hz: f32,
     speed: f32,
     mono: bool,
+    whole_frames: bool,
     sector_bricks: i32,
 }
 
@@ -41,12 +44,17 @@ fn parse() -> Result<Args, String> {
         rate_hz: 30.0,
         speed: 1.0,
         mono: false,
+        whole_frames: false,
         sector_bricks: 8,
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
         if k == "--mono" {
             a.mono = true;
+            continue;
+        }
+        if k == "--whole-frames" {
+            a.whole_frames = true;
             continue;
         }
         let v = it.next().ok_or(format!("{k} needs a value"))?;
@@ -108,6 +116,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         ram_budget_bytes: a.ram_mb << 20,
         ram_cache_bytes: (a.ram_mb << 20) / 16,
         active_range_m: 6.0,
+        slice_fusion: !a.whole_frames,
         ..Default::default()
     };
     config.map.voxel_size_m = a.voxel;
@@ -137,8 +146,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         let tr = Instant::now();
         let eyes = rig.eye_poses(&tp.pose);
         let n_eyes = if a.mono { 1 } else { 2 };
-        let frames: Vec<_> =
-            (0..n_eyes).map(|e| camera.capture(&*scene, eyes[e], tp.t_s, e as u32, (i * 2 + e) as u64).0).collect();
+        // Both eyes render in parallel (outside the timed tick).
+        let frames: Vec<_> = (0..n_eyes)
+            .into_par_iter()
+            .map(|e| camera.capture(&*scene, eyes[e], tp.t_s, e as u32, (i * 2 + e) as u64).0)
+            .collect();
         render_s += tr.elapsed().as_secs_f64();
         for f in frames {
             engine.submit(f)?;

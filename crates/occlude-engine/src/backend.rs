@@ -99,6 +99,29 @@ pub trait FusionBackend: Send + std::fmt::Debug {
     fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats>;
     /// Fuse a validated point cloud.
     fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats>;
+    /// Start fusing a depth frame in slices (time-sliced ticks). Returns the stats when
+    /// the frame is already complete; otherwise [`Self::fuse_pending`] integrates the
+    /// rest. A pending frame is finished before the next one starts. The default fuses
+    /// the whole frame at once (a backend that cannot slice).
+    fn begin_depth(&mut self, frame: &DepthFrame) -> Result<Option<IntegrateStats>> {
+        self.integrate_depth(frame).map(Some)
+    }
+    /// Integrate up to `max_bricks` (at least one) bricks of the pending frame; the
+    /// frame's stats when this completed it, `None` while bricks remain or none is
+    /// pending.
+    fn fuse_pending(&mut self, max_bricks: usize) -> Result<Option<IntegrateStats>> {
+        let _ = max_bricks;
+        Ok(None)
+    }
+    /// Bricks the pending frame has still to integrate.
+    fn pending_bricks(&self) -> usize {
+        0
+    }
+    /// Sectors the pending frame still writes: they must not be evicted or removed
+    /// until it completes.
+    fn pending_sectors(&self) -> Vec<SectorKey> {
+        Vec::new()
+    }
     /// Sectors whose mesh is out of date, sorted.
     fn dirty_sectors(&self) -> Vec<SectorKey>;
     /// Sectors holding at least one brick, sorted.
@@ -199,6 +222,24 @@ impl FusionBackend for CpuBackend {
     }
     fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats> {
         Ok(self.integrator.integrate_points(&mut self.map, cloud)?)
+    }
+    fn begin_depth(&mut self, frame: &DepthFrame) -> Result<Option<IntegrateStats>> {
+        self.integrator.begin_depth(&mut self.map, frame)?;
+        // An empty band (every sample beyond range, nothing to carve) is done already.
+        Ok(if self.integrator.pending_bricks() == 0 { self.integrator.fuse_pending(&mut self.map, 1) } else { None })
+    }
+    fn fuse_pending(&mut self, max_bricks: usize) -> Result<Option<IntegrateStats>> {
+        Ok(self.integrator.fuse_pending(&mut self.map, max_bricks))
+    }
+    fn pending_bricks(&self) -> usize {
+        self.integrator.pending_bricks()
+    }
+    fn pending_sectors(&self) -> Vec<SectorKey> {
+        let sb = self.map.config().sector_bricks;
+        let mut v: Vec<SectorKey> = self.integrator.pending_keys().map(|k| k.sector(sb)).collect();
+        v.sort_unstable();
+        v.dedup();
+        v
     }
     fn dirty_sectors(&self) -> Vec<SectorKey> {
         self.map.dirty(Consumer::Mesh)

@@ -69,6 +69,25 @@ pub struct EngineConfig {
     pub cost_model_learning: bool,
     /// Fraction of the tick budget kept free as a safety margin. Default 0.05.
     pub budget_margin: f64,
+    /// Time-slice depth fusion: a frame may be integrated over several ticks, a slice of
+    /// bricks at a time, so one frame never overruns the budget (backends that cannot
+    /// slice fuse whole frames). Frames still apply whole and in order, and the map
+    /// equals an unsliced run. Default true. With false, every tick fuses at least one
+    /// whole frame.
+    #[serde(default = "default_true")]
+    pub slice_fusion: bool,
+    /// With slicing, the share of the usable budget fusion may take while sectors wait
+    /// to be meshed, so meshing is never starved by a sensor that outpaces the engine;
+    /// in (0, 1]. Default 0.7.
+    #[serde(default = "default_fusion_share")]
+    pub fusion_share: f64,
+}
+
+fn default_true() -> bool {
+    true
+}
+fn default_fusion_share() -> f64 {
+    0.7
 }
 
 impl Default for EngineConfig {
@@ -90,6 +109,8 @@ impl Default for EngineConfig {
             initial_mesh_ms_per_brick: 0.02,
             cost_model_learning: true,
             budget_margin: 0.05,
+            slice_fusion: true,
+            fusion_share: 0.7,
         }
     }
 }
@@ -125,6 +146,9 @@ impl EngineConfig {
         }
         if !(0.0..0.9).contains(&self.budget_margin) {
             return bad(format!("budget_margin must be in [0, 0.9), got {}", self.budget_margin));
+        }
+        if !(self.fusion_share > 0.0 && self.fusion_share <= 1.0) {
+            return bad(format!("fusion_share must be in (0, 1], got {}", self.fusion_share));
         }
         if let Some(l) = &self.lod {
             l.validate().map_err(EngineError::InvalidConfig)?;

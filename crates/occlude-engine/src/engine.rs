@@ -17,7 +17,7 @@ use occlude_core::keys::SectorKey;
 use occlude_core::stats::{percentiles, Percentiles};
 use occlude_core::{DepthFrame, Mesh, PointCloud};
 use rayon::prelude::*;
-use rustc_hash::FxHashMap;
+use rustc_hash::{FxHashMap, FxHashSet};
 use std::collections::{BTreeMap, VecDeque};
 use std::sync::Arc;
 use std::time::Instant;
@@ -145,6 +145,10 @@ pub struct TickReport {
     pub frames_queued: usize,
     /// Frames that fused nothing (no valid depth) or failed in the backend.
     pub frames_failed: usize,
+    /// Bricks integrated in slices of a time-sliced frame this tick.
+    pub bricks_fused: usize,
+    /// A frame is partly fused and continues next tick.
+    pub frame_in_progress: bool,
     /// Sectors re-meshed.
     pub sectors_meshed: usize,
     /// Bricks in those sectors.
@@ -220,6 +224,21 @@ pub struct DrawItem {
     pub mesh: Arc<Mesh>,
 }
 
+/// Starting guess of the sliced-fusion cost, ms per brick (learned from then on).
+const INITIAL_FUSE_MS_PER_BRICK: f64 = 0.004;
+/// Smallest slice: every tick makes progress on a pending frame.
+const MIN_FUSE_SLICE_BRICKS: usize = 32;
+
+/// A depth frame fused over several ticks.
+#[derive(Debug)]
+struct Fusing {
+    camera_id: u32,
+    /// Sectors its remaining bricks write: never evicted until it completes.
+    pinned: FxHashSet<SectorKey>,
+    /// Time spent on it so far, ms.
+    spent_ms: f64,
+}
+
 /// The real-time reconstruction engine.
 #[derive(Debug)]
 pub struct Engine {
@@ -243,6 +262,12 @@ pub struct Engine {
     mesh_bytes: usize,
     tick_ms: Vec<f64>,
     fuse_ms_per_frame: f64,
+    /// Learned cost of integrating one brick of a sliced frame, ms (wall, all threads).
+    fuse_ms_per_brick: f64,
+    /// Learned cost of starting a sliced frame (validation, band walk, allocation), ms.
+    fuse_begin_ms: f64,
+    /// The frame being fused in slices, if any.
+    fusing: Option<Fusing>,
     last_fused: BTreeMap<u32, u64>,
     /// Level each resident sector asks for from its distance (with hysteresis).
     lod_desired: FxHashMap<SectorKey, u8>,
@@ -291,6 +316,9 @@ impl Engine {
             mesh_bytes: 0,
             tick_ms: Vec::new(),
             fuse_ms_per_frame: 0.0,
+            fuse_ms_per_brick: INITIAL_FUSE_MS_PER_BRICK,
+            fuse_begin_ms: 0.0,
+            fusing: None,
             last_fused: BTreeMap::new(),
             lod_desired: FxHashMap::default(),
             lod_level: FxHashMap::default(),
@@ -542,10 +570,32 @@ impl Engine {
         anchors.iter().map(|&p| b.distance(p)).fold(f32::INFINITY, f32::min)
     }
 
+    /// Finish a frame being fused in slices, outside any budget (before saving, tools).
+    /// Returns whether one was pending. Its dirty sectors are meshed by the next tick.
+    pub fn finish_fusion(&mut self) -> bool {
+        let Some(fz) = self.fusing.take() else { return false };
+        match self.backend.fuse_pending(usize::MAX) {
+            Ok(_) => {
+                self.totals.frames_fused += 1;
+            }
+            Err(e) => self.deferred_errors.push(format!("frame from camera {}: {e}", fz.camera_id)),
+        }
+        let tick_now = self.tick;
+        for k in self.backend.dirty_sectors() {
+            self.pending.entry(k).or_insert(tick_now);
+        }
+        true
+    }
+
+    /// Whether a frame is partly fused (time-sliced) and continues next tick.
+    pub fn frame_in_progress(&self) -> bool {
+        self.fusing.is_some()
+    }
+
     /// One frame of engine work under `budget_ms` (use `f64::INFINITY` to do all work).
     ///
-    /// Order: restore what queued frames will touch, fuse every queued frame (fusion is
-    /// not sliced), enforce the RAM budget, re-mesh dirty sectors by priority while the
+    /// Order: restore what queued frames will touch, fuse queued frames (time-sliced by
+    /// default, see [`EngineConfig::slice_fusion`]), enforce the RAM budget, re-mesh dirty sectors by priority while the
     /// predicted cost fits the time left, then use leftover time to evict out-of-range
     /// sectors and bring back cold sectors the cameras approach.
     pub fn tick(&mut self, budget_ms: f64) -> TickReport {
@@ -561,52 +611,125 @@ impl Engine {
         let usable = if budget_ms.is_finite() { budget_ms * (1.0 - self.config.budget_margin) } else { f64::INFINITY };
         let elapsed = |t0: &Instant| t0.elapsed().as_secs_f64() * 1e3;
 
-        // 1. Fusion. At least one frame per tick; more while the predicted frame cost
-        // fits the budget. Cameras take turns: the one fused least recently goes first.
+        // 1. Fusion. Without slicing: at least one whole frame per tick, more while the
+        // predicted frame cost fits. With slicing: a frame in progress continues, new
+        // frames start while time is left, and each slice is sized by the learned cost
+        // per brick to end inside the budget (at least a small slice per tick, so
+        // fusion always progresses). Cameras take turns: the one fused least recently
+        // goes first.
         let tf = Instant::now();
         let mut residency_in_fusion = 0.0;
-        while !self.queue.is_empty() {
-            if r.frames_fused + r.frames_failed > 0 && elapsed(&t0) + self.fuse_ms_per_frame > usable {
+        let slicing = self.config.slice_fusion;
+        let fuse_usable = if slicing && !self.pending.is_empty() { usable * self.config.fusion_share } else { usable };
+        loop {
+            if self.fusing.is_none() {
+                if self.queue.is_empty() {
+                    break;
+                }
+                let progressed = r.frames_fused + r.frames_failed + r.bricks_fused > 0;
+                let next_cost = if slicing {
+                    self.fuse_begin_ms + MIN_FUSE_SLICE_BRICKS as f64 * self.fuse_ms_per_brick
+                } else {
+                    self.fuse_ms_per_frame
+                };
+                if progressed && elapsed(&t0) + next_cost > fuse_usable {
+                    break;
+                }
+                let pick = (0..self.queue.len())
+                    .min_by_key(|&i| (self.last_fused.get(&self.queue[i].camera_id()).copied().unwrap_or(0), i))
+                    .unwrap_or(0);
+                let Some(input) = self.queue.remove(pick) else { break };
+                self.queue_bytes -= input.bytes();
+                self.last_fused.insert(input.camera_id(), self.tick);
+                let t_frame = Instant::now();
+                let tr = Instant::now();
+                let restored_all = self.restore_for_input(&input, &mut r);
+                residency_in_fusion += elapsed(&tr);
+                if !restored_all {
+                    // Fusing now would allocate fresh bricks beside a sector's cold copy and
+                    // fork it: skip the frame instead (the map stays consistent).
+                    r.frames_failed += 1;
+                    r.errors.push(format!(
+                        "frame from camera {} skipped: sectors it touches could not be restored",
+                        input.camera_id()
+                    ));
+                    continue;
+                }
+                let res = match &input {
+                    Input::Depth(f) if slicing => self.backend.begin_depth(f),
+                    Input::Depth(f) => self.backend.integrate_depth(f).map(Some),
+                    Input::Points { cloud, .. } => self.backend.integrate_points(cloud).map(Some),
+                };
+                let frame_ms = elapsed(&t_frame);
+                match res {
+                    Ok(Some(_)) => {
+                        self.fuse_ms_per_frame += self.config.cost_ewma_alpha * (frame_ms - self.fuse_ms_per_frame);
+                        r.frames_fused += 1;
+                        self.totals.frames_fused += 1;
+                        continue;
+                    }
+                    Ok(None) => {
+                        let a = self.config.cost_ewma_alpha;
+                        self.fuse_begin_ms += a * (frame_ms - self.fuse_begin_ms);
+                        let pinned = self.backend.pending_sectors().into_iter().collect();
+                        self.fusing = Some(Fusing { camera_id: input.camera_id(), pinned, spent_ms: frame_ms });
+                    }
+                    Err(EngineError::Core(occlude_core::Error::NoValidDepth { .. })) => {
+                        r.frames_failed += 1;
+                        continue;
+                    }
+                    Err(e) => {
+                        r.frames_failed += 1;
+                        r.errors.push(format!("frame from camera {}: {e}", input.camera_id()));
+                        continue;
+                    }
+                }
+            }
+            // A frame is in progress: integrate the slice that fits.
+            let left = fuse_usable - elapsed(&t0);
+            let want = if left.is_infinite() {
+                usize::MAX
+            } else {
+                ((left / self.fuse_ms_per_brick).floor().max(0.0) as usize).max(MIN_FUSE_SLICE_BRICKS)
+            };
+            if r.bricks_fused > 0 && left < MIN_FUSE_SLICE_BRICKS as f64 * self.fuse_ms_per_brick {
                 break;
             }
-            let pick = (0..self.queue.len())
-                .min_by_key(|&i| (self.last_fused.get(&self.queue[i].camera_id()).copied().unwrap_or(0), i))
-                .unwrap_or(0);
-            let Some(input) = self.queue.remove(pick) else { break };
-            self.queue_bytes -= input.bytes();
-            self.last_fused.insert(input.camera_id(), self.tick);
-            let t_frame = Instant::now();
-            let tr = Instant::now();
-            let restored_all = self.restore_for_input(&input, &mut r);
-            residency_in_fusion += elapsed(&tr);
-            if !restored_all {
-                // Fusing now would allocate fresh bricks beside a sector's cold copy and
-                // fork it: skip the frame instead (the map stays consistent).
-                r.frames_failed += 1;
-                r.errors.push(format!(
-                    "frame from camera {} skipped: sectors it touches could not be restored",
-                    input.camera_id()
-                ));
-                continue;
+            let before = self.backend.pending_bricks();
+            let ts = Instant::now();
+            let res = self.backend.fuse_pending(want);
+            let slice_ms = elapsed(&ts);
+            let done_bricks = before - self.backend.pending_bricks().min(before);
+            r.bricks_fused += done_bricks;
+            if done_bricks >= MIN_FUSE_SLICE_BRICKS {
+                let obs = slice_ms / done_bricks as f64;
+                self.fuse_ms_per_brick += self.config.cost_ewma_alpha * (obs - self.fuse_ms_per_brick);
             }
-            let res = match &input {
-                Input::Depth(f) => self.backend.integrate_depth(f),
-                Input::Points { cloud, .. } => self.backend.integrate_points(cloud),
-            };
-            let frame_ms = elapsed(&t_frame);
-            self.fuse_ms_per_frame += self.config.cost_ewma_alpha * (frame_ms - self.fuse_ms_per_frame);
+            let Some(fz) = self.fusing.as_mut() else { break };
+            fz.spent_ms += slice_ms;
             match res {
-                Ok(_) => {
+                Ok(Some(_)) => {
+                    let spent = fz.spent_ms;
+                    self.fusing = None;
+                    self.fuse_ms_per_frame += self.config.cost_ewma_alpha * (spent - self.fuse_ms_per_frame);
                     r.frames_fused += 1;
                     self.totals.frames_fused += 1;
                 }
-                Err(EngineError::Core(occlude_core::Error::NoValidDepth { .. })) => r.frames_failed += 1,
+                Ok(None) => {
+                    // Out of time: the rest of the frame waits for the next tick.
+                    if self.backend.pending_bricks() > 0 {
+                        break;
+                    }
+                    self.fusing = None;
+                }
                 Err(e) => {
                     r.frames_failed += 1;
-                    r.errors.push(format!("frame from camera {}: {e}", input.camera_id()));
+                    r.errors.push(format!("frame from camera {}: {e}", fz.camera_id));
+                    self.fusing = None;
                 }
             }
         }
+        r.frame_in_progress = self.fusing.is_some();
         r.fuse_ms = elapsed(&tf) - residency_in_fusion;
         r.frames_queued = self.queue.len();
         r.residency_ms += residency_in_fusion;
@@ -756,6 +879,10 @@ impl Engine {
 
     /// Move a resident sector to the RAM tier (and its mesh out of the engine).
     fn evict(&mut self, key: SectorKey) -> bool {
+        if self.fusing.as_ref().is_some_and(|f| f.pinned.contains(&key)) {
+            // The frame in progress still writes it.
+            return false;
+        }
         let data = match self.backend.read_sector(key) {
             Ok(Some(d)) => d,
             Ok(None) => return false,
@@ -1376,6 +1503,7 @@ impl Engine {
 
     /// Evict a sector now (tools and tests); false when it is not resident.
     pub fn evict_sector(&mut self, key: SectorKey) -> bool {
+        self.finish_fusion();
         self.evict(key)
     }
 
@@ -1397,6 +1525,7 @@ impl Engine {
 
     /// Move every RAM-tier sector to disk and wait for the store (tools and tests).
     pub fn spill_all(&mut self) -> Result<usize> {
+        self.finish_fusion();
         let mut r = TickReport::default();
         self.spill_to(0, &mut r);
         if let Some(s) = &self.store {

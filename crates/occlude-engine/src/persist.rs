@@ -56,8 +56,10 @@ pub struct SaveReport {
 
 impl Engine {
     /// Save the whole map (resident, RAM-tier and disk-tier sectors) atomically.
-    /// Queued frames are not part of the map; tick first to include them.
-    pub fn save(&self, path: &Path) -> Result<SaveReport> {
+    /// Queued frames are not part of the map; tick first to include them. A frame being
+    /// fused in slices is finished first, so the file never holds part of a frame.
+    pub fn save(&mut self, path: &Path) -> Result<SaveReport> {
+        self.finish_fusion();
         let sectors = self.encoded_sectors()?;
         let header = MapFileHeader {
             map: self.config().map,

@@ -427,7 +427,8 @@ proptest! {
         let config = EngineConfig { active_range_m: 100.0, cost_model_learning: false, ..common::config() };
         let frames: Vec<_> = poses.iter().enumerate().map(|(i, p)| room_frame(*p, &cam, &scene, i as u64)).collect();
         let mut inc = Engine::cpu(config.clone()).unwrap();
-        let mut batch = Engine::cpu(config.clone()).unwrap();
+        // Sliced incremental fusion against whole-frame batch fusion.
+        let mut batch = Engine::cpu(EngineConfig { slice_fusion: false, ..config.clone() }).unwrap();
         for (i, f) in frames.iter().enumerate() {
             inc.submit(f.clone()).unwrap();
             inc.tick(budgets[i]);
@@ -487,7 +488,7 @@ proptest! {
         }
         let (a, b) = (dir.path().join("a.occl"), dir.path().join("b.occl"));
         e.save(&a).unwrap();
-        let loaded = Engine::load_cpu(&a, config.clone()).unwrap();
+        let mut loaded = Engine::load_cpu(&a, config.clone()).unwrap();
         prop_assert_eq!(loaded.content_digest().unwrap(), e.content_digest().unwrap());
         prop_assert_eq!(loaded.all_sectors(), e.all_sectors());
         prop_assert_eq!(loaded.totals().frames_fused, e.totals().frames_fused);

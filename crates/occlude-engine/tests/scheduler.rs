@@ -11,7 +11,8 @@ use occlude_engine::{BackPressure, CameraView, Engine, EngineConfig, MeshEventKi
 
 #[test]
 fn zero_budget_fuses_but_defers_all_meshing() {
-    let mut e = common::engine();
+    // Whole frames (slicing off): a tick fuses at least one frame.
+    let mut e = Engine::cpu(EngineConfig { slice_fusion: false, ..common::config() }).unwrap();
     for f in common::frames(2, 0) {
         e.submit(f).unwrap();
     }
@@ -34,7 +35,12 @@ fn zero_budget_fuses_but_defers_all_meshing() {
 #[test]
 fn fixed_cost_model_meshes_what_fits_in_priority_order() {
     // 1 ms per brick (fixed): a 60 ms budget fits a few sectors, never more than predicted.
-    let cfg = EngineConfig { cost_model_learning: false, initial_mesh_ms_per_brick: 1.0, ..common::config() };
+    let cfg = EngineConfig {
+        cost_model_learning: false,
+        initial_mesh_ms_per_brick: 1.0,
+        slice_fusion: false,
+        ..common::config()
+    };
     let mut e = Engine::cpu(cfg).unwrap();
     for f in common::frames(3, 0) {
         e.submit(f).unwrap();
@@ -204,10 +210,82 @@ fn several_cameras_feed_one_map() {
     assert_eq!(r.frames_fused, 2);
     assert_eq!(e.cameras().count(), 2);
     // One map: the same as fusing both frames in one engine in order.
-    let mut single = common::engine();
+    let mut single = Engine::cpu(EngineConfig { slice_fusion: false, ..common::config() }).unwrap();
     single.submit(a[0].clone()).unwrap();
     single.tick(0.0);
     single.submit(b[3].clone()).unwrap();
     single.tick(0.0);
     assert_eq!(e.content_digest().unwrap(), single.content_digest().unwrap());
+}
+
+#[test]
+fn sliced_fusion_spreads_a_frame_over_ticks_and_equals_whole_frames() {
+    let frames = common::frames(4, 0);
+    let mut whole = Engine::cpu(EngineConfig { slice_fusion: false, ..common::config() }).unwrap();
+    for f in &frames {
+        whole.submit(f.clone()).unwrap();
+        whole.tick(f64::INFINITY);
+    }
+    // A zero budget still makes progress, one small slice per tick.
+    let mut e = common::engine();
+    assert!(e.config().slice_fusion, "slicing is the default");
+    let mut ticks = 0;
+    for f in &frames {
+        e.submit(f.clone()).unwrap();
+        loop {
+            let r = e.tick(0.0);
+            ticks += 1;
+            assert!(r.bricks_fused > 0 || r.frames_fused > 0, "no progress in tick {ticks}");
+            assert_eq!(r.frame_in_progress, e.frame_in_progress());
+            if r.frames_fused == 1 {
+                assert!(!r.frame_in_progress);
+                break;
+            }
+            assert!(r.frame_in_progress && r.frames_fused == 0);
+        }
+    }
+    assert!(ticks > 2 * frames.len(), "frames should take several ticks at zero budget, took {ticks}");
+    e.tick(f64::INFINITY);
+    assert_eq!(e.content_digest().unwrap(), whole.content_digest().unwrap());
+    assert_eq!(e.totals().frames_fused, frames.len() as u64);
+    assert_eq!(e.merged_mesh(), whole.merged_mesh());
+}
+
+#[test]
+fn a_frame_in_progress_is_finished_before_eviction_and_save() {
+    let frames = common::frames(3, 0);
+    let mut whole = Engine::cpu(EngineConfig { slice_fusion: false, ..common::config() }).unwrap();
+    for f in &frames {
+        whole.submit(f.clone()).unwrap();
+        whole.tick(f64::INFINITY);
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let mut e = common::engine();
+    for f in &frames[..2] {
+        e.submit(f.clone()).unwrap();
+        e.tick(f64::INFINITY);
+    }
+    e.submit(frames[2].clone()).unwrap();
+    assert!(e.tick(0.0).frame_in_progress);
+    // Evicting a sector the frame still writes finishes the frame first: the frame is
+    // never split between a sector's cold copy and fresh bricks.
+    let k = e.resident_sectors()[0];
+    assert!(e.evict_sector(k));
+    assert!(!e.frame_in_progress());
+    assert!(e.restore_sector(k).unwrap());
+    assert_eq!(e.content_digest().unwrap(), whole.content_digest().unwrap());
+    // Saving mid-frame writes the whole frame.
+    let mut e2 = common::engine();
+    for f in &frames {
+        e2.submit(f.clone()).unwrap();
+        e2.tick(0.0);
+    }
+    assert!(e2.frame_in_progress() || e2.queued() > 0);
+    while e2.queued() > 0 {
+        e2.tick(0.0);
+    }
+    let path = dir.path().join("m.occmap");
+    e2.save(&path).unwrap();
+    let loaded = Engine::load_cpu(&path, common::config()).unwrap();
+    assert_eq!(loaded.content_digest().unwrap(), whole.content_digest().unwrap());
 }

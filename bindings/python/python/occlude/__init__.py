@@ -2,17 +2,23 @@
 
 Depth frames (numpy HxW ``uint16`` + ``depth_scale`` or ``float32`` metres) and point
 clouds (Nx3) in; a crack-free triangle mesh (numpy arrays, or a PLY/OBJ/GLB file) out.
+``Reconstruction`` fuses and meshes on request; ``Engine`` is the real-time front end
+(queued input, ``tick(budget_ms)``, mesh events, memory budgets, save/load).
 Poses are ``world_from_camera`` 4x4 rigid transforms; the camera frame is OpenCV's
 (x right, y down, z forward) and depth is z-depth.
 """
 
 from ._occlude import (
+    BackendError,
     BufferSizeError,
+    Engine,
+    FormatError,
     InvalidConfig,
     InvalidIntrinsics,
     InvalidPointCloud,
     InvalidPose,
     IoError,
+    MeshEvent,
     NoValidDepth,
     OccludeError,
     Reconstruction,
@@ -21,6 +27,8 @@ from ._occlude import (
 
 __all__ = [
     "Reconstruction",
+    "Engine",
+    "MeshEvent",
     "OccludeError",
     "InvalidPose",
     "InvalidIntrinsics",
@@ -29,5 +37,7 @@ __all__ = [
     "InvalidConfig",
     "InvalidPointCloud",
     "IoError",
+    "FormatError",
+    "BackendError",
     "__version__",
 ]

@@ -1,7 +1,7 @@
 """Type stubs for occlude (the native module is ``occlude._occlude``)."""
 
 import os
-from typing import Dict, List, Optional, Sequence, Tuple, TypedDict, Union
+from typing import Dict, List, Literal, Optional, Sequence, Tuple, TypedDict, Union
 
 import numpy as np
 import numpy.typing as npt
@@ -77,6 +77,12 @@ class InvalidPointCloud(OccludeError): ...
 class IoError(OccludeError):
     path: str
 
+class FormatError(OccludeError):
+    what: str  # the file or "sector (x, y, z)"
+
+class BackendError(OccludeError):
+    backend: str
+
 class Reconstruction:
     def __init__(
         self,
@@ -120,6 +126,250 @@ class Reconstruction:
     def frames(self) -> int: ...
     @property
     def triangle_count(self) -> int: ...
+    @property
+    def voxel_size(self) -> float: ...
+
+PathLike = Union[str, os.PathLike[str]]
+Bounds = Tuple[Tuple[float, float, float], Tuple[float, float, float]]  # (min, max) corners, metres
+
+class EngineConfig(TypedDict):
+    voxel_size: float
+    sector_bricks: int
+    truncation_voxels: float
+    max_weight: float
+    min_weight_for_mesh: float
+    max_depth: float
+    min_depth: float
+    depth_weighting: bool
+    allocation_stride: int
+    carve_weight: float
+    dynamic: bool
+    back_pressure: Literal["coalesce_per_camera", "drop_oldest"]
+    queue_limit: int
+    active_range: float
+    range_hysteresis: float
+    near_range: float
+    ram_budget_mb: float
+    gpu_budget_mb: float
+    ram_cache_mb: float
+    store_path: Optional[str]
+    max_residency_moves_per_tick: int
+    cost_ewma_alpha: float
+    initial_mesh_ms_per_brick: float
+    cost_model_learning: bool
+    budget_margin: float
+    slice_fusion: bool
+    fusion_share: float
+    lod: bool
+    lod_distances: Tuple[float, float]
+    lod_leave_factor: float
+    backend: Literal["cpu", "gpu"]
+    adapter: Optional[str]
+    forbid_cpu_adapter: bool
+
+class EngineMemory(TypedDict):
+    backend_host_bytes: int
+    live_voxel_bytes: int
+    device_bytes: int
+    mesh_bytes: int
+    cold_ram_bytes: int
+    disk_bytes: int
+    store_pending_bytes: int
+    queue_bytes: int
+    accounted_ram_bytes: int  # what ram_budget_mb is enforced on
+    resident_sectors: int
+    ram_tier_sectors: int
+    disk_tier_sectors: int
+
+class LodStats(TypedDict):
+    sectors: int
+    triangles: int
+    mesh_ms: float
+    meshed: int
+    triangles_meshed: int
+
+class TickReport(TypedDict):
+    tick: int
+    budget_ms: float
+    total_ms: float
+    fuse_ms: float
+    mesh_ms: float
+    residency_ms: float
+    frames_fused: int  # frames completed (a time-sliced frame counts when its last slice is fused)
+    frames_dropped: int  # by back-pressure since the previous tick (coalesced frames included)
+    frames_queued: int
+    frames_failed: int
+    bricks_fused: int  # bricks integrated in slices of a time-sliced frame
+    frame_in_progress: bool  # a frame is partly fused and continues next tick
+    sectors_meshed: int
+    bricks_meshed: int
+    triangles_meshed: int
+    sectors_deferred: int
+    sectors_skipped: int
+    predicted_mesh_ms: float
+    mesh_ms_per_brick: float
+    evicted: int
+    evicted_for_budget: int
+    restored: int
+    spilled: int
+    over_ram_budget: bool
+    over_gpu_budget: bool
+    events: int
+    memory: EngineMemory
+    lod: List[LodStats]  # levels 0, 1, 2
+    errors: List[str]  # non-fatal problems (a frame the backend rejected, a store error...)
+
+class EngineTotals(TypedDict):
+    frames_fused: int
+    frames_dropped: int
+    frames_rejected: int
+    evicted: int
+    restored: int
+    restored_verified: int
+    spilled: int
+    sectors_meshed: int
+
+class SaveReport(TypedDict):
+    sectors: int
+    bytes: int
+
+class MeshEvent:
+    kind: Literal["added", "updated", "removed"]
+    key: SectorKey
+    version: int  # strictly increasing per sector over the engine's life
+    map_version: int
+    lod: int
+    bounds: Bounds
+    triangles: int
+    evicted: bool  # removed because the sector moved to the RAM / disk tier
+    vertices: Optional[npt.NDArray[np.float32]]  # None for "removed"
+    faces: Optional[npt.NDArray[np.uint32]]
+    normals: Optional[npt.NDArray[np.float32]]
+    @property
+    def mesh(self) -> Optional[Mesh]: ...
+
+class Engine:
+    def __init__(
+        self,
+        *,
+        voxel_size: float = 0.02,
+        sector_bricks: int = 8,
+        truncation_voxels: float = 4.0,
+        max_weight: float = 64.0,
+        min_weight_for_mesh: float = 1.0,
+        max_depth: float = 5.0,
+        min_depth: float = 0.1,
+        depth_weighting: bool = False,
+        allocation_stride: int = 4,
+        carve_weight: float = 0.0,
+        dynamic: bool = False,
+        back_pressure: Literal["coalesce_per_camera", "drop_oldest"] = "coalesce_per_camera",
+        queue_limit: int = 2,
+        active_range: float = 8.0,
+        range_hysteresis: float = 1.0,
+        near_range: float = 3.0,
+        ram_budget_mb: float = 1024.0,
+        gpu_budget_mb: float = 1024.0,
+        ram_cache_mb: float = 64.0,
+        store_path: Optional[PathLike] = None,
+        max_residency_moves_per_tick: int = 16,
+        cost_ewma_alpha: float = 0.25,
+        initial_mesh_ms_per_brick: float = 0.02,
+        cost_model_learning: bool = True,
+        budget_margin: float = 0.05,
+        slice_fusion: bool = True,
+        fusion_share: float = 0.7,
+        lod: bool = False,
+        lod_distances: Tuple[float, float] = (3.0, 6.0),
+        lod_leave_factor: float = 0.9,
+        backend: Literal["cpu", "gpu"] = "cpu",
+        adapter: Optional[str] = None,
+        forbid_cpu_adapter: bool = False,
+    ) -> None: ...
+    @staticmethod
+    def load(
+        path: PathLike,
+        *,
+        voxel_size: Optional[float] = None,  # None: from the file (map and fusion settings)
+        sector_bricks: Optional[int] = None,
+        truncation_voxels: Optional[float] = None,
+        max_weight: Optional[float] = None,
+        min_weight_for_mesh: Optional[float] = None,
+        max_depth: Optional[float] = None,
+        min_depth: Optional[float] = None,
+        depth_weighting: Optional[bool] = None,
+        allocation_stride: Optional[int] = None,
+        carve_weight: Optional[float] = None,
+        dynamic: Optional[bool] = None,
+        back_pressure: Literal["coalesce_per_camera", "drop_oldest"] = "coalesce_per_camera",
+        queue_limit: int = 2,
+        active_range: float = 8.0,
+        range_hysteresis: float = 1.0,
+        near_range: float = 3.0,
+        ram_budget_mb: float = 1024.0,
+        gpu_budget_mb: float = 1024.0,
+        ram_cache_mb: float = 64.0,
+        store_path: Optional[PathLike] = None,
+        max_residency_moves_per_tick: int = 16,
+        cost_ewma_alpha: float = 0.25,
+        initial_mesh_ms_per_brick: float = 0.02,
+        cost_model_learning: bool = True,
+        budget_margin: float = 0.05,
+        slice_fusion: bool = True,
+        fusion_share: float = 0.7,
+        lod: bool = False,
+        lod_distances: Tuple[float, float] = (3.0, 6.0),
+        lod_leave_factor: float = 0.9,
+        backend: Literal["cpu", "gpu"] = "cpu",
+        adapter: Optional[str] = None,
+        forbid_cpu_adapter: bool = False,
+    ) -> "Engine": ...
+    @staticmethod
+    def defaults() -> EngineConfig: ...
+    def config(self) -> EngineConfig: ...
+    def submit_depth(
+        self,
+        depth: npt.ArrayLike,
+        *,
+        intrinsics: IntrinsicsLike,
+        world_from_camera: npt.ArrayLike,
+        camera_id: int = 0,
+        depth_scale: Optional[float] = None,
+        timestamp: float = 0.0,
+    ) -> None: ...
+    def submit_points(
+        self, points: npt.ArrayLike, *, origin: npt.ArrayLike, camera_id: int = 0, timestamp: float = 0.0
+    ) -> None: ...
+    def set_camera(
+        self,
+        camera_id: int,
+        *,
+        intrinsics: IntrinsicsLike,
+        image_size: Tuple[int, int],  # (width, height)
+        world_from_camera: npt.ArrayLike,
+        far: Optional[float] = None,
+    ) -> None: ...
+    def remove_camera(self, camera_id: int) -> None: ...
+    def tick(self, budget_ms: float = ...) -> TickReport: ...  # default math.inf: all queued work
+    def drain_events(self) -> List[MeshEvent]: ...
+    def merged_mesh(self) -> Mesh: ...
+    def sector_mesh(self, key: SectorKey) -> Optional[Mesh]: ...
+    def meshed_sectors(self) -> List[SectorKey]: ...
+    def cold_sectors(self) -> List[SectorKey]: ...
+    def export(self, path: PathLike) -> None: ...
+    def save(self, path: PathLike) -> SaveReport: ...
+    def memory(self) -> EngineMemory: ...
+    def totals(self) -> EngineTotals: ...
+    def tick_timings(self) -> StageTiming: ...
+    def content_digest(self) -> int: ...
+    @property
+    def backend(self) -> Literal["cpu", "gpu"]: ...
+    @property
+    def fallback_reason(self) -> Optional[str]: ...
+    @property
+    def ticks(self) -> int: ...
+    @property
+    def queued(self) -> int: ...
     @property
     def voxel_size(self) -> float: ...
 
