@@ -180,6 +180,7 @@ struct Kw {
     budget_margin: f64,
     slice_fusion: bool,
     fusion_share: f64,
+    fail_over_to_cpu: bool,
     lod: bool,
     lod_distances: (f32, f32),
     lod_leave_factor: f32,
@@ -247,6 +248,7 @@ impl Kw {
             budget_margin: self.budget_margin,
             slice_fusion: self.slice_fusion,
             fusion_share: self.fusion_share,
+            fail_over_to_cpu: self.fail_over_to_cpu,
             // Fields added to the Rust config later take their Rust defaults until they get a
             // keyword (tests/test_engine.py lists every Rust field and fails on new ones).
             ..EngineConfig::default()
@@ -323,6 +325,7 @@ fn config_dict<'py>(
     d.set_item("budget_margin", c.budget_margin)?;
     d.set_item("slice_fusion", c.slice_fusion)?;
     d.set_item("fusion_share", c.fusion_share)?;
+    d.set_item("fail_over_to_cpu", c.fail_over_to_cpu)?;
     let lod = c.lod.unwrap_or_default();
     d.set_item("lod", c.lod.is_some())?;
     d.set_item("lod_distances", (lod.distances_m[0], lod.distances_m[1]))?;
@@ -472,7 +475,7 @@ impl PyEngine {
         active_range=8.0, range_hysteresis=1.0, near_range=3.0, ram_budget_mb=1024.0, gpu_budget_mb=1024.0,
         ram_cache_mb=64.0, store_path=None, max_residency_moves_per_tick=16, cost_ewma_alpha=0.25,
         initial_mesh_ms_per_brick=0.02, cost_model_learning=true, budget_margin=0.05, slice_fusion=true,
-        fusion_share=0.7, lod=false,
+        fusion_share=0.7, fail_over_to_cpu=true, lod=false,
         lod_distances=(3.0, 6.0), lod_leave_factor=0.9, backend="cpu", adapter=None,
         forbid_cpu_adapter=false))]
     #[allow(clippy::too_many_arguments)]
@@ -505,6 +508,7 @@ impl PyEngine {
         budget_margin: f64,
         slice_fusion: bool,
         fusion_share: f64,
+        fail_over_to_cpu: bool,
         lod: bool,
         lod_distances: (f32, f32),
         lod_leave_factor: f32,
@@ -540,6 +544,7 @@ impl PyEngine {
             budget_margin,
             slice_fusion,
             fusion_share,
+            fail_over_to_cpu,
             lod,
             lod_distances,
             lod_leave_factor,
@@ -563,7 +568,7 @@ impl PyEngine {
         active_range=8.0, range_hysteresis=1.0, near_range=3.0, ram_budget_mb=1024.0, gpu_budget_mb=1024.0,
         ram_cache_mb=64.0, store_path=None, max_residency_moves_per_tick=16, cost_ewma_alpha=0.25,
         initial_mesh_ms_per_brick=0.02, cost_model_learning=true, budget_margin=0.05, slice_fusion=true,
-        fusion_share=0.7, lod=false,
+        fusion_share=0.7, fail_over_to_cpu=true, lod=false,
         lod_distances=(3.0, 6.0), lod_leave_factor=0.9, backend="cpu", adapter=None,
         forbid_cpu_adapter=false))]
     #[allow(clippy::too_many_arguments)]
@@ -597,6 +602,7 @@ impl PyEngine {
         budget_margin: f64,
         slice_fusion: bool,
         fusion_share: f64,
+        fail_over_to_cpu: bool,
         lod: bool,
         lod_distances: (f32, f32),
         lod_leave_factor: f32,
@@ -632,6 +638,7 @@ impl PyEngine {
             budget_margin,
             slice_fusion,
             fusion_share,
+            fail_over_to_cpu,
             lod,
             lod_distances,
             lod_leave_factor,

@@ -76,7 +76,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     };
     if a.scene == DemoScene::Dynamic {
         println!("occlude demo --scene dynamic: {:.0} mm voxels, change detection on", a.voxel_size * 1e3);
-        let r = crate::ghosts::run(a.voxel_size, a.downscale.max(2), &a.out)?;
+        let r = crate::ghosts::run_on(a.backend, a.voxel_size, a.downscale.max(2), &a.out)?;
         crate::ghosts::print(&r);
         return write(serde_json::to_string_pretty(&r)?);
     }

@@ -1,11 +1,15 @@
 //! `occlude demo --scene dynamic`: the moving-object scenes (a person, a door, a hand)
 //! with change detection on, beside static-only reference runs: ghost area per frame,
-//! time-to-clear per vacated spot, static completeness and accuracy.
+//! time-to-clear per vacated spot, static completeness and accuracy. Runs on either
+//! backend (the GPU has the moving-object kernels too); the CPU run is
+//! `DynamicWorld::run`, the GPU run the same loop over [`Backend`].
 
+use crate::report::{open_backend, BackendArg};
 use anyhow::Result;
-use occlude_core::{DynamicConfig, FusionConfig, MapConfig};
-use occlude_sim::dynamic::DynamicWorld;
-use occlude_sim::eval::SurfaceMetrics;
+use occlude_core::{DynamicConfig, FusionConfig, MapConfig, Mesh};
+use occlude_gpu::Backend;
+use occlude_sim::dynamic::{ghost_area_m2, DynamicWorld, View, CLEAR_AREA_M2, GHOST_DIST_VOXELS};
+use occlude_sim::eval::{evaluate, Coverage, SurfaceMetrics};
 use occlude_sim::sensor::{DepthCamera, NoiseModel};
 use serde::Serialize;
 use std::path::Path;
@@ -27,12 +31,118 @@ pub struct WorldReport {
 #[derive(Debug, Serialize)]
 pub struct DynamicReport {
     pub command: String,
+    /// "cpu" or "gpu": where fusion and meshing ran.
+    pub backend: String,
     pub voxel_size_m: f32,
     pub fusion: FusionConfig,
     pub worlds: Vec<WorldReport>,
 }
 
-pub fn run(voxel_size_m: f32, downscale: u32, out: &Path) -> Result<DynamicReport> {
+/// What one scan of a world measured (`DynamicRun` without the CPU reconstruction).
+struct WorldRun {
+    ghost_area_m2: Vec<(f64, f64)>,
+    time_to_clear_s: Vec<(String, Option<f64>)>,
+    static_metrics: SurfaceMetrics,
+    mesh: Mesh,
+}
+
+/// The mesh as it stands (unwelded; the ghost metric sums triangle areas).
+fn current_mesh(b: &mut Backend) -> Result<Mesh> {
+    Ok(match b {
+        Backend::Cpu(r) => r.mesher.merged(),
+        Backend::Gpu(g) => {
+            let mut m = Mesh::default();
+            for (_, s) in g.sector_meshes()? {
+                m.append(&s);
+            }
+            m
+        }
+    })
+}
+
+/// `DynamicWorld::run` plus `DynamicWorld::static_metrics` on a [`Backend`]: scan at
+/// 30 Hz, re-mesh after every frame, ghost area per frame, time-to-clear per vacated
+/// spot, static quality away from where the movers went.
+fn scan(
+    world: &DynamicWorld,
+    camera: &DepthCamera,
+    map: MapConfig,
+    fusion: FusionConfig,
+    with_movers: bool,
+    backend: &mut Backend,
+) -> Result<WorldRun> {
+    let ghost_dist = GHOST_DIST_VOXELS * map.voxel_size_m;
+    let mut coverage = Coverage::new(&world.static_scene, 60_000, 11);
+    let mut clear_since: Vec<Option<f64>> = vec![None; world.vacated.len()];
+    let mut ghost_series = Vec::new();
+    for i in 0..(world.duration_s * 30.0) as usize {
+        let t = i as f64 / 30.0;
+        let truth = if with_movers { world.at(t) } else { world.static_scene.clone() };
+        let pose = world.camera(t);
+        let (frame, clean) = camera.capture(&truth, pose, t, 0, i as u64);
+        backend.integrate(&frame)?;
+        coverage.observe(&camera.intrinsics, &pose, &clean, fusion.max_depth_m, 0.01);
+        backend.update_mesh()?;
+        if !with_movers {
+            continue;
+        }
+        let mesh = current_mesh(backend)?;
+        ghost_series.push((t, ghost_area_m2(&mesh, &truth, ghost_dist, None, None)));
+        let view = View { intrinsics: &camera.intrinsics, world_from_camera: &pose, clean_depth: &clean };
+        for (k, v) in world.vacated.iter().enumerate() {
+            if t < v.left_s {
+                continue;
+            }
+            if ghost_area_m2(&mesh, &truth, ghost_dist, Some(&v.shape), Some(view)) >= CLEAR_AREA_M2 {
+                clear_since[k] = None;
+            } else if clear_since[k].is_none() {
+                clear_since[k] = Some(t);
+            }
+        }
+    }
+    let time_to_clear_s = world
+        .vacated
+        .iter()
+        .zip(&clear_since)
+        .map(|(v, c)| (v.name.clone(), c.map(|c| (c - v.left_s).max(0.0))))
+        .collect();
+    let mesh = backend.mesh()?;
+    let margin = GHOST_DIST_VOXELS * map.voxel_size_m;
+    for (p, o) in coverage.samples.iter().zip(coverage.observed.iter_mut()) {
+        *o = *o && world.swept_distance(*p) > margin;
+    }
+    let static_metrics =
+        evaluate(&world.static_part_of(&mesh, margin), &world.static_scene, &coverage, map.voxel_size_m);
+    Ok(WorldRun { ghost_area_m2: ghost_series, time_to_clear_s, static_metrics, mesh })
+}
+
+/// One world on one backend: the CPU through `DynamicWorld::run` (the oracle), the GPU
+/// through [`scan`] (falls back to the CPU, with the printed reason, without an adapter).
+fn scan_on(
+    choice: BackendArg,
+    world: &DynamicWorld,
+    camera: &DepthCamera,
+    map: MapConfig,
+    fusion: FusionConfig,
+    with_movers: bool,
+) -> Result<(WorldRun, &'static str)> {
+    if choice == BackendArg::Gpu {
+        let mut b = open_backend(choice, map, fusion)?;
+        let r = scan(world, camera, map, fusion, with_movers, &mut b)?;
+        return Ok((r, b.name()));
+    }
+    let run = world.run(camera, map, fusion, with_movers)?;
+    let static_metrics = world.static_metrics(&run);
+    let mesh = run.recon.mesh();
+    Ok((
+        WorldRun { ghost_area_m2: run.ghost_area_m2, time_to_clear_s: run.time_to_clear_s, static_metrics, mesh },
+        "cpu",
+    ))
+}
+
+/// The dynamic demo on the chosen backend (`--backend gpu`: the GPU's moving-object
+/// kernels; the CPU only without an adapter).
+pub fn run_on(backend: BackendArg, voxel_size_m: f32, downscale: u32, out: &Path) -> Result<DynamicReport> {
     let camera = DepthCamera {
         intrinsics: DepthCamera::kinect().intrinsics.downscaled(downscale.max(1)),
         noise: NoiseModel::None,
@@ -41,23 +151,25 @@ pub fn run(voxel_size_m: f32, downscale: u32, out: &Path) -> Result<DynamicRepor
     let map = MapConfig::with_voxel_size(voxel_size_m);
     let fusion = FusionConfig { dynamic: DynamicConfig::on(), ..Default::default() };
     let mut worlds = Vec::new();
+    let mut used = "cpu";
     for world in DynamicWorld::all() {
         println!("  {}: scanning with change detection, plain fusion and static-only ...", world.name);
-        let dynamic = world.run(&camera, map, fusion, true)?;
-        let plain = world.run(&camera, map, FusionConfig::default(), true)?;
-        let reference = world.run(&camera, map, FusionConfig::default(), false)?;
-        occlude_core::export::save(&dynamic.recon.mesh(), &out.join(format!("dynamic-{}.ply", world.name)))?;
+        let (dynamic, name) = scan_on(backend, &world, &camera, map, fusion, true)?;
+        let (plain, _) = scan_on(backend, &world, &camera, map, FusionConfig::default(), true)?;
+        let (reference, _) = scan_on(backend, &world, &camera, map, FusionConfig::default(), false)?;
+        used = name;
+        occlude_core::export::save(&dynamic.mesh, &out.join(format!("dynamic-{}.ply", world.name)))?;
         worlds.push(WorldReport {
             scene: world.name.clone(),
-            static_metrics: world.static_metrics(&dynamic),
-            static_only_metrics: world.static_metrics(&reference),
+            static_metrics: dynamic.static_metrics,
+            static_only_metrics: reference.static_metrics,
             ghost_area_m2: dynamic.ghost_area_m2,
             ghost_area_plain_m2: plain.ghost_area_m2,
             time_to_clear_s: dynamic.time_to_clear_s,
             time_to_clear_plain_s: plain.time_to_clear_s,
         });
     }
-    Ok(DynamicReport { command: "demo --scene dynamic".into(), voxel_size_m, fusion, worlds })
+    Ok(DynamicReport { command: "demo --scene dynamic".into(), backend: used.into(), voxel_size_m, fusion, worlds })
 }
 
 pub fn print(r: &DynamicReport) {
@@ -86,4 +198,35 @@ pub fn print(r: &DynamicReport) {
         );
     }
     println!();
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)] // unwrap is fine in tests (DESIGN: conventions)
+mod tests {
+    use super::*;
+
+    /// `--backend gpu` runs the moving-object kernels on the GPU (no fallback where an
+    /// adapter exists) and measures what the CPU's `DynamicWorld::run` measures.
+    #[test]
+    fn gpu_scan_matches_the_cpu_run() {
+        let camera = DepthCamera {
+            intrinsics: DepthCamera::kinect().intrinsics.downscaled(4),
+            noise: NoiseModel::None,
+            max_range_m: 10.0,
+        };
+        let map = MapConfig::with_voxel_size(0.04);
+        let fusion = FusionConfig { dynamic: DynamicConfig::on(), ..Default::default() };
+        let world = DynamicWorld::hand();
+        let (gpu, name) = scan_on(BackendArg::Gpu, &world, &camera, map, fusion, true).unwrap();
+        if std::env::var("OCCLUDE_REQUIRE_GPU").is_ok_and(|v| v == "1") {
+            assert_eq!(name, "gpu", "dynamic configs run on the GPU backend");
+        }
+        let (cpu, _) = scan_on(BackendArg::Cpu, &world, &camera, map, fusion, true).unwrap();
+        assert_eq!(gpu.time_to_clear_s, cpu.time_to_clear_s);
+        assert_eq!(gpu.mesh.triangle_count(), cpu.mesh.triangle_count());
+        for (g, c) in gpu.ghost_area_m2.iter().zip(&cpu.ghost_area_m2) {
+            assert!((g.1 - c.1).abs() < 1e-6, "t = {}: ghost area gpu {} cpu {}", g.0, g.1, c.1);
+        }
+        assert!((gpu.static_metrics.completeness - cpu.static_metrics.completeness).abs() < 1e-9);
+    }
 }

@@ -53,6 +53,16 @@ pub struct BackendMemory {
     pub device_live_bytes: usize,
 }
 
+/// A device fault a backend can be told to simulate (tests of the fail-over path).
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub enum InjectedFault {
+    /// Adapter loss: every device operation fails from now on, readback included, so
+    /// what lived only on the device is gone.
+    DeviceLost,
+    /// The device is out of memory: fusion and uploads fail, readback still works.
+    OutOfMemory,
+}
+
 /// One sector to mesh: its level of detail and the levels of its 26 neighbours.
 #[derive(Copy, Clone, Debug, PartialEq, Eq)]
 pub struct MeshJob {
@@ -141,6 +151,18 @@ pub trait FusionBackend: Send + std::fmt::Debug {
     fn remove_sector(&mut self, key: SectorKey) -> bool;
     /// Memory held.
     fn memory(&self) -> BackendMemory;
+    /// Testing hook: make this backend fail as a faulted device would (see
+    /// [`InjectedFault`]). Returns false where the backend has no such hook (the CPU).
+    fn inject_fault(&mut self, fault: InjectedFault) -> bool {
+        let _ = fault;
+        false
+    }
+    /// Whether an error from this backend means the device is unusable (lost, out of
+    /// memory, pool capacity reached), so the engine should move to the CPU backend.
+    fn is_device_fault(&self, e: &EngineError) -> bool {
+        let _ = e;
+        false
+    }
     /// Hint: the engine keeps live voxel storage below `bytes`; a backend may reserve
     /// address space once so its pool never reallocates (and never holds two copies).
     fn reserve_voxel_bytes(&mut self, bytes: usize) {

@@ -81,6 +81,13 @@ pub struct EngineConfig {
     /// in (0, 1]. Default 0.7.
     #[serde(default = "default_fusion_share")]
     pub fusion_share: f64,
+    /// On a device fault (adapter lost, out of device memory, pool full) move the map to
+    /// a fresh CPU backend inside the running engine and carry on: every sector the
+    /// device can still hand back moves bit-exact, the rest is reported lost, and the
+    /// frame that hit the fault is fused again on the CPU. Default true; false leaves
+    /// the engine on the faulted backend, reporting each failure.
+    #[serde(default = "default_true")]
+    pub fail_over_to_cpu: bool,
 }
 
 fn default_true() -> bool {
@@ -111,6 +118,7 @@ impl Default for EngineConfig {
             budget_margin: 0.05,
             slice_fusion: true,
             fusion_share: 0.7,
+            fail_over_to_cpu: true,
         }
     }
 }

@@ -149,6 +149,10 @@ pub struct TickReport {
     pub bricks_fused: usize,
     /// A frame is partly fused and continues next tick.
     pub frame_in_progress: bool,
+    /// The backend faulted in this tick and the engine moved to the CPU backend.
+    pub failed_over: bool,
+    /// Sectors lost in that move (they lived only on a lost device).
+    pub sectors_lost: usize,
     /// Sectors re-meshed.
     pub sectors_meshed: usize,
     /// Bricks in those sectors.
@@ -207,6 +211,10 @@ pub struct EngineTotals {
     pub spilled: u64,
     /// Sectors meshed.
     pub sectors_meshed: u64,
+    /// Moves to the CPU backend after a device fault.
+    pub fail_overs: u64,
+    /// Sectors lost in those moves.
+    pub sectors_lost: u64,
 }
 
 /// A sector mesh to draw.
@@ -570,6 +578,86 @@ impl Engine {
         anchors.iter().map(|&p| b.distance(p)).fold(f32::INFINITY, f32::min)
     }
 
+    fn fuse_input(&mut self, input: &Input, slicing: bool) -> Result<Option<occlude_core::IntegrateStats>> {
+        match input {
+            Input::Depth(f) if slicing => self.backend.begin_depth(f),
+            Input::Depth(f) => self.backend.integrate_depth(f).map(Some),
+            Input::Points { cloud, .. } => self.backend.integrate_points(cloud).map(Some),
+        }
+    }
+
+    /// Replace a faulted backend by a fresh CPU backend inside the running engine. Every
+    /// sector the old backend can still read moves over bit-exact (and is re-meshed);
+    /// one it cannot read (its only copy was on a lost device) is dropped with a
+    /// `Removed` event and counted in `sectors_lost`. Cold sectors (RAM tier, disk) are
+    /// untouched. Returns the number of sectors lost; a no-op on the CPU backend.
+    pub fn fail_over(&mut self, reason: &str, r: &mut TickReport) -> usize {
+        if self.backend.name() == "cpu" {
+            return 0;
+        }
+        let mut cpu = match CpuBackend::new(self.config.map, self.config.fusion) {
+            Ok(b) => b,
+            Err(e) => {
+                r.errors.push(format!("fail-over to the CPU backend impossible: {e}"));
+                return 0;
+            }
+        };
+        cpu.reserve_voxel_bytes(self.config.ram_budget_bytes);
+        let mut lost = Vec::new();
+        for key in self.backend.sector_keys() {
+            let moved = match self.backend.read_sector(key) {
+                Ok(Some(d)) => cpu.write_sector(&d),
+                Ok(None) => Ok(()),
+                Err(e) => Err(e),
+            };
+            match moved {
+                Ok(()) => {
+                    self.pending.entry(key).or_insert(self.tick);
+                }
+                Err(_) => lost.push(key),
+            }
+        }
+        for &key in &lost {
+            self.pending.remove(&key);
+            if let Some(st) = self.sectors.remove(&key) {
+                self.mesh_bytes -= st.mesh_bytes;
+                if st.mesh.is_some() {
+                    self.events.push(MeshEvent {
+                        kind: MeshEventKind::Removed,
+                        key,
+                        version: st.revision + 1,
+                        map_version: st.map_version,
+                        lod: st.lod,
+                        bounds: self.sector_box(key),
+                        triangles: 0,
+                        mesh: None,
+                        evicted: false,
+                    });
+                }
+            }
+        }
+        let from = self.backend.name();
+        self.backend = Box::new(cpu);
+        self.fusing = None;
+        let msg =
+            format!("{from} backend faulted ({reason}); continuing on the CPU backend, {} sector(s) lost", lost.len());
+        eprintln!("occlude-engine: {msg}");
+        r.errors.push(msg.clone());
+        self.fallback_reason = Some(msg);
+        r.failed_over = true;
+        r.sectors_lost += lost.len();
+        self.totals.fail_overs += 1;
+        self.totals.sectors_lost += lost.len() as u64;
+        lost.len()
+    }
+
+    /// Testing hook: make the backend simulate a device fault (see
+    /// [`crate::InjectedFault`]); false where the backend has no such hook.
+    #[doc(hidden)]
+    pub fn inject_fault(&mut self, fault: crate::InjectedFault) -> bool {
+        self.backend.inject_fault(fault)
+    }
+
     /// Finish a frame being fused in slices, outside any budget (before saving, tools).
     /// Returns whether one was pending. Its dirty sectors are meshed by the next tick.
     pub fn finish_fusion(&mut self) -> bool {
@@ -655,11 +743,15 @@ impl Engine {
                     ));
                     continue;
                 }
-                let res = match &input {
-                    Input::Depth(f) if slicing => self.backend.begin_depth(f),
-                    Input::Depth(f) => self.backend.integrate_depth(f).map(Some),
-                    Input::Points { cloud, .. } => self.backend.integrate_points(cloud).map(Some),
-                };
+                let mut res = self.fuse_input(&input, slicing);
+                if let Err(e) = &res {
+                    if self.config.fail_over_to_cpu && self.backend.is_device_fault(e) {
+                        // Move to the CPU and fuse the same frame there: nothing is dropped.
+                        r.errors.push(format!("frame from camera {}: {e}", input.camera_id()));
+                        self.fail_over(&e.to_string(), &mut r);
+                        res = self.fuse_input(&input, slicing);
+                    }
+                }
                 let frame_ms = elapsed(&t_frame);
                 match res {
                     Ok(Some(_)) => {
@@ -815,7 +907,15 @@ impl Engine {
         need.sort_unstable();
         let mut all = true;
         for k in need {
-            if let Err(e) = self.restore(k) {
+            let mut res = self.restore(k);
+            if let Err(e) = &res {
+                if self.config.fail_over_to_cpu && self.backend.is_device_fault(e) {
+                    r.errors.push(e.to_string());
+                    self.fail_over(&e.to_string(), r);
+                    res = self.restore(k);
+                }
+            }
+            if let Err(e) = res {
                 r.errors.push(e.to_string());
                 all &= !self.cold.contains_key(&k);
             } else {
@@ -1211,6 +1311,10 @@ impl Engine {
                     r.errors.push(format!("meshing: {e}"));
                     for j in &keys {
                         self.pending.insert(j.key, self.tick);
+                    }
+                    if self.config.fail_over_to_cpu && self.backend.is_device_fault(&e) {
+                        // The next tick meshes on the CPU.
+                        self.fail_over(&e.to_string(), r);
                     }
                     break;
                 }

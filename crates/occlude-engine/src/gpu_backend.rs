@@ -10,7 +10,9 @@
 //!   `write_sector` uploads them into fresh slots, `remove_sector` frees the slots and
 //!   the sector's GPU mesh buffers. Both directions are bit-exact.
 
-use crate::backend::{check_sector_data, BackendMemory, FusionBackend, MeshJob, MeshedSector, SectorVoxels};
+use crate::backend::{
+    check_sector_data, BackendMemory, FusionBackend, InjectedFault, MeshJob, MeshedSector, SectorVoxels,
+};
 use crate::error::{EngineError, Result};
 use glam::IVec3;
 use occlude_core::keys::{BrickKey, SectorKey, BRICK_VOXELS};
@@ -22,6 +24,10 @@ use std::time::Instant;
 fn gpu_err(e: GpuError) -> EngineError {
     match e {
         GpuError::Core(c) => EngineError::Core(c),
+        // Readback failures come from a lost device; a full pool cannot take more.
+        e @ (GpuError::Readback(_) | GpuError::Capacity { .. } | GpuError::Device(_)) => {
+            EngineError::Backend { backend: "gpu", message: format!("{FAULT}{e}") }
+        }
         e => EngineError::Backend { backend: "gpu", message: e.to_string() },
     }
 }
@@ -31,13 +37,32 @@ fn gpu_err(e: GpuError) -> EngineError {
 pub struct GpuBackend {
     recon: GpuReconstruction,
     min_weight: f32,
+    /// A simulated device fault (tests), checked before each device operation.
+    fault: Option<InjectedFault>,
 }
+
+/// Prefix of every device-fault message, so the engine can tell them from input errors.
+const FAULT: &str = "device fault: ";
 
 impl GpuBackend {
     /// Wrap an open GPU reconstruction.
     pub fn new(recon: GpuReconstruction) -> Self {
         let min_weight = recon.fusion_config().min_weight_for_mesh;
-        GpuBackend { recon, min_weight }
+        GpuBackend { recon, min_weight, fault: None }
+    }
+
+    /// Fail as the injected fault says: `writes` for operations that allocate or upload
+    /// (which out-of-memory stops), any device operation for a lost device.
+    fn check_fault(&self, writes: bool) -> Result<()> {
+        match self.fault {
+            Some(InjectedFault::DeviceLost) => {
+                Err(EngineError::Backend { backend: "gpu", message: format!("{FAULT}device lost (injected)") })
+            }
+            Some(InjectedFault::OutOfMemory) if writes => {
+                Err(EngineError::Backend { backend: "gpu", message: format!("{FAULT}out of device memory (injected)") })
+            }
+            _ => Ok(()),
+        }
     }
     /// The reconstruction (adapter info, drawable sector buffers, counters).
     pub fn recon(&self) -> &GpuReconstruction {
@@ -81,9 +106,11 @@ impl FusionBackend for GpuBackend {
         *self.recon.map.config()
     }
     fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats> {
+        self.check_fault(true)?;
         self.recon.integrate(frame).map_err(gpu_err)
     }
     fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats> {
+        self.check_fault(true)?;
         self.recon.integrate_points(cloud).map_err(gpu_err)
     }
     fn dirty_sectors(&self) -> Vec<SectorKey> {
@@ -99,6 +126,7 @@ impl FusionBackend for GpuBackend {
         self.recon.map.sector(key).map_or(0, |s| s.version)
     }
     fn mesh_sectors(&mut self, jobs: &[MeshJob]) -> Result<Vec<MeshedSector>> {
+        self.check_fault(true)?;
         let versions: Vec<u64> = jobs.iter().map(|j| self.sector_version(j.key)).collect();
         let full: Vec<SectorKey> = jobs.iter().filter(|j| j.lod == 0).map(|j| j.key).collect();
         let coarse: Vec<&MeshJob> = jobs.iter().filter(|j| j.lod > 0).collect();
@@ -166,12 +194,14 @@ impl FusionBackend for GpuBackend {
         if bricks.is_empty() {
             return Ok(None);
         }
+        self.check_fault(false)?;
         let voxels = self.recon.read_bricks(&bricks).map_err(gpu_err)?;
         debug_assert_eq!(voxels.len(), bricks.len() * BRICK_VOXELS);
         Ok(Some(SectorVoxels { key, bricks, voxels }))
     }
     fn write_sector(&mut self, data: &SectorVoxels) -> Result<()> {
         check_sector_data(data, self.recon.map.config().sector_bricks, "gpu", self.sector_bricks(data.key))?;
+        self.check_fault(true)?;
         self.recon.write_bricks(&data.bricks, &data.voxels).map_err(gpu_err)
     }
     fn remove_sector(&mut self, key: SectorKey) -> bool {
@@ -182,6 +212,13 @@ impl FusionBackend for GpuBackend {
             self.recon.map.clear_dirty(key, c);
         }
         removed
+    }
+    fn inject_fault(&mut self, fault: InjectedFault) -> bool {
+        self.fault = Some(fault);
+        true
+    }
+    fn is_device_fault(&self, e: &EngineError) -> bool {
+        matches!(e, EngineError::Backend { backend: "gpu", message } if message.starts_with(FAULT))
     }
     fn memory(&self) -> BackendMemory {
         let g = self.recon.memory();

@@ -32,7 +32,8 @@ pub mod store;
 pub mod view;
 
 pub use backend::{
-    BackendMemory, CpuBackend, CpuSectorMesher, FusionBackend, MarchingCubes, MeshJob, MeshedSector, SectorVoxels,
+    BackendMemory, CpuBackend, CpuSectorMesher, FusionBackend, InjectedFault, MarchingCubes, MeshJob, MeshedSector,
+    SectorVoxels,
 };
 pub use config::{BackPressure, EngineConfig};
 pub use engine::{DrawItem, Engine, EngineMemory, EngineTotals, LodStats, TickReport};

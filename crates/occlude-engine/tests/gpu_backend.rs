@@ -132,3 +132,112 @@ fn eviction_and_restore_are_bit_exact_on_the_gpu_backend() {
     }
     assert_eq!(g.content_digest().unwrap(), c.content_digest().unwrap());
 }
+
+/// Issue 9, part 5, on the real GPU backend: out of device memory in the middle of a run
+/// moves the map to the CPU backend inside the running engine. Every sector is read back
+/// from the device bit-exact, the frame that hit the fault is fused on the CPU, and the
+/// run ends equal to one that never left the CPU.
+#[test]
+fn out_of_device_memory_fails_over_to_the_cpu_without_losing_anything() {
+    let Some(mut g) = gpu_engine(common::config()) else { return };
+    let mut c = Engine::cpu(common::config()).unwrap();
+    let frames = common::frames(8, 0);
+    for f in &frames[..4] {
+        g.submit(f.clone()).unwrap();
+        c.submit(f.clone()).unwrap();
+        g.tick(f64::INFINITY);
+        c.tick(f64::INFINITY);
+    }
+    let digest = g.content_digest().unwrap();
+    assert!(g.inject_fault(occlude_engine::InjectedFault::OutOfMemory));
+    g.submit(frames[4].clone()).unwrap();
+    c.submit(frames[4].clone()).unwrap();
+    let r = g.tick(f64::INFINITY);
+    c.tick(f64::INFINITY);
+    assert!(r.failed_over, "{:?}", r.errors);
+    assert_eq!((r.sectors_lost, r.frames_fused, r.frames_failed), (0, 1, 0), "{:?}", r.errors);
+    assert!(r.errors.iter().any(|e| e.contains("out of device memory")), "{:?}", r.errors);
+    assert_eq!(g.backend().name(), "cpu");
+    assert!(g.fallback_reason().is_some_and(|m| m.contains("continuing on the CPU")));
+    assert_ne!(g.content_digest().unwrap(), digest, "the faulted frame was fused after all");
+    for f in &frames[5..] {
+        g.submit(f.clone()).unwrap();
+        c.submit(f.clone()).unwrap();
+        assert!(g.tick(f64::INFINITY).errors.is_empty());
+        c.tick(f64::INFINITY);
+    }
+    assert_eq!(g.content_digest().unwrap(), c.content_digest().unwrap(), "same map as a CPU-only run");
+    assert_same_meshes(&c, &g);
+    assert_eq!((g.totals().fail_overs, g.totals().sectors_lost), (1, 0));
+}
+
+/// Adapter loss on the real GPU backend: the device can no longer hand anything back, so
+/// the resident sectors are lost, reported with `Removed` events and counted. The cold
+/// tiers (RAM and disk) are intact, the engine continues on the CPU, and its map stays
+/// consistent: every sector is readable, and it saves and loads bit-exactly.
+#[test]
+fn device_loss_fails_over_keeping_the_cold_tiers_and_a_consistent_map() {
+    let Some(mut g) = gpu_engine(common::config()) else { return };
+    let frames = common::frames(8, 0);
+    for f in &frames[..4] {
+        g.submit(f.clone()).unwrap();
+        g.tick(f64::INFINITY);
+    }
+    // The sectors the next frame cannot see go cold first: those survive the loss.
+    let view = occlude_engine::CameraView {
+        camera_id: 0,
+        intrinsics: frames[4].intrinsics,
+        pose: frames[4].world_from_camera,
+        far_m: 1e3,
+    }
+    .frustum();
+    let map = g.config().map;
+    let (cold, hot): (Vec<_>, Vec<_>) =
+        g.resident_sectors().into_iter().partition(|&k| !view.intersects(&occlude_engine::Aabb::of_sector(k, &map)));
+    assert!(!cold.is_empty() && !hot.is_empty());
+    let cold_data: Vec<_> = cold.iter().map(|&k| g.sector_voxels(k).unwrap().unwrap()).collect();
+    for &k in &cold {
+        assert!(g.evict_sector(k));
+    }
+    g.spill_all().unwrap();
+    g.drain_events();
+    assert!(g.inject_fault(occlude_engine::InjectedFault::DeviceLost));
+    g.submit(frames[4].clone()).unwrap();
+    let r = g.tick(f64::INFINITY);
+    assert!(r.failed_over, "{:?}", r.errors);
+    assert_eq!(g.backend().name(), "cpu");
+    assert!(r.sectors_lost > 0 && r.sectors_lost <= hot.len(), "lost {} of {}", r.sectors_lost, hot.len());
+    assert!(r.errors.iter().any(|e| e.contains("device lost")), "{:?}", r.errors);
+    let removed: Vec<_> = g
+        .drain_events()
+        .into_iter()
+        .filter(|e| e.kind == occlude_engine::MeshEventKind::Removed && !e.evicted)
+        .map(|e| e.key)
+        .collect();
+    assert!(!removed.is_empty() && removed.iter().all(|k| hot.contains(k)), "lost meshes are withdrawn");
+    // Cold sectors the frame did not touch are still cold and bit-exact; the frame
+    // restored the ones it needed (into the CPU backend, after the failed GPU upload).
+    let still_cold = g.cold_sectors();
+    let mut checked = 0;
+    for (k, d) in cold.iter().zip(&cold_data) {
+        if still_cold.contains(k) {
+            assert_eq!(g.sector_voxels(*k).unwrap().as_ref(), Some(d), "cold sector {k:?}");
+            checked += 1;
+        } else {
+            assert!(g.resident_sectors().contains(k), "sector {k:?} neither cold nor resident");
+        }
+    }
+    assert!(checked > 0, "some cold sectors should be outside the frame");
+    for f in &frames[5..] {
+        g.submit(f.clone()).unwrap();
+        assert!(g.tick(f64::INFINITY).errors.is_empty());
+    }
+    for k in g.all_sectors() {
+        assert!(g.sector_voxels(k).unwrap().is_some());
+    }
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("after-loss.occmap");
+    g.save(&path).unwrap();
+    let loaded = Engine::load_cpu(&path, common::config()).unwrap();
+    assert_eq!(loaded.content_digest().unwrap(), g.content_digest().unwrap());
+}

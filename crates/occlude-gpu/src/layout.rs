@@ -42,6 +42,35 @@ pub const FLAG_CARVE: u32 = 1;
 /// Inverse-depth-squared weighting.
 pub const FLAG_INV_DEPTH_SQ: u32 = 2;
 
+/// `DynParams` in fusion_dynamic.wgsl (the moving-object mechanisms; the camera and the
+/// rest of the fusion config come in [`FuseParams`]).
+#[repr(C)]
+#[derive(Copy, Clone, Debug, Default, Pod, Zeroable)]
+pub struct DynParams {
+    pub max_depth_m: f32,
+    /// Truncation + `confident_margin_voxels` × voxel size, metres.
+    pub confident_m: f32,
+    pub decay_weight: f32,
+    pub reset_weight: f32,
+    pub change_min_voxels: u32,
+    pub flags: u32,
+    pub pad: [u32; 2],
+}
+const _: () = {
+    assert!(size_of::<DynParams>() == 32);
+    assert!(offset_of!(DynParams, change_min_voxels) == 16);
+    assert!(offset_of!(DynParams, flags) == 20);
+};
+
+/// Flag bit of [`DynParams::flags`]: change detection on.
+pub const DYN_FLAG_DETECT: u32 = 1;
+/// Bit of a visit entry for the dynamic kernel: the brick is inside a change window.
+pub const VISIT_WINDOW_BIT: u32 = 1 << 31;
+/// Bits of the dynamic kernel's per-brick outcome: judged changed (opens windows).
+pub const OUT_TRIGGERED: u32 = 1;
+/// Outcome bit: some voxel of the brick changed.
+pub const OUT_CHANGED: u32 = 2;
+
 /// `PointParams` in fusion_points.wgsl.
 #[repr(C)]
 #[derive(Copy, Clone, Debug, Default, Pod, Zeroable)]

@@ -3,7 +3,8 @@
 use crate::buffers::{align256, grid, make, read_mapped, wait, Growable};
 use crate::device::{open_device, DeviceConfig, GpuContext};
 use crate::layout::{
-    FuseParams, GpuVertex, MeshBrick, MeshParams, PointGroup, PointParams, SectorParams, FLAG_CARVE, FLAG_INV_DEPTH_SQ,
+    DynParams, FuseParams, GpuVertex, MeshBrick, MeshParams, PointGroup, PointParams, SectorParams, DYN_FLAG_DETECT,
+    FLAG_CARVE, FLAG_INV_DEPTH_SQ, OUT_CHANGED, OUT_TRIGGERED, VISIT_WINDOW_BIT,
 };
 use crate::pool::{MeshBufferConfig, MeshEntry, MeshPool};
 use crate::{shaders, GpuError};
@@ -77,6 +78,7 @@ pub struct GpuStats {
 #[derive(Debug)]
 struct Pipelines {
     fuse: wgpu::ComputePipeline,
+    fuse_dynamic: wgpu::ComputePipeline,
     points: wgpu::ComputePipeline,
     count: wgpu::ComputePipeline,
     scan: wgpu::ComputePipeline,
@@ -105,6 +107,7 @@ impl Pipelines {
         let m: FxHashMap<&str, String> = shaders::modules().into_iter().collect();
         Pipelines {
             fuse: pipeline(device, "fusion_depth", &m["fusion_depth"], "integrate_depth"),
+            fuse_dynamic: pipeline(device, "fusion_dynamic", &m["fusion_dynamic"], "integrate_depth_dynamic"),
             points: pipeline(device, "fusion_points", &m["fusion_points"], "integrate_points"),
             count: pipeline(device, "mesh", &m["mesh"], "count"),
             scan: pipeline(device, "mesh", &m["mesh"], "scan"),
@@ -120,6 +123,7 @@ impl Pipelines {
 struct BindGroups {
     generation: u64,
     fuse: wgpu::BindGroup,
+    fuse_dynamic: wgpu::BindGroup,
     points: wgpu::BindGroup,
     count: wgpu::BindGroup,
     scan: wgpu::BindGroup,
@@ -154,10 +158,14 @@ struct Buffers {
     neighbours: wgpu::Buffer,
     tables: wgpu::Buffer,
     fuse_params: wgpu::Buffer,
+    dyn_params: wgpu::Buffer,
     point_params: wgpu::Buffer,
     mesh_params: wgpu::Buffer,
     depth: Growable,
     visit: Growable,
+    /// Per visited brick: the dynamic kernel's outcome (`OUT_*` bits), and its readback.
+    brick_out: Growable,
+    brick_out_read: Growable,
     fresh: Growable,
     points: Growable,
     rays: Growable,
@@ -218,6 +226,13 @@ pub struct GpuReconstruction {
     pool: MeshPool,
     stats: GpuStats,
     scratch: Scratch,
+    /// Change windows (moving objects), per slot: last frame (of `frame_index`) of the
+    /// window a triggered brick opened over its 3×3×3 brick neighbourhood; the CPU
+    /// integrator's `change_until`, kept here because the GPU path only runs its
+    /// allocation.
+    change_until: Vec<u32>,
+    /// Dynamic frames integrated (wrapping), as the CPU integrator counts them.
+    frame_index: u32,
 }
 
 fn storage(device: &wgpu::Device, label: &'static str, size: u64, extra: wgpu::BufferUsages) -> Growable {
@@ -249,12 +264,6 @@ impl GpuReconstruction {
 
     /// Build on an already opened device.
     pub fn with_context(ctx: GpuContext, map: MapConfig, fusion: FusionConfig) -> Result<Self, GpuError> {
-        if fusion.dynamic.enabled() {
-            return Err(GpuError::Unsupported(
-                "moving-object handling (FusionConfig::dynamic): change detection and decay run on the CPU backend"
-                    .into(),
-            ));
-        }
         let map = TsdfMap::new(map)?;
         let integrator = Integrator::new(fusion)?;
         let d = &ctx.device;
@@ -283,10 +292,13 @@ impl GpuReconstruction {
             neighbours: make(d, "occlude neighbours", INITIAL_SLOTS * NEIGHBOURS as u64 * 4, pool_usage()),
             tables: tables_buf,
             fuse_params: uniform(d, "occlude fuse params", size_of::<FuseParams>() as u64),
+            dyn_params: uniform(d, "occlude dynamic fuse params", size_of::<DynParams>() as u64),
             point_params: uniform(d, "occlude point params", size_of::<PointParams>() as u64),
             mesh_params: uniform(d, "occlude mesh params", size_of::<MeshParams>() as u64),
             depth: storage(d, "occlude depth", 160 * 120 * 4, none),
             visit: storage(d, "occlude visit", 4096 * 4, none),
+            brick_out: storage(d, "occlude brick outcome", 4096 * 4, wgpu::BufferUsages::COPY_SRC),
+            brick_out_read: readback(d, "occlude brick outcome readback", 4096 * 4),
             fresh: storage(d, "occlude fresh slots", 4096 * 4, none),
             points: storage(d, "occlude points", 4096 * 16, none),
             rays: storage(d, "occlude ray points", 4096 * 4, none),
@@ -337,6 +349,8 @@ impl GpuReconstruction {
             pool: MeshPool::default(),
             stats: GpuStats::default(),
             scratch: Scratch::default(),
+            change_until: Vec::new(),
+            frame_index: 0,
             ctx,
         })
     }
@@ -423,6 +437,18 @@ impl GpuReconstruction {
                 fuse: bg(
                     &p.fuse,
                     &[(0, &b.fuse_params), (1, &b.depth.buf), (2, &b.voxels), (3, &b.visit.buf), (4, &b.slot_keys)],
+                ),
+                fuse_dynamic: bg(
+                    &p.fuse_dynamic,
+                    &[
+                        (0, &b.fuse_params),
+                        (1, &b.depth.buf),
+                        (2, &b.voxels),
+                        (3, &b.visit.buf),
+                        (4, &b.slot_keys),
+                        (5, &b.brick_out.buf),
+                        (6, &b.dyn_params),
+                    ],
                 ),
                 points: bg(
                     &p.points,
@@ -537,12 +563,18 @@ impl GpuReconstruction {
     // ---------------------------------------------------------------- fusion
 
     /// Fuse a depth frame: the core allocates the band on the CPU, the GPU integrates.
+    /// With [`FusionConfig::dynamic`] enabled the moving-object kernel runs instead of the
+    /// static one (free-space carving, decay, change detection, as the CPU's
+    /// `integrate_brick_dynamic`); its per-brick outcome is read back so the CPU opens
+    /// the change windows and marks exactly the changed bricks, as the CPU path does.
     /// Input is validated first; on error nothing changes.
     pub fn integrate(&mut self, frame: &DepthFrame) -> Result<IntegrateStats, GpuError> {
         let t0 = Instant::now();
         let mut stats = self.integrator.allocate_depth(&mut self.map, frame)?;
         let t1 = Instant::now();
         self.ensure_slots(self.map.pool.capacity())?;
+        let cfg = self.fusion;
+        let dynamic = cfg.dynamic.enabled();
         let mut visited = std::mem::take(&mut self.scratch.keys);
         visited.clear();
         visited.extend_from_slice(self.integrator.visited_keys());
@@ -551,16 +583,35 @@ impl GpuReconstruction {
         self.refresh_slots(&pairs);
         self.scratch.slots.clear();
         self.scratch.slots.extend(pairs.iter().map(|p| p.0));
+        let frame_index = if dynamic {
+            // As the CPU integrator: count the frame, then flag the bricks inside a window.
+            self.frame_index = self.frame_index.wrapping_add(1);
+            let f = self.frame_index;
+            self.change_until.resize(self.map.pool.capacity(), 0);
+            for s in &mut self.scratch.slots {
+                let until = self.change_until[*s as usize];
+                if until >= f && until != 0 {
+                    *s |= VISIT_WINDOW_BIT;
+                }
+            }
+            f
+        } else {
+            0
+        };
+        let n = self.scratch.slots.len();
 
         let d = &self.ctx.device;
         let depth = self.integrator.masked_depth_m();
         let r1 = self.bufs.depth.ensure(d, depth.len() as u64 * 4);
-        let r2 = self.bufs.visit.ensure(d, self.scratch.slots.len() as u64 * 4);
-        self.bufs.generation += (r1 | r2) as u64;
+        let r2 = self.bufs.visit.ensure(d, n as u64 * 4);
+        let r3 = dynamic && self.bufs.brick_out.ensure(d, n as u64 * 4);
+        if dynamic {
+            self.bufs.brick_out_read.ensure(d, n as u64 * 4);
+        }
+        self.bufs.generation += (r1 | r2 | r3) as u64;
         let q = &self.ctx.queue;
         q.write_buffer(&self.bufs.depth.buf, 0, bytemuck::cast_slice(depth));
         q.write_buffer(&self.bufs.visit.buf, 0, bytemuck::cast_slice(&self.scratch.slots));
-        let cfg = self.fusion;
         let cam = frame.world_from_camera.inverse();
         let k = frame.intrinsics;
         let r = cam.rotation;
@@ -571,6 +622,8 @@ impl GpuReconstruction {
         if cfg.weighting == Weighting::InverseDepthSquared {
             flags |= FLAG_INV_DEPTH_SQ;
         }
+        let vs = self.map.voxel_size_m();
+        let trunc = cfg.truncation_m(self.map.config());
         let params = FuseParams {
             rot_x: r.x_axis.extend(0.0).to_array(),
             rot_y: r.y_axis.extend(0.0).to_array(),
@@ -582,43 +635,95 @@ impl GpuReconstruction {
             cy: k.cy,
             width: k.width,
             height: k.height,
-            brick_count: self.scratch.slots.len() as u32,
+            brick_count: n as u32,
             flags,
-            voxel_size_m: self.map.voxel_size_m(),
-            trunc_m: cfg.truncation_m(self.map.config()),
+            voxel_size_m: vs,
+            trunc_m: trunc,
             min_depth_m: cfg.min_depth_m,
             max_weight: cfg.max_weight,
             carve_weight: cfg.carve_weight,
             pad: [0.0; 3],
         };
         q.write_buffer(&self.bufs.fuse_params, 0, bytemuck::bytes_of(&params));
+        if dynamic {
+            let dy = cfg.dynamic;
+            let dp = DynParams {
+                max_depth_m: cfg.max_depth_m,
+                confident_m: trunc + dy.confident_margin_voxels * vs,
+                decay_weight: dy.decay_weight,
+                reset_weight: dy.reset_weight,
+                change_min_voxels: dy.change_min_voxels,
+                flags: if dy.change_min_voxels > 0 { DYN_FLAG_DETECT } else { 0 },
+                pad: [0; 2],
+            };
+            q.write_buffer(&self.bufs.dyn_params, 0, bytemuck::bytes_of(&dp));
+        }
         self.bind_groups();
         let groups = self.groups.as_ref().expect("bind groups built");
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         self.record_clear_slots(&mut enc, groups);
-        if !self.scratch.slots.is_empty() {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("occlude fuse depth"),
-                timestamp_writes: self.ts_writes(0),
-            });
-            pass.set_pipeline(&self.pipes.fuse);
-            pass.set_bind_group(0, &groups.fuse, &[]);
-            let (x, y) = grid(self.scratch.slots.len() as u32);
-            pass.dispatch_workgroups(x, y, 1);
+        if n > 0 {
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some(if dynamic { "occlude fuse depth (dynamic)" } else { "occlude fuse depth" }),
+                    timestamp_writes: self.ts_writes(0),
+                });
+                if dynamic {
+                    pass.set_pipeline(&self.pipes.fuse_dynamic);
+                    pass.set_bind_group(0, &groups.fuse_dynamic, &[]);
+                } else {
+                    pass.set_pipeline(&self.pipes.fuse);
+                    pass.set_bind_group(0, &groups.fuse, &[]);
+                }
+                let (x, y) = grid(n as u32);
+                pass.dispatch_workgroups(x, y, 1);
+            }
+            if dynamic {
+                enc.copy_buffer_to_buffer(&self.bufs.brick_out.buf, 0, &self.bufs.brick_out_read.buf, 0, n as u64 * 4);
+            }
         }
         self.resolve_ts(&mut enc, 0..2);
         self.ctx.queue.submit([enc.finish()]);
-        let gpu = if self.ts.is_some() && !self.scratch.slots.is_empty() {
+        let gpu = if self.ts.is_some() && n > 0 {
             self.read_ts(&[0])?
         } else {
             wait(&self.ctx.device).map(|_| Vec::new())?
         };
-        // Without a per-brick readback the GPU path cannot tell which visited bricks
-        // changed, so all visited bricks mark their sectors (a superset of the CPU's).
-        for &key in &visited {
-            self.map.mark_changed(key);
+        if dynamic && n > 0 {
+            read_mapped(&self.ctx.device, &self.bufs.brick_out_read.buf, n as u64 * 4, &mut self.scratch.bytes)?;
+            let out = || self.scratch.bytes.chunks_exact(4).map(|c| u32::from_ne_bytes([c[0], c[1], c[2], c[3]]));
+            let window = cfg.dynamic.change_window_frames;
+            let mut changed = 0;
+            for (o, &(_, key)) in out().zip(&pairs) {
+                if o & OUT_CHANGED != 0 {
+                    changed += 1;
+                    self.map.mark_changed(key);
+                }
+            }
+            // A change window around each triggered brick (as the CPU integrator).
+            for (o, &(_, key)) in out().zip(&pairs) {
+                if o & OUT_TRIGGERED != 0 {
+                    for dz in -1..=1 {
+                        for dy in -1..=1 {
+                            for dx in -1..=1 {
+                                if let Some(s) = self.map.slot(BrickKey(key.0 + IVec3::new(dx, dy, dz))) {
+                                    self.change_until[s as usize] = frame_index.wrapping_add(window);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            stats.bricks_changed = changed;
+        } else {
+            // Without a per-brick readback the static path cannot tell which visited
+            // bricks changed, so all visited bricks mark their sectors (a superset of the
+            // CPU's).
+            for &key in &visited {
+                self.map.mark_changed(key);
+            }
+            stats.bricks_changed = visited.len();
         }
-        stats.bricks_changed = visited.len();
         self.scratch.keys = visited;
         stats.integrate_ms = t1.elapsed().as_secs_f64() * 1e3;
         let total = t0.elapsed().as_secs_f64() * 1e3;
@@ -1250,10 +1355,13 @@ impl GpuReconstruction {
         let b = &self.bufs;
         let staging = [
             &b.fuse_params,
+            &b.dyn_params,
             &b.point_params,
             &b.mesh_params,
             &b.depth.buf,
             &b.visit.buf,
+            &b.brick_out.buf,
+            &b.brick_out_read.buf,
             &b.fresh.buf,
             &b.points.buf,
             &b.rays.buf,

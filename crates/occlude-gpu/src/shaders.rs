@@ -5,6 +5,9 @@
 pub const COMMON: &str = include_str!("../shaders/common.wgsl");
 /// Projective depth fusion.
 pub const FUSION_DEPTH: &str = include_str!("../shaders/fusion_depth.wgsl");
+/// Projective depth fusion with the moving-object mechanisms (compiled after
+/// `fusion_depth.wgsl`, whose params and bindings it shares).
+pub const FUSION_DYNAMIC: &str = include_str!("../shaders/fusion_dynamic.wgsl");
 /// Point-cloud ray fusion.
 pub const FUSION_POINTS: &str = include_str!("../shaders/fusion_points.wgsl");
 /// Marching cubes: count, scan, emit.
@@ -18,6 +21,7 @@ pub const CLEAR_SLOTS: &str = include_str!("../shaders/clear_slots.wgsl");
 pub fn modules() -> Vec<(&'static str, String)> {
     vec![
         ("fusion_depth", format!("{COMMON}\n{FUSION_DEPTH}")),
+        ("fusion_dynamic", format!("{COMMON}\n{FUSION_DEPTH}\n{FUSION_DYNAMIC}")),
         ("fusion_points", format!("{COMMON}\n{FUSION_POINTS}")),
         ("mesh", format!("{COMMON}\n{MESH}")),
         ("clear_words", CLEAR_WORDS.to_string()),

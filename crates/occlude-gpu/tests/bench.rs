@@ -71,3 +71,58 @@ fn bench_cpu_vs_gpu_stages() {
     }
     println!("total wall: cpu {:.3} s, gpu {:.3} s, gpu/cpu = {:.2}", cpu_s, gpu_s, gpu_s / cpu_s);
 }
+
+/// Fusion with the moving-object mechanisms (`DynamicConfig::on()`) on the walking
+/// person, CPU vs GPU, per frame (`OCCLUDE_BENCH_DOWNSCALE`, default 2 = 320×240, 2 cm;
+/// every frame of the 4 s run, fusion only).
+#[test]
+#[ignore = "benchmark; run explicitly"]
+fn bench_dynamic_fusion_cpu_vs_gpu() {
+    use occlude_core::DynamicConfig;
+    use occlude_sim::dynamic::DynamicWorld;
+    let downscale: u32 = std::env::var("OCCLUDE_BENCH_DOWNSCALE").ok().and_then(|s| s.parse().ok()).unwrap_or(2);
+    let world = DynamicWorld::person();
+    let cam = DepthCamera {
+        intrinsics: DepthCamera::kinect().intrinsics.downscaled(downscale),
+        noise: NoiseModel::None,
+        max_range_m: 10.0,
+    };
+    let frames: Vec<_> = (0..(world.duration_s * 30.0) as usize)
+        .map(|i| {
+            let t = i as f64 / 30.0;
+            cam.capture(&world.at(t), world.camera(t), t, 0, i as u64).0
+        })
+        .collect();
+    let map = MapConfig::with_voxel_size(0.02);
+    let fusion = FusionConfig { dynamic: DynamicConfig::on(), ..Default::default() };
+    let mut cpu = Reconstruction::new(map, fusion).unwrap();
+    for f in &frames {
+        cpu.integrate(f).unwrap();
+    }
+    let mut gpu = match GpuReconstruction::new(map, fusion, &DeviceConfig::default()) {
+        Ok(g) => g,
+        Err(e) => {
+            eprintln!("skipping GPU half: {e}");
+            return;
+        }
+    };
+    for f in &frames {
+        gpu.integrate(f).unwrap();
+    }
+    let w = cam.intrinsics;
+    println!(
+        "person, dynamic fusion: {} frames {}x{}, {} bricks",
+        frames.len(),
+        w.width,
+        w.height,
+        cpu.map.brick_count()
+    );
+    println!("adapter: {} ({:?})", gpu.adapter_info().name, gpu.adapter_info().device_type);
+    for (name, times) in [("cpu", &cpu.times), ("gpu", &gpu.times)] {
+        for (stage, p) in times.summary() {
+            if stage.starts_with("fusion") {
+                println!("{name} {stage:<26} p50 {:>9.3} ms  p95 {:>9.3} ms  (n={})", p.p50, p.p95, p.count);
+            }
+        }
+    }
+}

@@ -79,6 +79,23 @@ pub fn room_views(intrinsics: Intrinsics) -> Vec<Camera> {
     room_heads().iter().flat_map(|h| rig.eye_poses(h)).map(|p| Camera::new(intrinsics, p)).collect()
 }
 
+/// The live depth frame of an AR view: in this scenario every eye is one of the stereo
+/// rig's depth cameras, so at render time the sensor has a current frame at exactly the
+/// rendered viewpoint and intrinsics. Kinect noise with 1 % dropouts (0 = invalid) when
+/// `noisy`, else exact; deterministic for a seed. This is what hybrid occlusion
+/// ([`crate::RenderSettings::hybrid_tolerance_m`]) takes as [`crate::ViewInput::live_depth`].
+///
+/// The simulated sensor samples the same pixel centres as the ground truth and has no
+/// edge artefacts (flying pixels, depth shadows), so occlusion edges taken from it are
+/// an upper bound for what a real sensor gives.
+pub fn room_live_depth(cam: &Camera, noisy: bool, seed: u64) -> Vec<f32> {
+    let mut sensor = DepthCamera::kinect();
+    sensor.intrinsics = cam.intrinsics;
+    sensor.noise = if noisy { NoiseModel::Kinect { dropout: 0.01 } } else { NoiseModel::None };
+    let (frame, _) = sensor.capture(&ShapeScene::room(), cam.world_from_camera, 0.0, 0, seed);
+    (0..frame.depth.len()).map(|i| frame.depth.metres(i)).collect()
+}
+
 /// One written composite.
 #[derive(Clone, Debug)]
 pub struct DemoComposite {

@@ -6,6 +6,17 @@
 //! hologram pixels whose visibility differs from some hologram pixel in their 3×3
 //! neighbourhood; the edge error of a predicted edge pixel is its distance in pixels to
 //! the nearest ground-truth edge pixel (exact Euclidean distance transform).
+//!
+//! Both sides of a visibility boundary are edge pixels, so an exact prediction has
+//! distance 0 everywhere and a boundary shifted by `s` whole pixels gives distances
+//! `s − 1` and `s`: "within 2 px" accepts shifts of up to 2 px (and half of the pixels
+//! of a 3 px shift). The predicted and the true visibility are sampled at the same pixel
+//! centres (the rasteriser's and [`truth_depth`]'s), and both use the same strict test
+//! `hologram_z < occluder_z`, so a perfect occluder mesh measures as exact (test
+//! `exact_room_mesh_gives_exact_occlusion`).
+//!
+//! Ground truth may be unknown at some pixels (a real sensor's depth holes): a NaN truth
+//! depth excludes the pixel from every count, as if no hologram covered it.
 
 use crate::camera::Camera;
 use occlude_sim::scene::Scene;
@@ -183,9 +194,10 @@ fn pct(sorted: &[f32], q: f64) -> f64 {
 
 impl OcclusionMetrics {
     /// Measure one view: hologram depth, the occluder depth the renderer used, and the
-    /// true scene depth (all z-depth, metres, infinity = none), `w × h`.
+    /// true scene depth (all z-depth, metres, infinity = none, NaN truth = unknown: the
+    /// pixel is left out), `w × h`.
     pub fn evaluate(holo_z: &[f32], occ_z: &[f32], truth_z: &[f32], w: usize, h: usize) -> OcclusionMetrics {
-        let present: Vec<bool> = holo_z.iter().map(|z| z.is_finite()).collect();
+        let present: Vec<bool> = holo_z.iter().zip(truth_z).map(|(z, t)| z.is_finite() && !t.is_nan()).collect();
         let truth: Vec<bool> = holo_z.iter().zip(truth_z).map(|(&hz, &tz)| hz < tz).collect();
         let pred: Vec<bool> = holo_z.iter().zip(occ_z).map(|(&hz, &oz)| hz < oz).collect();
         let mut counts = [0usize; 4];
@@ -261,12 +273,15 @@ impl OcclusionMetrics {
 }
 
 /// Truly-visible share aside, an image of the errors: green correct visible, blue
-/// correct hidden, red false visible, yellow false hidden, black no hologram.
+/// correct hidden, red false visible, yellow false hidden, grey truth unknown, black no
+/// hologram.
 pub fn error_rgba(holo_z: &[f32], occ_z: &[f32], truth_z: &[f32]) -> Vec<u8> {
     let mut out = Vec::with_capacity(holo_z.len() * 4);
     for i in 0..holo_z.len() {
         let px: [u8; 4] = if !holo_z[i].is_finite() {
             [0, 0, 0, 255]
+        } else if truth_z[i].is_nan() {
+            [110, 110, 110, 255]
         } else {
             match (holo_z[i] < occ_z[i], holo_z[i] < truth_z[i]) {
                 (true, true) => [40, 200, 60, 255],
@@ -299,6 +314,20 @@ mod tests {
             }
         }
         assert!(distance_transform(&vec![false; 12], 4, 3).iter().all(|x| x.is_infinite()));
+    }
+
+    #[test]
+    fn unknown_truth_pixels_are_left_out() {
+        let (w, h) = (10, 4);
+        let holo = vec![1.0f32; w * h];
+        let occ = vec![9.0f32; w * h];
+        // Truth hides the hologram on the left half, unknown on the right half.
+        let truth: Vec<f32> = (0..w * h).map(|i| if i % w < 5 { 0.5 } else { f32::NAN }).collect();
+        let m = OcclusionMetrics::evaluate(&holo, &occ, &truth, w, h);
+        assert_eq!(m.hologram_pixels, 20);
+        assert_eq!(m.false_visible, 1.0);
+        assert_eq!(m.edges.predicted_edge_pixels, 0);
+        assert_eq!(m.edges.truth_edge_pixels, 0);
     }
 
     #[test]

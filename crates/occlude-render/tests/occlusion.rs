@@ -7,7 +7,7 @@
 
 use glam::Vec3;
 use occlude_core::{Intrinsics, Mesh, Pose, Reconstruction};
-use occlude_render::demo::{room_holograms, room_views, scan_room};
+use occlude_render::demo::{room_holograms, room_live_depth, room_views, scan_room};
 use occlude_render::image::{synthetic_colour, write_png};
 use occlude_render::metrics::{error_rgba, truth_depth};
 use occlude_render::{
@@ -21,6 +21,16 @@ use std::sync::OnceLock;
 const ROOM_VISIBILITY_CORRECT: f64 = 0.99;
 /// Share of predicted edge pixels within 2 px of the true edge required (issue target).
 const ROOM_EDGE_WITHIN_2PX: f64 = 0.95;
+/// Mesh-only occlusion at 640×480 does not reach the edge target (measured 0.917): the
+/// mesh's silhouette errors are the same in metres at both resolutions (p90 10–12 mm of
+/// the predicted edge pixels), and 1 cm at the 2.5–3.9 m of the room views is 1.5–2.3 px
+/// at 320×240 but 3–4.6 px at 640×480 (see `room_mesh_only_occlusion_at_640_cpu` for
+/// where they come from). This floor only guards against regressions; the target at
+/// 640×480 is met with hybrid occlusion (live depth decides at silhouettes).
+const ROOM_MESH_ONLY_640_EDGE_FLOOR: f64 = 0.90;
+/// With a perfect occluder mesh the pipeline (rasteriser pixel centres, depth test,
+/// ground-truth ray cast, edge metric) must be exact (measured: 1.0000, all edges at 0 px).
+const EXACT_MESH_VISIBILITY_CORRECT: f64 = 0.9999;
 /// Share of pixels whose GPU and CPU mask values must agree.
 const GPU_CPU_MASK_AGREEMENT: f64 = 0.995;
 /// Largest composite difference per channel allowed between GPU and CPU on pixels whose
@@ -88,11 +98,20 @@ fn measure(outs: &[ViewOutput], cams: &[Camera], scene: &ShapeScene, tag: &str) 
 }
 
 fn check_room(m: &OcclusionMetrics) {
+    check_room_with(m, ROOM_EDGE_WITHIN_2PX);
+}
+
+fn check_room_with(m: &OcclusionMetrics, edge_within_2px: f64) {
     eprintln!("room total: {m:?}");
     assert!(m.hologram_pixels > 10_000, "holograms barely in view: {}", m.hologram_pixels);
     assert!(m.truly_visible_share_ok(), "degenerate scenario");
     assert!(m.visibility_correct >= ROOM_VISIBILITY_CORRECT, "visibility correct {:.4}", m.visibility_correct);
-    assert!(m.edges.within_2px >= ROOM_EDGE_WITHIN_2PX, "edge pixels within 2 px {:.4}", m.edges.within_2px);
+    assert!(m.edges.within_2px >= edge_within_2px, "edge pixels within 2 px {:.4}", m.edges.within_2px);
+}
+
+/// The Kinect's own 640×480 intrinsics (585 px focal length).
+fn full() -> Intrinsics {
+    Intrinsics { width: 640, height: 480, fx: 585.0, fy: 585.0, cx: 319.5, cy: 239.5 }
 }
 
 trait Sanity {
@@ -109,6 +128,8 @@ fn room_inputs() -> (Vec<Occluder>, Vec<Hologram>, Vec<Camera>) {
     (Occluder::from_reconstruction(room()), room_holograms(), room_views(small()))
 }
 
+/// The issue target with mesh-only occlusion (no live depth) at 320×240. Measured 0.9911
+/// correct, 0.954 of edge pixels within 2 px.
 #[test]
 fn room_occlusion_meets_target_cpu() {
     let (occ, holo, cams) = room_inputs();
@@ -120,6 +141,92 @@ fn room_occlusion_meets_target_cpu() {
     let outs = r.render(&views, &s).expect("render");
     let m = measure(&outs, &cams, &ShapeScene::room(), "cpu_room");
     check_room(&m);
+}
+
+/// Hybrid occlusion in the room: each eye is one of the rig's depth cameras, so its
+/// current (noisy, 1 % dropout) depth frame at the rendered viewpoint is the live depth;
+/// it decides wherever it differs from the 2 s, 2 cm mesh by more than 5 cm, i.e. at the
+/// silhouettes. Measured: 640×480 0.9990 correct, 0.991 of edge pixels within 2 px;
+/// 320×240 0.9993 / 1.000 (over eight sub-voxel shifts of the grid, example
+/// `room_edge_sweep`: 640×480 0.979–0.996, 320×240 0.988–1.000).
+#[test]
+fn room_hybrid_occlusion_meets_target_at_320_and_640_cpu() {
+    let mut r = CpuRenderer::new();
+    r.set_occluders(&Occluder::from_reconstruction(room()));
+    r.set_holograms(&room_holograms());
+    for (k, tag) in [(small(), "cpu_hybrid_320"), (full(), "cpu_hybrid_640")] {
+        let cams = room_views(k);
+        let live: Vec<Vec<f32>> =
+            cams.iter().enumerate().map(|(i, c)| room_live_depth(c, true, 5000 + i as u64)).collect();
+        let views: Vec<ViewInput> =
+            cams.iter().zip(&live).map(|(&c, l)| ViewInput { camera: c, live_depth: Some(l), colour: None }).collect();
+        let outs = r.render(&views, &RenderSettings::default()).expect("render");
+        let m = measure(&outs, &cams, &ShapeScene::room(), tag);
+        eprintln!("{tag}");
+        check_room(&m);
+    }
+}
+
+/// Mesh-only occlusion at 640×480: the visibility target holds (0.9916), the edge target
+/// does not (0.917; see [`ROOM_MESH_ONLY_640_EDGE_FLOOR`]). Three quarters of the bad
+/// edge pixels are in the two cabinet views (0.63/0.65 within 2 px), where the scan sees
+/// the cabinet top (y = 1.2 m, exactly on a voxel-centre plane at 2 cm) only at 10–15°
+/// grazing: the projective band of ±4 voxels along z is then less than a voxel deep along
+/// the normal, the voxels below the plane are (almost) never observed, the voxels on it
+/// hold ≈ 0 of either sign, and the top is meshed with holes near its back edge (a fusion
+/// matter; shift the grid by half a voxel and those views reach 1.00). The rest are
+/// silhouettes about a centimetre off. Over eight sub-voxel grid shifts (example
+/// `room_edge_sweep`) mesh-only 640×480 gives 0.903–0.993, 320×240 0.954–1.000.
+#[test]
+fn room_mesh_only_occlusion_at_640_cpu() {
+    let mut r = CpuRenderer::new();
+    r.set_occluders(&Occluder::from_reconstruction(room()));
+    r.set_holograms(&room_holograms());
+    let cams = room_views(full());
+    let views: Vec<ViewInput> = cams.iter().map(|&c| ViewInput::new(c)).collect();
+    let outs = r.render(&views, &RenderSettings { hybrid_tolerance_m: None, ..Default::default() }).expect("render");
+    let m = measure(&outs, &cams, &ShapeScene::room(), "cpu_mesh_640");
+    check_room_with(&m, ROOM_MESH_ONLY_640_EDGE_FLOOR);
+}
+
+/// The room's walls and boxes as exact triangle meshes (the sphere, cylinder and bumps
+/// are left out: they cannot be tessellated exactly).
+fn exact_box_room() -> (ShapeScene, Vec<Occluder>) {
+    let room = ShapeScene::room();
+    let mut shapes = Vec::new();
+    let mut occ = Vec::new();
+    for s in room.shapes {
+        match s {
+            Shape::Room { min, max } => {
+                occ.push(Occluder::whole(Hologram::box_yaw((min + max) * 0.5, (max - min) * 0.5, 0.0, Vec3::ONE).mesh));
+            }
+            Shape::Box { center, half, yaw } => {
+                occ.push(Occluder::whole(Hologram::box_yaw(center, half, yaw, Vec3::ONE).mesh))
+            }
+            _ => continue,
+        }
+        shapes.push(s);
+    }
+    (ShapeScene { shapes }, occ)
+}
+
+/// With the true geometry as the occluder mesh, occlusion must come out exact: this pins
+/// the conventions the metric depends on (rasteriser pixel centres and fill rule, the
+/// strict depth test, the ground-truth ray cast at the same pixel centres, the edge
+/// definition) — a half-pixel offset or a depth bias anywhere would show here.
+#[test]
+fn exact_room_mesh_gives_exact_occlusion() {
+    let (scene, occ) = exact_box_room();
+    let mut r = CpuRenderer::new();
+    r.set_occluders(&occ);
+    r.set_holograms(&room_holograms());
+    let cams = room_views(full());
+    let views: Vec<ViewInput> = cams.iter().map(|&c| ViewInput::new(c)).collect();
+    let outs = r.render(&views, &RenderSettings { hybrid_tolerance_m: None, ..Default::default() }).expect("render");
+    let m = measure(&outs, &cams, &scene, "cpu_exact_640");
+    assert!(m.hologram_pixels > 10_000 && m.edges.truth_edge_pixels > 200, "{m:?}");
+    assert!(m.visibility_correct >= EXACT_MESH_VISIBILITY_CORRECT, "{m:?}");
+    assert!(m.edges.within_2px == 1.0 && m.edges.p99_px <= 1.0, "{:?}", m.edges);
 }
 
 #[test]

@@ -160,6 +160,7 @@ class EngineConfig(TypedDict):
     budget_margin: float
     slice_fusion: bool
     fusion_share: float
+    fail_over_to_cpu: bool
     lod: bool
     lod_distances: Tuple[float, float]
     lod_leave_factor: float
@@ -201,6 +202,8 @@ class TickReport(TypedDict):
     frames_failed: int
     bricks_fused: int  # bricks integrated in slices of a time-sliced frame
     frame_in_progress: bool  # a frame is partly fused and continues next tick
+    failed_over: bool  # the backend faulted and the engine moved to the CPU backend
+    sectors_lost: int  # sectors lost in that move (only copy was on a lost device)
     sectors_meshed: int
     bricks_meshed: int
     triangles_meshed: int
@@ -228,6 +231,8 @@ class EngineTotals(TypedDict):
     restored_verified: int
     spilled: int
     sectors_meshed: int
+    fail_overs: int
+    sectors_lost: int
 
 class SaveReport(TypedDict):
     sectors: int
@@ -279,6 +284,7 @@ class Engine:
         budget_margin: float = 0.05,
         slice_fusion: bool = True,
         fusion_share: float = 0.7,
+        fail_over_to_cpu: bool = True,
         lod: bool = False,
         lod_distances: Tuple[float, float] = (3.0, 6.0),
         lod_leave_factor: float = 0.9,
@@ -317,6 +323,7 @@ class Engine:
         budget_margin: float = 0.05,
         slice_fusion: bool = True,
         fusion_share: float = 0.7,
+        fail_over_to_cpu: bool = True,
         lod: bool = False,
         lod_distances: Tuple[float, float] = (3.0, 6.0),
         lod_leave_factor: float = 0.9,
