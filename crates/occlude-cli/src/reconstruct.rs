@@ -5,7 +5,7 @@ use anyhow::{bail, Context, Result};
 use clap::Args;
 use occlude_core::{export, FusionConfig, MapConfig, Weighting};
 use occlude_sim::datasets::{Dataset, DatasetFormat};
-use occlude_sim::eval::{evaluate, Coverage, MeshScene};
+use occlude_sim::eval::{evaluate, ghost_area_against, Coverage, MeshScene};
 use occlude_sim::mesh_io::TriMesh;
 use std::path::{Path, PathBuf};
 
@@ -99,6 +99,8 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
         gt_path.as_ref().map(|p| format!(", ground truth {}", p.display())).unwrap_or_default()
     );
     let pb = progress(indices.len() as u64, "fusing");
+    let ghost_dist = occlude_sim::dynamic::GHOST_DIST_VOXELS * a.voxel_size;
+    let mut ghosts: Vec<(usize, f64)> = Vec::new();
     let mut metres = Vec::new();
     for (n, &i) in indices.iter().enumerate() {
         let frame = ds.load_frame(i)?;
@@ -116,6 +118,9 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
         }
         if a.mesh_every > 0 && (n + 1) % a.mesh_every == 0 {
             recon.update_mesh()?;
+            if let Some(s) = &gt {
+                ghosts.push((n + 1, ghost_area_against(&recon.mesh()?, s, ghost_dist)));
+            }
         }
         pb.inc(1);
     }
@@ -124,6 +129,8 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
     let mesh = recon.mesh()?;
     let metrics = gt.as_ref().zip(coverage.as_ref()).map(|(s, c)| evaluate(&mesh, s, c, a.voxel_size));
     let mut report = RunReport::new("reconstruct", &recon, &mesh, metrics);
+    report.ghost_area_m2 = gt.as_ref().map(|s| ghost_area_against(&mesh, s, ghost_dist));
+    report.ghost_area_per_update_m2 = ghosts;
     export::save(&mesh, &a.out)?;
     report.mesh_file = Some(a.out.display().to_string());
     report.print_table();

@@ -43,6 +43,13 @@ pub struct RunReport {
     pub fscore: Option<f64>,
     #[serde(skip_serializing_if = "Option::is_none")]
     pub threshold_m: Option<f64>,
+    /// Mesh area farther than 2 voxels from every ground-truth surface (the ghost metric),
+    /// at the end; needs a ground-truth mesh.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub ghost_area_m2: Option<f64>,
+    /// The same after every mesh update (`--mesh-every`): (frames fused, m²).
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub ghost_area_per_update_m2: Vec<(usize, f64)>,
     pub mesh_file: Option<String>,
 }
 
@@ -82,6 +89,8 @@ impl RunReport {
             precision: metrics.map(|m| m.precision),
             fscore: metrics.map(|m| m.fscore),
             threshold_m: metrics.map(|m| m.threshold_m),
+            ghost_area_m2: None,
+            ghost_area_per_update_m2: Vec::new(),
             mesh_file: None,
         }
     }
@@ -126,6 +135,9 @@ impl RunReport {
             (self.accuracy_mean_m, self.accuracy_p90_m, self.completeness, self.fscore, self.threshold_m)
         {
             row("accuracy mean / p90", format!("{:.2} mm / {:.2} mm", a * 1e3, p90 * 1e3));
+            if let Some(g) = self.ghost_area_m2 {
+                row("ghost area (> 2 voxels)", format!("{g:.4} m²"));
+            }
             row(
                 "completeness / F-score",
                 format!("{:.1} % / {:.1} % (threshold {:.0} mm)", c * 100.0, f * 100.0, t * 1e3),

@@ -110,3 +110,34 @@ fn demo_building_through_the_engine_reports_budgets_and_latency() {
     assert!(r["memory_bytes"]["disk_bytes"].is_number() && r["memory_bytes"]["device_bytes"].is_number());
     assert!(r["triangles"].as_u64().unwrap() > 0);
 }
+
+#[test]
+fn reconstruct_with_a_ground_truth_mesh_reports_ghost_area_per_update() {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/replica-office0");
+    if !data.is_dir() {
+        eprintln!("skipping: ../shared/data missing");
+        return;
+    }
+    let out = tmp("ghosts");
+    std::fs::create_dir_all(&out).unwrap();
+    let st = occlude()
+        .args(["reconstruct", "--format", "replica", "--voxel-size", "0.04", "--frames", "4", "--mesh-every", "2"])
+        .arg("--input")
+        .arg(&data)
+        .arg("--out")
+        .arg(out.join("r.ply"))
+        .arg("--report")
+        .arg(out.join("r.json"))
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("r.json")).unwrap()).unwrap();
+    let ghost = r["ghost_area_m2"].as_f64().unwrap();
+    let area = r["surface_area_m2"].as_f64().unwrap();
+    // A static, noise-free scene: spurious surface is a small share of the mesh.
+    assert!(ghost >= 0.0 && ghost < 0.05 * area, "ghost {ghost} m² of {area} m²");
+    let per = r["ghost_area_per_update_m2"].as_array().unwrap();
+    assert_eq!(per.len(), 2, "one value per mesh update");
+    assert_eq!(per[1][0], 4);
+    assert!((per[1][1].as_f64().unwrap() - ghost).abs() < 1e-9, "the last update is the final mesh");
+}

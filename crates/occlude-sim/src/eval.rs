@@ -120,6 +120,25 @@ pub fn evaluate(mesh: &Mesh, scene: &dyn Scene, coverage: &Coverage, threshold_m
     }
 }
 
+/// Ghost area against any ground-truth scene: the area of mesh triangles whose centroid
+/// is farther than `max_dist_m` from every truth surface (the dynamic worlds' metric,
+/// [`crate::dynamic::ghost_area_m2`], for scenes given as meshes, e.g. datasets with a
+/// ground-truth mesh). On a static dataset it measures spurious surfaces: sensor
+/// artefacts and anything that moved while it was recorded.
+pub fn ghost_area_against(mesh: &Mesh, scene: &dyn Scene, max_dist_m: f32) -> f64 {
+    mesh.indices
+        .par_chunks_exact(3)
+        .map(|t| {
+            let [a, b, c] = [t[0], t[1], t[2]].map(|i| mesh.positions[i as usize]);
+            if scene.distance((a + b + c) / 3.0) > max_dist_m {
+                0.5 * (b - a).cross(c - a).length() as f64
+            } else {
+                0.0
+            }
+        })
+        .sum()
+}
+
 /// A triangle-mesh world (e.g. the Replica office or the Stanford bunny).
 #[derive(Debug)]
 pub struct MeshScene {
