@@ -62,14 +62,14 @@ fuzz_target!(|data: &[u8]| {
     }
     if let Ok(ds) = Dataset::open(format, &dir) {
         assert!(!ds.is_empty());
-        // Decode the first frame, unless a list file points outside the folder (a TUM
-        // list may name any path; reading e.g. /dev/zero is the caller's business).
-        let cdir = dir.canonicalize().unwrap_or_else(|_| dir.clone());
-        let inside = ds.frames[0].depth_path.canonicalize().is_ok_and(|p| p.starts_with(&cdir));
-        if inside {
-            if let Ok(f) = ds.load_frame(0) {
-                assert!(f.validate().is_ok());
-            }
+        // List files may only name files inside the folder (absolute names and `..` are
+        // refused at open), so the first frame is decoded whatever the lists say.
+        for f in &ds.frames {
+            assert!(f.depth_path.starts_with(&dir), "{} escapes", f.depth_path.display());
+            assert!(!f.depth_path.components().any(|c| c == std::path::Component::ParentDir));
+        }
+        if let Ok(f) = ds.load_frame(0) {
+            assert!(f.validate().is_ok());
         }
     }
 });

@@ -1,6 +1,8 @@
 //! Occlude's network viewer back end: sector mesh events streamed to browsers.
 //!
 //! - [`protocol`]: the versioned little-endian binary messages (`PROTOCOL.md`).
+//! - [`inbound`]: everything parsed from the network (request head, routing, client
+//!   messages), as pure functions; fuzzed by `fuzz/fuzz_targets/viewer_*.rs`.
 //! - [`hub`]: the latest version of every sector and camera, shared by all clients,
 //!   so a (re)connecting client gets a full snapshot and then live deltas.
 //! - [`server`]: HTTP (the page) and WebSocket (`/ws`) on std::net threads, loopback by
@@ -8,6 +10,7 @@
 //! - [`live`]: the built-in room walk-through run through the engine as a source.
 
 pub mod hub;
+pub mod inbound;
 pub mod live;
 pub mod protocol;
 pub mod server;

@@ -10,10 +10,13 @@
 //! whose host is not the `Host` header) are refused unless they carry the token in the
 //! URL, so another site open in the browser cannot read the map; without a token the
 //! `Host` must be a loopback name (no DNS rebinding). Incoming messages over
-//! [`MAX_CLIENT_MESSAGE`] close the connection (1009); request heads over 8 KiB get 431.
+//! [`MAX_CLIENT_MESSAGE`](protocol::MAX_CLIENT_MESSAGE) close the connection (1009);
+//! request heads over 8 KiB get 431. Everything parsed from the network (request head,
+//! routing, client messages) is in [`crate::inbound`], as pure functions.
 
 use crate::hub::{Batch, Hub};
-use crate::protocol::{self, Message, MAX_CLIENT_MESSAGE};
+use crate::inbound::{self, token_eq, CloseReason, Route};
+use crate::protocol::{self, Message};
 use std::collections::HashMap;
 use std::io::{self, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
@@ -24,13 +27,12 @@ use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 use tungstenite::handshake::server::{Request, Response};
 use tungstenite::protocol::frame::coding::CloseCode;
-use tungstenite::protocol::{CloseFrame, WebSocketConfig};
+use tungstenite::protocol::CloseFrame;
 use tungstenite::WebSocket;
 
 /// How long a client without a URL token has to send `Auth`.
 pub const AUTH_TIMEOUT: Duration = Duration::from_secs(5);
-/// Largest HTTP request head read, bytes.
-pub const MAX_REQUEST_HEAD: usize = 8 * 1024;
+pub use crate::inbound::MAX_REQUEST_HEAD;
 /// Most simultaneous connections; more get 503.
 pub const MAX_CONNECTIONS: usize = 64;
 
@@ -264,25 +266,6 @@ fn respond(stream: &mut TcpStream, status: &str, ctype: &str, body: &[u8], head_
     stream.flush()
 }
 
-/// Constant-time token comparison.
-fn token_eq(a: &str, b: &str) -> bool {
-    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
-}
-
-/// `127.x.x.x[:port]`, `localhost[:port]` or `[::1][:port]`.
-fn is_loopback_host(host: &str) -> bool {
-    let name = if let Some(rest) = host.strip_prefix('[') {
-        rest.split(']').next().unwrap_or("")
-    } else {
-        host.rsplit_once(':').map_or(host, |(h, _)| h)
-    };
-    name.eq_ignore_ascii_case("localhost") || name.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_loopback())
-}
-
-fn query_param<'a>(query: &'a str, name: &str) -> Option<&'a str> {
-    query.split('&').find_map(|kv| kv.strip_prefix(name).and_then(|r| r.strip_prefix('=')))
-}
-
 fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool) -> io::Result<()> {
     stream.set_nonblocking(false)?;
     stream.set_read_timeout(Some(Duration::from_secs(10)))?;
@@ -292,8 +275,8 @@ fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool) -> io::Resu
     let mut head = Vec::with_capacity(1024);
     let mut buf = [0u8; 2048];
     let end = loop {
-        if let Some(i) = head.windows(4).position(|w| w == b"\r\n\r\n") {
-            break i + 4;
+        if let Some(end) = inbound::request_head_end(&head) {
+            break end;
         }
         if head.len() > MAX_REQUEST_HEAD {
             return respond(
@@ -310,60 +293,39 @@ fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool) -> io::Resu
         }
         head.extend_from_slice(&buf[..n]);
     };
-    let text = String::from_utf8_lossy(&head[..end]).into_owned();
-    let mut lines = text.split("\r\n");
-    let mut parts = lines.next().unwrap_or("").split(' ');
-    let (method, target) = (parts.next().unwrap_or(""), parts.next().unwrap_or(""));
-    let headers: Vec<(String, String)> = lines
-        .filter_map(|l| l.split_once(':'))
-        .map(|(k, v)| (k.trim().to_ascii_lowercase(), v.trim().to_owned()))
-        .collect();
-    let header = |name: &str| headers.iter().find(|(k, _)| k == name).map(|(_, v)| v.as_str());
-    let (path, query) = target.split_once('?').unwrap_or((target, ""));
-    if method != "GET" && method != "HEAD" {
-        return respond(&mut stream, "405 Method Not Allowed", "text/plain", b"GET only\n", false);
-    }
-    let head_only = method == "HEAD";
-    let upgrade = header("upgrade").is_some_and(|v| v.eq_ignore_ascii_case("websocket"));
-    if path != "/ws" {
-        return match shared.files.get(path) {
-            Some((body, ctype)) => respond(&mut stream, "200 OK", ctype, body, head_only),
-            None => respond(&mut stream, "404 Not Found", "text/plain", b"not found\n", head_only),
-        };
-    }
-    if !upgrade {
-        return respond(&mut stream, "426 Upgrade Required", "text/plain", b"WebSocket endpoint\n", false);
-    }
-    let url_token = query_param(query, "token");
-    let url_token_ok = match (&shared.token, url_token) {
-        (Some(t), Some(given)) => token_eq(t, given),
-        _ => false,
-    };
-    // DNS rebinding: without a token, only loopback host names may reach the stream.
-    if shared.token.is_none() && !header("host").is_some_and(is_loopback_host) {
-        return respond(&mut stream, "403 Forbidden", "text/plain", b"Host must be a loopback name\n", false);
-    }
-    if let (Some(origin), Some(host)) = (header("origin"), header("host")) {
-        let origin_host = origin.split_once("://").map(|(_, h)| h).unwrap_or(origin);
-        if !origin_host.eq_ignore_ascii_case(host) && !url_token_ok {
-            return respond(&mut stream, "403 Forbidden", "text/plain", b"cross-origin WebSocket refused\n", false);
+    let request = inbound::parse_request_head(&head[..end]);
+    let url_token = match inbound::route(&request, shared.token.as_deref()) {
+        Route::MethodNotAllowed => {
+            return respond(&mut stream, "405 Method Not Allowed", "text/plain", b"GET only\n", false)
         }
-    }
+        Route::Page { path, head_only } => {
+            return match shared.files.get(&path) {
+                Some((body, ctype)) => respond(&mut stream, "200 OK", ctype, body, head_only),
+                None => respond(&mut stream, "404 Not Found", "text/plain", b"not found\n", head_only),
+            }
+        }
+        Route::UpgradeRequired => {
+            return respond(&mut stream, "426 Upgrade Required", "text/plain", b"WebSocket endpoint\n", false)
+        }
+        Route::HostNotLoopback => {
+            return respond(&mut stream, "403 Forbidden", "text/plain", b"Host must be a loopback name\n", false)
+        }
+        Route::CrossOrigin => {
+            return respond(&mut stream, "403 Forbidden", "text/plain", b"cross-origin WebSocket refused\n", false)
+        }
+        Route::WebSocket { url_token } => url_token,
+    };
     if shared.active.fetch_add(1, Ordering::Relaxed) >= MAX_CONNECTIONS {
         shared.active.fetch_sub(1, Ordering::Relaxed);
         return respond(&mut stream, "503 Service Unavailable", "text/plain", b"too many connections\n", false);
     }
     let _guard = ActiveGuard(&shared.active);
-    let config = WebSocketConfig {
-        max_message_size: Some(MAX_CLIENT_MESSAGE),
-        max_frame_size: Some(MAX_CLIENT_MESSAGE),
-        ..Default::default()
-    };
+    let config = inbound::client_ws_config();
     let replay = Replay { prefix: head, pos: 0, inner: stream.try_clone()? };
     let ws = tungstenite::accept_hdr_with_config(replay, |_: &Request, r: Response| Ok(r), Some(config))
         .map_err(|e| io::Error::other(format!("handshake: {e}")))?;
     let mut client = Client { ws, stream };
-    let result = client.run(shared, url_token, stop);
+    let result = client.run(shared, url_token.as_deref(), stop);
     if let Err(reason) = &result {
         client.close(reason.0, &reason.1);
     }
@@ -374,8 +336,6 @@ struct Client {
     ws: WebSocket<Replay>,
     stream: TcpStream,
 }
-
-type CloseReason = (CloseCode, String);
 
 fn io_close(e: impl std::fmt::Display) -> CloseReason {
     (CloseCode::Away, format!("{e}"))
@@ -413,25 +373,7 @@ impl Client {
     /// Read what the client sent within `wait`. Ok(Some(msg)) for a protocol message.
     fn poll(&mut self, wait: Duration) -> Result<Option<Message>, CloseReason> {
         self.stream.set_read_timeout(Some(wait.max(Duration::from_millis(1)))).map_err(io_close)?;
-        match self.ws.read() {
-            Ok(tungstenite::Message::Binary(b)) => match protocol::decode(&b, MAX_CLIENT_MESSAGE) {
-                Ok(m) => Ok(Some(m)),
-                Err(e) => Err((CloseCode::Protocol, format!("bad message: {e}"))),
-            },
-            Ok(tungstenite::Message::Text(_)) => {
-                Err((CloseCode::Unsupported, "text messages are not part of the protocol".into()))
-            }
-            Ok(_) => Ok(None),
-            Err(tungstenite::Error::Io(e))
-                if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut) =>
-            {
-                Ok(None)
-            }
-            Err(tungstenite::Error::Capacity(e)) => {
-                Err((CloseCode::Size, format!("message over {MAX_CLIENT_MESSAGE} bytes: {e}")))
-            }
-            Err(e) => Err(io_close(e)),
-        }
+        inbound::client_input(self.ws.read())
     }
 
     fn run(&mut self, shared: &Shared, url_token: Option<&str>, stop: &AtomicBool) -> Result<(), CloseReason> {
@@ -506,20 +448,5 @@ mod tests {
         assert!(ok.validate().is_ok());
         let v6 = ServerConfig { bind: "[::1]:0".parse().unwrap(), ..ok };
         assert!(v6.validate().is_ok());
-    }
-
-    #[test]
-    fn query_and_token_helpers() {
-        assert_eq!(query_param("a=1&token=xy", "token"), Some("xy"));
-        assert_eq!(query_param("tokens=1", "token"), None);
-        assert!(token_eq("abc", "abc"));
-        assert!(!token_eq("abc", "abd"));
-        assert!(!token_eq("abc", "abcd"));
-        for h in ["127.0.0.1:8765", "localhost:1", "[::1]:9", "127.1.2.3", "LOCALHOST"] {
-            assert!(is_loopback_host(h), "{h}");
-        }
-        for h in ["evil.example:8765", "10.0.0.1:80", "[fe80::1]:1", "localhost.evil.example"] {
-            assert!(!is_loopback_host(h), "{h}");
-        }
     }
 }

@@ -33,6 +33,17 @@
 //!
 //! Every malformed file gives a [`DatasetError`] naming the file, and the 1-based line for
 //! text files; a dataset with no usable frame is an error too.
+//!
+//! **Confinement.** A dataset is read from inside its folder only. File names taken from a
+//! list file (TUM `associations.txt`, `depth.txt`) must be relative and free of `..`;
+//! every file a reader opens (metadata, lists, poses, depth images) and every colour path
+//! it reports must resolve, symbolic links followed, inside the dataset folder (the folder
+//! itself may be a link; link the whole folder rather than parts of it). Violations are
+//! [`DatasetError::OutsideDataset`] naming the list file and line, or the file. Only
+//! regular files are read, text files up to [`MAX_TEXT_FILE_BYTES`] and images up to
+//! [`MAX_DEPTH_PNG_FILE_BYTES`], so no name can make a reader consume a device such as
+//! `/dev/zero`, block on a FIFO or exhaust memory. The one designed exception: a Replica
+//! scene folder opened directly may take `cam_params.json` from its parent.
 
 use occlude_core::{DepthData, DepthFrame, Intrinsics, Pose};
 use std::fmt;
@@ -48,6 +59,14 @@ pub const TUM_DEFAULT_INTRINSICS: Intrinsics =
 
 /// Largest depth image [`read_depth_png`] decodes, pixels (8192 × 8192).
 pub const MAX_DEPTH_PNG_PIXELS: u64 = 1 << 26;
+
+/// Largest depth PNG file [`read_depth_png`] reads, bytes (twice the raw size of the
+/// largest image it decodes).
+pub const MAX_DEPTH_PNG_FILE_BYTES: u64 = 4 * MAX_DEPTH_PNG_PIXELS;
+
+/// Largest text or JSON file (intrinsics, poses, trajectories, file lists) a reader reads,
+/// bytes.
+pub const MAX_TEXT_FILE_BYTES: u64 = 256 << 20;
 
 /// Frame rate assumed for datasets without timestamps (7-Scenes, Replica, ICL-NUIM).
 const NOMINAL_FPS: f64 = 30.0;
@@ -79,6 +98,17 @@ pub enum DatasetError {
         /// 1-based line number.
         line: usize,
         /// What was wrong.
+        message: String,
+    },
+    /// A file name in a list file, or a file the dataset refers to, that leads outside the
+    /// dataset folder (absolute, `..`, or a symbolic link pointing out).
+    #[error("{}{}: {message}", path.display(), line.map(|l| format!(" line {l}")).unwrap_or_default())]
+    OutsideDataset {
+        /// The list file naming it, or the file itself.
+        path: PathBuf,
+        /// 1-based line of the list file, when the name came from one.
+        line: Option<usize>,
+        /// What leads out, and where to.
         message: String,
     },
     /// A file that is malformed as a whole (JSON, PNG, wrong image size, ...).
@@ -193,11 +223,12 @@ impl Dataset {
     /// Parse a dataset's metadata (see the module docs for the layouts).
     pub fn open(format: DatasetFormat, dir: &Path) -> Result<Dataset> {
         require_dir(dir, "dataset directory")?;
+        let root = Root::new(dir)?;
         let ds = match format {
-            DatasetFormat::SevenScenes => open_7scenes(dir)?,
-            DatasetFormat::Replica => open_replica(dir)?,
-            DatasetFormat::Icl => open_icl(dir)?,
-            DatasetFormat::Tum => open_tum(dir)?,
+            DatasetFormat::SevenScenes => open_7scenes(&root)?,
+            DatasetFormat::Replica => open_replica(&root)?,
+            DatasetFormat::Icl => open_icl(&root)?,
+            DatasetFormat::Tum => open_tum(&root)?,
         };
         if ds.frames.is_empty() {
             return Err(DatasetError::NoFrames {
@@ -221,6 +252,8 @@ impl Dataset {
     /// Decode frame `i` (position in `frames`) into a depth frame with camera id 0.
     pub fn load_frame(&self, i: usize) -> Result<DepthFrame> {
         let f = self.frames.get(i).ok_or(DatasetError::FrameOutOfRange { index: i, count: self.frames.len() })?;
+        // Checked again here: links may have changed since `open`.
+        Root::new(&self.root)?.check(&f.depth_path)?;
         let (w, h, data) = read_depth_png(&f.depth_path)?;
         if (w, h) != (self.intrinsics.width, self.intrinsics.height) {
             return Err(DatasetError::Invalid {
@@ -241,9 +274,10 @@ impl Dataset {
     }
 }
 
-/// Read a 16-bit single-channel PNG: `(width, height, row-major samples)`.
+/// Read a 16-bit single-channel PNG: `(width, height, row-major samples)`. Only a
+/// regular file of at most [`MAX_DEPTH_PNG_FILE_BYTES`] is read.
 pub fn read_depth_png(path: &Path) -> Result<(u32, u32, Vec<u16>)> {
-    let bytes = std::fs::read(path).map_err(|e| io_error(path, e, "depth image"))?;
+    let bytes = read_regular_file(path, "depth image", MAX_DEPTH_PNG_FILE_BYTES)?;
     read_depth_png_bytes(&bytes, path)
 }
 
@@ -300,8 +334,9 @@ pub fn write_depth_png(path: &Path, width: u32, height: u32, data: &[u16]) -> Re
 /// them, with the camera intrinsics: for rendering synthetic views of the mesh.
 pub fn replica_poses(dir: &Path) -> Result<(Intrinsics, Vec<Pose>)> {
     require_dir(dir, "dataset directory")?;
-    let (intrinsics, _, scene) = replica_layout(dir)?;
-    let poses = read_pose_per_line(&scene.join("traj.txt"))?;
+    let root = Root::new(dir)?;
+    let (intrinsics, _, scene) = replica_layout(&root)?;
+    let poses = read_pose_per_line(&root, &scene.join("traj.txt"))?;
     Ok((intrinsics, poses))
 }
 
@@ -324,14 +359,106 @@ fn require_dir(dir: &Path, what: &'static str) -> Result<()> {
     }
 }
 
+/// Read a whole file that must be a regular file (symbolic links followed) of at most
+/// `max` bytes: devices, FIFOs and sockets are refused before they are opened.
+fn read_regular_file(path: &Path, what: &'static str, max: u64) -> Result<Vec<u8>> {
+    use std::io::Read;
+    let invalid = |message: String| DatasetError::Invalid { path: path.to_path_buf(), message };
+    let meta = std::fs::metadata(path).map_err(|e| io_error(path, e, what))?;
+    if !meta.is_file() {
+        return Err(invalid(format!("{what} is not a regular file")));
+    }
+    let file = std::fs::File::open(path).map_err(|e| io_error(path, e, what))?;
+    // The file may have been swapped since the check; read at most `max + 1` bytes anyway.
+    let mut bytes = Vec::with_capacity(meta.len().min(max) as usize);
+    file.take(max + 1).read_to_end(&mut bytes).map_err(|e| io_error(path, e, what))?;
+    if bytes.len() as u64 > max {
+        return Err(invalid(format!("{what} is larger than {max} bytes")));
+    }
+    Ok(bytes)
+}
+
+/// The dataset folder with every symbolic link resolved: what its files must stay inside.
+#[derive(Debug)]
+struct Root {
+    dir: PathBuf,
+    canonical: PathBuf,
+}
+
+impl Root {
+    fn new(dir: &Path) -> Result<Root> {
+        let canonical = dir.canonicalize().map_err(|e| io_error(dir, e, "dataset directory"))?;
+        Ok(Root { dir: dir.to_path_buf(), canonical })
+    }
+
+    /// `path` (a path under the dataset folder), symbolic links resolved, stays inside the
+    /// folder. For a path that does not exist (yet), its deepest existing ancestor must.
+    fn check(&self, path: &Path) -> Result<()> {
+        self.resolve(path).map_err(|message| DatasetError::OutsideDataset {
+            path: path.to_path_buf(),
+            line: None,
+            message,
+        })
+    }
+
+    fn resolve(&self, path: &Path) -> std::result::Result<(), String> {
+        let mut p = path;
+        loop {
+            if let Ok(c) = p.canonicalize() {
+                return if c.starts_with(&self.canonical) {
+                    Ok(())
+                } else {
+                    Err(format!(
+                        "resolves to {} (through a symbolic link), outside the dataset folder {}",
+                        c.display(),
+                        self.canonical.display()
+                    ))
+                };
+            }
+            match p.parent() {
+                Some(q) if !q.as_os_str().is_empty() => p = q,
+                _ => return Ok(()),
+            }
+        }
+    }
+
+    /// A file name read from line `line` of the list file `list`: relative, without `..`,
+    /// and resolving inside the folder. Returns the joined path.
+    fn list_entry(&self, list: &Path, line: usize, name: &str) -> Result<PathBuf> {
+        use std::path::Component;
+        let outside =
+            |message: String| DatasetError::OutsideDataset { path: list.to_path_buf(), line: Some(line), message };
+        let rel = Path::new(name);
+        if rel.has_root() || rel.components().any(|c| matches!(c, Component::Prefix(_) | Component::RootDir)) {
+            return Err(outside(format!(
+                "file name {name:?} is absolute; list files may only name files inside the dataset folder"
+            )));
+        }
+        if rel.components().any(|c| c == Component::ParentDir) {
+            return Err(outside(format!(
+                "file name {name:?} contains \"..\"; list files may only name files inside the dataset folder"
+            )));
+        }
+        let path = self.dir.join(rel);
+        self.resolve(&path).map_err(|m| outside(format!("file name {name:?} {m}")))?;
+        Ok(path)
+    }
+
+    /// Read a text file of the dataset (inside the folder, regular, bounded).
+    fn read_text(&self, path: &Path, what: &'static str) -> Result<String> {
+        self.check(path)?;
+        read_text(path, what)
+    }
+}
+
 fn read_text(path: &Path, what: &'static str) -> Result<String> {
-    let bytes = std::fs::read(path).map_err(|e| io_error(path, e, what))?;
+    let bytes = read_regular_file(path, what, MAX_TEXT_FILE_BYTES)?;
     String::from_utf8(bytes)
         .map_err(|_| DatasetError::Invalid { path: path.to_path_buf(), message: "not UTF-8 text".into() })
 }
 
-fn read_json(path: &Path, what: &'static str) -> Result<serde_json::Value> {
-    let text = read_text(path, what)?;
+fn read_json(root: &Root, path: &Path, what: &'static str) -> Result<serde_json::Value> {
+    let text = root.read_text(path, what)?;
     serde_json::from_str(&text).map_err(|e| DatasetError::Parse {
         path: path.to_path_buf(),
         line: e.line().max(1),
@@ -365,8 +492,8 @@ fn pose_from_row_major(path: &Path, line_no: usize, m: &[f64; 16]) -> Result<Pos
 }
 
 /// A whole file holding one 4×4 row-major matrix (whitespace/newline separated).
-fn read_matrix_file<const N: usize>(path: &Path, what: &'static str) -> Result<([f64; N], usize)> {
-    let text = read_text(path, what)?;
+fn read_matrix_file<const N: usize>(root: &Root, path: &Path, what: &'static str) -> Result<([f64; N], usize)> {
+    let text = root.read_text(path, what)?;
     let mut vals = Vec::with_capacity(N);
     let mut first_line = 0;
     let mut last_line = 1;
@@ -393,13 +520,17 @@ fn intrinsics_checked(path: &Path, k: Intrinsics) -> Result<Intrinsics> {
     Ok(k)
 }
 
-fn first_existing(candidates: &[PathBuf]) -> Option<PathBuf> {
-    candidates.iter().find(|p| p.is_file()).cloned()
+/// The first candidate that is a file, checked to resolve inside the dataset folder.
+fn first_existing(root: &Root, candidates: &[PathBuf]) -> Result<Option<PathBuf>> {
+    match candidates.iter().find(|p| p.is_file()) {
+        Some(p) => root.check(p).map(|()| Some(p.clone())),
+        None => Ok(None),
+    }
 }
 
 /// One pose per line, 16 numbers row-major (Replica `traj.txt`).
-fn read_pose_per_line(path: &Path) -> Result<Vec<Pose>> {
-    let text = read_text(path, "trajectory file")?;
+fn read_pose_per_line(root: &Root, path: &Path) -> Result<Vec<Pose>> {
+    let text = root.read_text(path, "trajectory file")?;
     content_lines(&text)
         .map(|(line_no, line)| {
             let m = parse_exact::<16>(path, line_no, line)?;
@@ -429,9 +560,10 @@ fn json_size(path: &Path, obj: &serde_json::Value, key: &str) -> Result<u32> {
 // ---------------------------------------------------------------------------------------
 // 7-Scenes
 
-fn open_7scenes(dir: &Path) -> Result<Dataset> {
+fn open_7scenes(root: &Root) -> Result<Dataset> {
+    let dir = root.dir.as_path();
     let k_path = dir.join("camera-intrinsics.txt");
-    let (k, _) = read_matrix_file::<9>(&k_path, "camera intrinsics file")?;
+    let (k, _) = read_matrix_file::<9>(root, &k_path, "camera intrinsics file")?;
     let intrinsics = intrinsics_checked(
         &k_path,
         Intrinsics { width: 640, height: 480, fx: k[0] as f32, fy: k[4] as f32, cx: k[2] as f32, cy: k[5] as f32 },
@@ -453,15 +585,17 @@ fn open_7scenes(dir: &Path) -> Result<Dataset> {
     let mut frames = Vec::with_capacity(indices.len());
     for (index, num) in indices {
         let pose_path = dir.join(format!("frame-{num}.pose.txt"));
-        let (m, first_line) = read_matrix_file::<16>(&pose_path, "pose file")?;
+        let (m, first_line) = read_matrix_file::<16>(root, &pose_path, "pose file")?;
         let world_from_camera = pose_from_row_major(&pose_path, first_line, &m)?;
+        let depth_path = dir.join(format!("frame-{num}.depth.png"));
+        root.check(&depth_path)?;
         frames.push(FrameRef {
             index,
-            depth_path: dir.join(format!("frame-{num}.depth.png")),
-            color_path: first_existing(&[
-                dir.join(format!("frame-{num}.color.png")),
-                dir.join(format!("frame-{num}.color.jpg")),
-            ]),
+            depth_path,
+            color_path: first_existing(
+                root,
+                &[dir.join(format!("frame-{num}.color.png")), dir.join(format!("frame-{num}.color.jpg"))],
+            )?,
             world_from_camera,
             timestamp_s: index as f64 / NOMINAL_FPS,
         });
@@ -479,7 +613,8 @@ fn open_7scenes(dir: &Path) -> Result<Dataset> {
 // Replica (NICE-SLAM)
 
 /// `(intrinsics, depth scale in metres per unit, scene folder)`.
-fn replica_layout(dir: &Path) -> Result<(Intrinsics, f32, PathBuf)> {
+fn replica_layout(root: &Root) -> Result<(Intrinsics, f32, PathBuf)> {
+    let dir = root.dir.as_path();
     let scene = if dir.join("traj.txt").is_file() {
         dir.to_path_buf()
     } else {
@@ -512,12 +647,15 @@ fn replica_layout(dir: &Path) -> Result<(Intrinsics, f32, PathBuf)> {
             }
         }
     };
-    let cam_path = if scene.as_path() != dir || dir.join("cam_params.json").is_file() {
-        dir.join("cam_params.json")
+    root.check(&scene)?;
+    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    let (cam_path, cam_root) = if scene.as_path() != dir || dir.join("cam_params.json").is_file() {
+        (dir.join("cam_params.json"), None)
     } else {
-        dir.parent().map(|p| p.join("cam_params.json")).unwrap_or_else(|| dir.join("cam_params.json"))
+        // A scene folder opened directly: the camera file may sit in its parent (by design).
+        (parent.join("cam_params.json"), Some(Root::new(parent)?))
     };
-    let json = read_json(&cam_path, "camera parameters file")?;
+    let json = read_json(cam_root.as_ref().unwrap_or(root), &cam_path, "camera parameters file")?;
     let cam = json
         .get("camera")
         .ok_or_else(|| DatasetError::Invalid { path: cam_path.clone(), message: "missing \"camera\" object".into() })?;
@@ -539,37 +677,39 @@ fn replica_layout(dir: &Path) -> Result<(Intrinsics, f32, PathBuf)> {
     Ok((intrinsics, (1.0 / scale) as f32, scene))
 }
 
-fn open_replica(dir: &Path) -> Result<Dataset> {
-    let (intrinsics, depth_scale_m, scene) = replica_layout(dir)?;
-    let poses = read_pose_per_line(&scene.join("traj.txt"))?;
+fn open_replica(root: &Root) -> Result<Dataset> {
+    let (intrinsics, depth_scale_m, scene) = replica_layout(root)?;
+    let poses = read_pose_per_line(root, &scene.join("traj.txt"))?;
     let results = scene.join("results");
     require_dir(&results, "Replica results folder")?;
-    let frames = poses
-        .into_iter()
-        .enumerate()
-        .filter_map(|(index, pose)| {
-            let depth_path = results.join(format!("depth{index:06}.png"));
-            depth_path.is_file().then(|| FrameRef {
-                index,
-                color_path: first_existing(&[
-                    results.join(format!("frame{index:06}.jpg")),
-                    results.join(format!("frame{index:06}.png")),
-                ]),
-                depth_path,
-                world_from_camera: pose,
-                timestamp_s: index as f64 / NOMINAL_FPS,
-            })
-        })
-        .collect();
-    Ok(Dataset { format: DatasetFormat::Replica, root: dir.to_path_buf(), intrinsics, depth_scale_m, frames })
+    root.check(&results)?;
+    let mut frames = Vec::new();
+    for (index, pose) in poses.into_iter().enumerate() {
+        let depth_path = results.join(format!("depth{index:06}.png"));
+        if !depth_path.is_file() {
+            continue;
+        }
+        root.check(&depth_path)?;
+        frames.push(FrameRef {
+            index,
+            color_path: first_existing(
+                root,
+                &[results.join(format!("frame{index:06}.jpg")), results.join(format!("frame{index:06}.png"))],
+            )?,
+            depth_path,
+            world_from_camera: pose,
+            timestamp_s: index as f64 / NOMINAL_FPS,
+        });
+    }
+    Ok(Dataset { format: DatasetFormat::Replica, root: root.dir.clone(), intrinsics, depth_scale_m, frames })
 }
 
 // ---------------------------------------------------------------------------------------
 // ICL-NUIM (Redwood .log)
 
 /// Parse a Redwood/ICL `.log` trajectory: blocks of `i j k` then four matrix rows.
-fn read_redwood_log(path: &Path) -> Result<Vec<Pose>> {
-    let text = read_text(path, "trajectory file")?;
+fn read_redwood_log(root: &Root, path: &Path) -> Result<Vec<Pose>> {
+    let text = root.read_text(path, "trajectory file")?;
     let mut lines = content_lines(&text);
     let mut poses = Vec::new();
     while let Some((header_line, header)) = lines.next() {
@@ -594,9 +734,10 @@ fn read_redwood_log(path: &Path) -> Result<Vec<Pose>> {
     Ok(poses)
 }
 
-fn open_icl(dir: &Path) -> Result<Dataset> {
+fn open_icl(root: &Root) -> Result<Dataset> {
+    let dir = root.dir.as_path();
     let cam_path = dir.join("camera_primesense.json");
-    let json = read_json(&cam_path, "camera intrinsics file")?;
+    let json = read_json(root, &cam_path, "camera intrinsics file")?;
     let k: Vec<f64> = json
         .get("intrinsic_matrix")
         .and_then(|v| v.as_array())
@@ -620,27 +761,29 @@ fn open_icl(dir: &Path) -> Result<Dataset> {
             cy: k[7] as f32,
         },
     )?;
-    let poses = read_redwood_log(&dir.join("trajectory.log"))?;
+    let poses = read_redwood_log(root, &dir.join("trajectory.log"))?;
     let depth_dir = dir.join("depth");
     require_dir(&depth_dir, "depth folder")?;
+    root.check(&depth_dir)?;
     let color_dir = dir.join("color");
-    let frames = poses
-        .into_iter()
-        .enumerate()
-        .filter_map(|(index, pose)| {
-            let depth_path = depth_dir.join(format!("{index:05}.png"));
-            depth_path.is_file().then(|| FrameRef {
-                index,
-                color_path: first_existing(&[
-                    color_dir.join(format!("{index:05}.jpg")),
-                    color_dir.join(format!("{index:05}.png")),
-                ]),
-                depth_path,
-                world_from_camera: pose,
-                timestamp_s: index as f64 / NOMINAL_FPS,
-            })
-        })
-        .collect();
+    let mut frames = Vec::new();
+    for (index, pose) in poses.into_iter().enumerate() {
+        let depth_path = depth_dir.join(format!("{index:05}.png"));
+        if !depth_path.is_file() {
+            continue;
+        }
+        root.check(&depth_path)?;
+        frames.push(FrameRef {
+            index,
+            color_path: first_existing(
+                root,
+                &[color_dir.join(format!("{index:05}.jpg")), color_dir.join(format!("{index:05}.png"))],
+            )?,
+            depth_path,
+            world_from_camera: pose,
+            timestamp_s: index as f64 / NOMINAL_FPS,
+        });
+    }
     Ok(Dataset { format: DatasetFormat::Icl, root: dir.to_path_buf(), intrinsics, depth_scale_m: 0.001, frames })
 }
 
@@ -649,8 +792,8 @@ fn open_icl(dir: &Path) -> Result<Dataset> {
 
 struct TumDepth {
     t: f64,
-    depth: String,
-    rgb: Option<String>,
+    depth: PathBuf,
+    rgb: Option<PathBuf>,
 }
 
 fn parse_timestamp(path: &Path, line_no: usize, tok: &str) -> Result<f64> {
@@ -660,11 +803,12 @@ fn parse_timestamp(path: &Path, line_no: usize, tok: &str) -> Result<f64> {
         .ok_or_else(|| parse_err(path, line_no, format!("cannot parse timestamp {tok:?}")))
 }
 
-fn read_tum_depth_list(dir: &Path) -> Result<Vec<TumDepth>> {
+fn read_tum_depth_list(root: &Root) -> Result<Vec<TumDepth>> {
+    let dir = root.dir.as_path();
     let assoc = dir.join("associations.txt");
     let mut out = Vec::new();
     if assoc.is_file() {
-        let text = read_text(&assoc, "associations file")?;
+        let text = root.read_text(&assoc, "associations file")?;
         for (line_no, line) in content_lines(&text) {
             let toks: Vec<&str> = line.split_ascii_whitespace().collect();
             if toks.len() != 4 {
@@ -679,13 +823,13 @@ fn read_tum_depth_list(dir: &Path) -> Result<Vec<TumDepth>> {
             let (td, d, r) = if depth_first { (toks[0], toks[1], toks[3]) } else { (toks[2], toks[3], toks[1]) };
             out.push(TumDepth {
                 t: parse_timestamp(&assoc, line_no, td)?,
-                depth: d.to_string(),
-                rgb: Some(r.to_string()),
+                depth: root.list_entry(&assoc, line_no, d)?,
+                rgb: Some(root.list_entry(&assoc, line_no, r)?),
             });
         }
     } else {
         let list = dir.join("depth.txt");
-        let text = read_text(&list, "depth list (depth.txt or associations.txt)")?;
+        let text = root.read_text(&list, "depth list (depth.txt or associations.txt)")?;
         for (line_no, line) in content_lines(&text) {
             let toks: Vec<&str> = line.split_ascii_whitespace().collect();
             if toks.len() != 2 {
@@ -695,14 +839,18 @@ fn read_tum_depth_list(dir: &Path) -> Result<Vec<TumDepth>> {
                     format!("expected \"timestamp filename\" (2 fields), found {}", toks.len()),
                 ));
             }
-            out.push(TumDepth { t: parse_timestamp(&list, line_no, toks[0])?, depth: toks[1].to_string(), rgb: None });
+            out.push(TumDepth {
+                t: parse_timestamp(&list, line_no, toks[0])?,
+                depth: root.list_entry(&list, line_no, toks[1])?,
+                rgb: None,
+            });
         }
     }
     Ok(out)
 }
 
-fn read_tum_groundtruth(path: &Path) -> Result<Vec<(f64, Pose)>> {
-    let text = read_text(path, "ground-truth trajectory")?;
+fn read_tum_groundtruth(root: &Root, path: &Path) -> Result<Vec<(f64, Pose)>> {
+    let text = root.read_text(path, "ground-truth trajectory")?;
     let mut out: Vec<(f64, Pose)> = Vec::new();
     for (line_no, line) in content_lines(&text) {
         let [t, tx, ty, tz, qx, qy, qz, qw] = parse_exact::<8>(path, line_no, line)?;
@@ -748,10 +896,11 @@ fn nearest_pose(gt: &[(f64, Pose)], t: f64) -> Option<(f64, Pose)> {
         .min_by(|a, b| a.0.total_cmp(&b.0))
 }
 
-fn open_tum(dir: &Path) -> Result<Dataset> {
+fn open_tum(root: &Root) -> Result<Dataset> {
+    let dir = root.dir.as_path();
     let cam_path = dir.join("camera.json");
     let intrinsics = if cam_path.is_file() {
-        let json = read_json(&cam_path, "camera intrinsics file")?;
+        let json = read_json(root, &cam_path, "camera intrinsics file")?;
         intrinsics_checked(
             &cam_path,
             Intrinsics {
@@ -766,8 +915,8 @@ fn open_tum(dir: &Path) -> Result<Dataset> {
     } else {
         TUM_DEFAULT_INTRINSICS
     };
-    let depth_list = read_tum_depth_list(dir)?;
-    let gt = read_tum_groundtruth(&dir.join("groundtruth.txt"))?;
+    let depth_list = read_tum_depth_list(root)?;
+    let gt = read_tum_groundtruth(root, &dir.join("groundtruth.txt"))?;
     let mut frames = Vec::with_capacity(depth_list.len());
     for (index, d) in depth_list.into_iter().enumerate() {
         let Some((gap, pose)) = nearest_pose(&gt, d.t) else {
@@ -778,8 +927,8 @@ fn open_tum(dir: &Path) -> Result<Dataset> {
         }
         frames.push(FrameRef {
             index,
-            depth_path: dir.join(&d.depth),
-            color_path: d.rgb.map(|r| dir.join(r)),
+            depth_path: d.depth,
+            color_path: d.rgb,
             world_from_camera: pose,
             timestamp_s: d.t,
         });

@@ -119,11 +119,13 @@ fn exercise_dataset(data: &[u8]) {
         let _ = std::fs::create_dir_all(dir.join(sub));
     }
     if let Ok(ds) = Dataset::open(format, &dir) {
-        let cdir = dir.canonicalize().unwrap();
-        if ds.frames[0].depth_path.canonicalize().is_ok_and(|p| p.starts_with(&cdir)) {
-            if let Ok(f) = ds.load_frame(0) {
-                assert!(f.validate().is_ok());
-            }
+        // List files may only name files inside the folder, so frame 0 is always decoded.
+        for f in &ds.frames {
+            assert!(f.depth_path.starts_with(&dir), "{} escapes", f.depth_path.display());
+            assert!(!f.depth_path.components().any(|c| c == std::path::Component::ParentDir));
+        }
+        if let Ok(f) = ds.load_frame(0) {
+            assert!(f.validate().is_ok());
         }
     }
 }
@@ -173,6 +175,17 @@ fn seeds() -> Vec<(&'static str, String, Vec<u8>)> {
             "dataset",
             "seed-tum-assoc".into(),
             join(3, &[b"", b"1.0 0 0 0 0 0 0 1\n", b"", &png_tum, b"1.0 rgb/0.png 1.0 depth/0.png\n"]),
+        ),
+        // List names leaving the folder: refused at open, with file and line.
+        (
+            "dataset",
+            "seed-tum-absolute".into(),
+            join(3, &[b"1.0 /dev/zero\n", b"1.0 0 0 0 0 0 0 1\n", tum_cam, &png_tum]),
+        ),
+        (
+            "dataset",
+            "seed-tum-dotdot".into(),
+            join(3, &[b"", b"1.0 0 0 0 0 0 0 1\n", b"", &png_tum, b"1.0 rgb/0.png 1.0 depth/../../x.png\n"]),
         ),
     ]
 }
