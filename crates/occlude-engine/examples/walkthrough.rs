@@ -1,7 +1,8 @@
 //! Real-time walk-through: a simulated stereo rig walks through the built-in room or the
 //! office building; every frame is submitted and the engine ticks under a budget.
 //! Rendering the simulated depth is outside the tick and not timed. `--whole-frames`
-//! turns time-sliced fusion off (every tick fuses at least one whole frame).
+//! turns time-sliced fusion off (every tick fuses at least one whole frame);
+//! `--ticks-csv FILE` writes every tick's timings.
 //!
 //! ```text
 //! cargo run --release -p occlude-engine --example walkthrough -- \
@@ -31,6 +32,7 @@ struct Args {
     mono: bool,
     whole_frames: bool,
     sector_bricks: i32,
+    ticks_csv: Option<String>,
 }
 
 fn parse() -> Result<Args, String> {
@@ -46,6 +48,7 @@ fn parse() -> Result<Args, String> {
         mono: false,
         whole_frames: false,
         sector_bricks: 8,
+        ticks_csv: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
@@ -69,6 +72,7 @@ fn parse() -> Result<Args, String> {
             "--rate" => a.rate_hz = v.parse().map_err(|e| bad(&e))?,
             "--speed" => a.speed = v.parse().map_err(|e| bad(&e))?,
             "--sector-bricks" => a.sector_bricks = v.parse().map_err(|e| bad(&e))?,
+            "--ticks-csv" => a.ticks_csv = Some(v),
             _ => return Err(format!("unknown argument {k}")),
         }
     }
@@ -142,6 +146,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut lod_ms = [0f64; 3];
     let t_all = Instant::now();
     let mut render_s = 0.0;
+    let mut csv = String::from(
+        "tick,total_ms,fuse_ms,mesh_ms,residency_ms,frames_fused,bricks_fused,sectors_meshed,predicted_mesh_ms\n",
+    );
     for (i, tp) in path.iter().enumerate() {
         let tr = Instant::now();
         let eyes = rig.eye_poses(&tp.pose);
@@ -156,6 +163,20 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             engine.submit(f)?;
         }
         let r = engine.tick(a.budget_ms);
+        if a.ticks_csv.is_some() {
+            csv.push_str(&format!(
+                "{},{:.3},{:.3},{:.3},{:.3},{},{},{},{}\n",
+                r.tick,
+                r.total_ms,
+                r.fuse_ms,
+                r.mesh_ms,
+                r.residency_ms,
+                r.frames_fused,
+                r.bricks_fused,
+                r.sectors_meshed,
+                r.predicted_mesh_ms
+            ));
+        }
         fuse.push(r.fuse_ms);
         mesh.push(r.mesh_ms);
         res.push(r.residency_ms);
@@ -185,6 +206,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             );
         }
         engine.drain_events();
+    }
+    if let Some(p) = &a.ticks_csv {
+        std::fs::write(p, &csv)?;
     }
     let t = engine.tick_percentiles();
     let p = |v: &[f64]| percentiles(v);

@@ -237,6 +237,14 @@ const INITIAL_FUSE_MS_PER_BRICK: f64 = 0.004;
 /// Smallest slice: every tick makes progress on a pending frame.
 const MIN_FUSE_SLICE_BRICKS: usize = 32;
 
+/// Asymmetric EWMA tracking the upper envelope of a cost: it rises with twice the
+/// smoothing factor and falls with half of it (an underestimate overruns the budget, an
+/// overestimate only leaves work for the next tick).
+fn envelope(current: f64, observed: f64, alpha: f64) -> f64 {
+    let a = if observed > current { (2.0 * alpha).min(1.0) } else { 0.5 * alpha };
+    current + a * (observed - current)
+}
+
 /// A depth frame fused over several ticks.
 #[derive(Debug)]
 struct Fusing {
@@ -761,8 +769,7 @@ impl Engine {
                         continue;
                     }
                     Ok(None) => {
-                        let a = self.config.cost_ewma_alpha;
-                        self.fuse_begin_ms += a * (frame_ms - self.fuse_begin_ms);
+                        self.fuse_begin_ms = envelope(self.fuse_begin_ms, frame_ms, self.config.cost_ewma_alpha);
                         let pinned = self.backend.pending_sectors().into_iter().collect();
                         self.fusing = Some(Fusing { camera_id: input.camera_id(), pinned, spent_ms: frame_ms });
                     }
@@ -777,12 +784,13 @@ impl Engine {
                     }
                 }
             }
-            // A frame is in progress: integrate the slice that fits.
+            // A frame is in progress: integrate the slice that fits (sized for 90 % of
+            // the time left: per-brick cost varies with how much of a brick is in view).
             let left = fuse_usable - elapsed(&t0);
             let want = if left.is_infinite() {
                 usize::MAX
             } else {
-                ((left / self.fuse_ms_per_brick).floor().max(0.0) as usize).max(MIN_FUSE_SLICE_BRICKS)
+                ((0.9 * left / self.fuse_ms_per_brick).floor().max(0.0) as usize).max(MIN_FUSE_SLICE_BRICKS)
             };
             if r.bricks_fused > 0 && left < MIN_FUSE_SLICE_BRICKS as f64 * self.fuse_ms_per_brick {
                 break;
@@ -795,7 +803,7 @@ impl Engine {
             r.bricks_fused += done_bricks;
             if done_bricks >= MIN_FUSE_SLICE_BRICKS {
                 let obs = slice_ms / done_bricks as f64;
-                self.fuse_ms_per_brick += self.config.cost_ewma_alpha * (obs - self.fuse_ms_per_brick);
+                self.fuse_ms_per_brick = envelope(self.fuse_ms_per_brick, obs, self.config.cost_ewma_alpha);
             }
             let Some(fz) = self.fusing.as_mut() else { break };
             fz.spent_ms += slice_ms;
@@ -1322,7 +1330,6 @@ impl Engine {
             let sector_ms: f64 = meshed.iter().map(|m| m.mesh_ms).sum();
             let meshed = self.run_passes(meshed);
             let ms = tb.elapsed().as_secs_f64() * 1e3;
-            self.cost.observe(ms, bricks_sum, bricks_max, threads);
             r.predicted_mesh_ms += pred;
             predicted_ms += pred;
             r.sectors_meshed += meshed.len();
@@ -1341,6 +1348,8 @@ impl Engine {
                 r.lod[lvl].triangles_meshed += m.mesh.triangle_count();
                 self.publish(m.key, m.lod, m.map_version, m.mesh);
             }
+            // Learn from everything the batch cost, publishing included.
+            self.cost.observe(tb.elapsed().as_secs_f64() * 1e3, bricks_sum, bricks_max, threads);
             self.totals.sectors_meshed += keys.len() as u64;
             // Re-mark sectors fusion dirtied again meanwhile (none: fusion is done).
             if cursor >= order.len() {

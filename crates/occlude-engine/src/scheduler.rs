@@ -11,7 +11,8 @@
 //! batch of sectors meshed in parallel on `T` threads is predicted to take
 //! `c · max(Σ bricks / T, max bricks)` (work-bound or bound by its largest sector) plus
 //! a fixed `BATCH_OVERHEAD_MS`. After each batch, `c` is updated from the measured wall
-//! time with an exponentially weighted moving average.
+//! time (meshing, post-mesh passes and publishing) with an asymmetric exponentially
+//! weighted moving average: twice the smoothing factor upwards, half of it downwards.
 
 use occlude_core::keys::SectorKey;
 
@@ -86,8 +87,17 @@ impl CostModel {
         }
         let units = (bricks_sum as f64 / threads.max(1) as f64).max(bricks_max as f64);
         let obs = ((wall_ms - BATCH_OVERHEAD_MS).max(0.0) / units).max(1e-6);
-        // Warm up fast: the first observations replace the guess.
-        let a = if self.samples <= 3 { 0.5_f64.max(self.alpha) } else { self.alpha };
+        // Warm up fast: the first observations replace the guess. Afterwards the model
+        // rises fast and falls slowly, so it tracks the upper envelope of the per-brick
+        // cost (which varies with how much surface a brick holds): an underestimate
+        // overruns the frame budget, an overestimate only defers a sector one tick.
+        let a = if self.samples <= 3 {
+            0.5_f64.max(self.alpha)
+        } else if obs > self.ms_per_brick {
+            (2.0 * self.alpha).min(1.0)
+        } else {
+            0.5 * self.alpha
+        };
         self.ms_per_brick += a * (obs - self.ms_per_brick);
     }
 }
