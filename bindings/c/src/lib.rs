@@ -16,8 +16,8 @@
 
 use glam::{IVec3, Vec3};
 use occlude_core::{
-    export, DepthData, DepthFrame, Error, FusionConfig, IntegrateStats, Intrinsics, MapConfig, Mesh, PointCloud, Pose,
-    SectorKey, Weighting,
+    export, DepthSamples, DepthView, Error, FusionConfig, IntegrateStats, Intrinsics, MapConfig, Mesh, PointCloud,
+    Pose, SectorKey, Weighting,
 };
 use std::cell::RefCell;
 use std::collections::BTreeSet;
@@ -257,8 +257,6 @@ pub struct OccludeReconstruction {
     events: Vec<OccludeMeshEvent>,
     /// The welded merged mesh, built on demand and dropped when the meshes change.
     merged: Option<Mesh>,
-    u16_buf: Vec<u16>,
-    f32_buf: Vec<f32>,
     points_buf: Vec<Vec3>,
     poisoned: bool,
 }
@@ -480,8 +478,6 @@ pub unsafe extern "C" fn occlude_create(
             announced: BTreeSet::new(),
             events: Vec::new(),
             merged: None,
-            u16_buf: Vec::new(),
-            f32_buf: Vec::new(),
             points_buf: Vec::new(),
             poisoned: false,
         });
@@ -533,17 +529,13 @@ unsafe fn read_intrinsics(k: *const OccludeIntrinsics, depth_len: usize) -> Resu
     Ok(k)
 }
 
-fn integrate_frame(
+/// Fuse a frame read in place from the caller's buffer (no copy).
+fn integrate_view(
     h: &mut OccludeReconstruction,
-    frame: DepthFrame,
+    view: DepthView<'_>,
     stats_out: *mut OccludeIntegrateStats,
 ) -> Result<(), Fail> {
-    let result = h.recon.integrate(&frame);
-    match frame.depth {
-        DepthData::U16 { data, .. } => h.u16_buf = data,
-        DepthData::F32(data) => h.f32_buf = data,
-    }
-    let s = result?;
+    let s = h.recon.integrate(view)?;
     // SAFETY: the export's caller guarantees `stats_out` is null or writable.
     unsafe { put(stats_out, s.into()) };
     Ok(())
@@ -574,18 +566,15 @@ pub unsafe extern "C" fn occlude_integrate_depth_u16(
         with_handle(handle, |h| {
             let k = read_intrinsics(intrinsics, depth_len)?;
             let pose = read_pose(world_from_camera)?;
-            let src = slice(depth, depth_len, "depth")?;
-            let mut data = std::mem::take(&mut h.u16_buf);
-            data.clear();
-            data.extend_from_slice(src);
-            let frame = DepthFrame {
+            let data = slice(depth, depth_len, "depth")?;
+            let view = DepthView {
                 intrinsics: k,
-                depth: DepthData::U16 { data, scale_m: depth_scale_m },
+                depth: DepthSamples::U16 { data, scale_m: depth_scale_m },
                 world_from_camera: pose,
                 timestamp_s,
                 camera_id,
             };
-            integrate_frame(h, frame, stats_out)
+            integrate_view(h, view, stats_out)
         })
     }
 }
@@ -611,18 +600,15 @@ pub unsafe extern "C" fn occlude_integrate_depth_f32(
         with_handle(handle, |h| {
             let k = read_intrinsics(intrinsics, depth_len)?;
             let pose = read_pose(world_from_camera)?;
-            let src = slice(depth, depth_len, "depth")?;
-            let mut data = std::mem::take(&mut h.f32_buf);
-            data.clear();
-            data.extend_from_slice(src);
-            let frame = DepthFrame {
+            let data = slice(depth, depth_len, "depth")?;
+            let view = DepthView {
                 intrinsics: k,
-                depth: DepthData::F32(data),
+                depth: DepthSamples::F32(data),
                 world_from_camera: pose,
                 timestamp_s,
                 camera_id,
             };
-            integrate_frame(h, frame, stats_out)
+            integrate_view(h, view, stats_out)
         })
     }
 }

@@ -11,8 +11,8 @@
 use glam::Vec3;
 use numpy::{PyArray1, PyArray2, PyArrayDescrMethods, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
 use occlude_core::{
-    export, DepthData, DepthFrame, Error, FusionConfig, IntegrateStats, Intrinsics, MapConfig, Mesh, PointCloud, Pose,
-    SectorKey, Weighting,
+    export, DepthData, DepthFrame, DepthSamples, DepthView, Error, FusionConfig, IntegrateStats, Intrinsics, MapConfig,
+    Mesh, PointCloud, Pose, SectorKey, Weighting,
 };
 use pyo3::exceptions::{PyException, PyTypeError};
 use pyo3::prelude::*;
@@ -126,12 +126,23 @@ fn parse_vec3(py: Python<'_>, o: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec3
     Ok(Vec3::new(v[[0]] as f32, v[[1]] as f32, v[[2]] as f32))
 }
 
+/// The array when it is C-contiguous (row-major in memory).
+fn c_order<T: numpy::Element>(a: PyReadonlyArray2<'_, T>) -> Result<PyReadonlyArray2<'_, T>, ()> {
+    if a.is_c_contiguous() {
+        Ok(a)
+    } else {
+        Err(())
+    }
+}
+
 /// Copy a 2-D array into `out` in row-major order, reading through any strides.
 fn fill<T: numpy::Element + Copy>(a: &PyReadonlyArray2<'_, T>, out: &mut Vec<T>) {
     out.clear();
+    // `as_slice` also succeeds for Fortran order (memory order, i.e. transposed), so
+    // only C order is copied as one block; anything else is read in logical order.
     match a.as_slice() {
-        Ok(s) => out.extend_from_slice(s),
-        Err(_) => out.extend(a.as_array().iter().copied()),
+        Ok(s) if a.is_c_contiguous() => out.extend_from_slice(s),
+        _ => out.extend(a.as_array().iter().copied()),
     }
 }
 
@@ -259,8 +270,8 @@ fn read_points(py: Python<'_>, points: &Bound<'_, PyAny>, out: &mut Vec<Vec3>) -
     out.clear();
     if let Ok(a) = arr.extract::<PyReadonlyArray2<'_, f32>>() {
         match a.as_slice() {
-            Ok(s) => out.extend_from_slice(bytemuck::cast_slice::<f32, Vec3>(s)),
-            Err(_) => {
+            Ok(s) if a.is_c_contiguous() => out.extend_from_slice(bytemuck::cast_slice::<f32, Vec3>(s)),
+            _ => {
                 let v = a.as_array();
                 out.extend(v.rows().into_iter().map(|r| Vec3::new(r[0], r[1], r[2])));
             }
@@ -273,7 +284,7 @@ fn read_points(py: Python<'_>, points: &Bound<'_, PyAny>, out: &mut Vec<Vec3>) -
     Ok(converted)
 }
 
-fn stats_dict<'py>(py: Python<'py>, s: &IntegrateStats, converted: bool) -> PyResult<Bound<'py, PyDict>> {
+fn stats_dict<'py>(py: Python<'py>, s: &IntegrateStats, converted: bool, copied: bool) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
     d.set_item("valid", s.valid)?;
     d.set_item("invalid", s.invalid)?;
@@ -283,6 +294,7 @@ fn stats_dict<'py>(py: Python<'py>, s: &IntegrateStats, converted: bool) -> PyRe
     d.set_item("allocate_ms", s.allocate_ms)?;
     d.set_item("integrate_ms", s.integrate_ms)?;
     d.set_item("converted", converted)?;
+    d.set_item("copied", copied)?;
     Ok(d)
 }
 
@@ -383,6 +395,37 @@ impl Reconstruction {
     ) -> PyResult<Bound<'py, PyDict>> {
         let [fx, fy, cx, cy] = parse_intrinsics(py, intrinsics)?;
         let pose = parse_pose(py, world_from_camera)?;
+        // Zero-copy: a C-contiguous uint16 array, or float32 metres without a scale, is
+        // fused straight from numpy's buffer (fusion converts to metres in its one pass
+        // anyway). Do not write to the array from another thread during the call.
+        // Intrinsics from the array's shape (validated with the frame by the fusion).
+        let header = |w: usize, h: usize| {
+            depth_frame(DepthData::F32(Vec::new()), w, h, [fx, fy, cx, cy], pose, timestamp, camera_id)
+        };
+        // (`as_slice` also accepts Fortran order, which is not row-major: check C order.)
+        if let Ok(a) = depth.extract::<PyReadonlyArray2<'py, u16>>().map_err(|_| ()).and_then(c_order) {
+            if let Ok(data) = a.as_slice() {
+                let f = header(a.shape()[1], a.shape()[0])?;
+                let view =
+                    DepthView { depth: DepthSamples::U16 { data, scale_m: depth_scale.unwrap_or(0.001) }, ..f.view() };
+                let inner = &mut self.inner;
+                let stats = py.detach(|| inner.integrate(view)).map_err(to_py)?;
+                return stats_dict(py, &stats, false, false);
+            }
+        }
+        if depth_scale.is_none() {
+            if let Ok(a) = depth.extract::<PyReadonlyArray2<'py, f32>>().map_err(|_| ()).and_then(c_order) {
+                if let Ok(data) = a.as_slice() {
+                    let f = header(a.shape()[1], a.shape()[0])?;
+                    let view = DepthView { depth: DepthSamples::F32(data), ..f.view() };
+                    let inner = &mut self.inner;
+                    let stats = py.detach(|| inner.integrate(view)).map_err(to_py)?;
+                    return stats_dict(py, &stats, false, false);
+                }
+            }
+        }
+        // Strided or scaled input is gathered once into a reused buffer; other dtypes are
+        // converted first.
         let (data, w, h, converted) = read_depth(py, depth, depth_scale, &mut self.u16_buf, &mut self.f32_buf)?;
         let frame = depth_frame(data, w, h, [fx, fy, cx, cy], pose, timestamp, camera_id)?;
         let inner = &mut self.inner;
@@ -392,7 +435,7 @@ impl Reconstruction {
             DepthData::F32(data) => self.f32_buf = data,
         }
         let stats = result.map_err(to_py)?;
-        stats_dict(py, &stats, converted)
+        stats_dict(py, &stats, converted, true)
     }
 
     /// Fuse an Nx3 point cloud (world frame, metres; float32 read in place, float64
@@ -412,7 +455,7 @@ impl Reconstruction {
         let result = py.detach(|| inner.integrate_points(&cloud));
         self.points_buf = cloud.points;
         let stats = result.map_err(to_py)?;
-        stats_dict(py, &stats, converted)
+        stats_dict(py, &stats, converted, true)
     }
 
     /// Re-mesh the sectors dirtied since the last call. Returns

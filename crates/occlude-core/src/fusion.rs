@@ -7,7 +7,7 @@ use crate::config::{FusionConfig, Weighting};
 use crate::error::{Error, Result};
 use crate::keys::{BrickKey, BRICK_SIDE, BRICK_VOXELS};
 use crate::map::TsdfMap;
-use crate::types::{DepthData, DepthFrame, PointCloud};
+use crate::types::{DepthSamples, DepthView, PointCloud};
 use crate::voxel;
 use glam::{IVec3, Mat3, Vec3};
 use rayon::prelude::*;
@@ -111,7 +111,8 @@ impl Integrator {
     /// [`Integrator::masked_depth_m`] holds the masked depth image; a GPU backend uploads
     /// both and runs the same kernel there. The returned stats have `integrate_ms` and
     /// `bricks_changed` zero. On error the map is unchanged.
-    pub fn allocate_depth(&mut self, map: &mut TsdfMap, frame: &DepthFrame) -> Result<IntegrateStats> {
+    pub fn allocate_depth<'f>(&mut self, map: &mut TsdfMap, frame: impl Into<DepthView<'f>>) -> Result<IntegrateStats> {
+        let frame = frame.into();
         let t0 = Instant::now();
         frame.validate()?;
         let cfg = self.config;
@@ -132,9 +133,9 @@ impl Integrator {
             }
         };
         self.depth_m.clear();
-        match &frame.depth {
-            DepthData::U16 { data, scale_m } => self.depth_m.extend(data.iter().map(|&v| keep(v as f32 * scale_m))),
-            DepthData::F32(data) => self.depth_m.extend(data.iter().map(|&d| keep(d))),
+        match frame.depth {
+            DepthSamples::U16 { data, scale_m } => self.depth_m.extend(data.iter().map(|&v| keep(v as f32 * scale_m))),
+            DepthSamples::F32(data) => self.depth_m.extend(data.iter().map(|&d| keep(d))),
         }
         let valid = self.depth_m.iter().filter(|&&d| d > 0.0).count();
         if valid == 0 {
@@ -290,7 +291,11 @@ impl Integrator {
     }
 
     /// Fuse one depth frame. Input is validated first; on error the map is unchanged.
-    pub fn integrate_depth(&mut self, map: &mut TsdfMap, frame: &DepthFrame) -> Result<IntegrateStats> {
+    pub fn integrate_depth<'f>(
+        &mut self,
+        map: &mut TsdfMap,
+        frame: impl Into<DepthView<'f>>,
+    ) -> Result<IntegrateStats> {
         self.begin_depth(map, frame)?;
         Ok(self.fuse_pending(map, usize::MAX).unwrap_or_default())
     }
@@ -301,7 +306,8 @@ impl Integrator {
     /// first, so frames are always applied whole and in order. Each brick is updated by
     /// exactly one slice, so a frame fused in any number of slices gives the same map as
     /// one fused at once. On error the map is unchanged and nothing is pending.
-    pub fn begin_depth(&mut self, map: &mut TsdfMap, frame: &DepthFrame) -> Result<()> {
+    pub fn begin_depth<'f>(&mut self, map: &mut TsdfMap, frame: impl Into<DepthView<'f>>) -> Result<()> {
+        let frame = frame.into();
         if self.pending.is_some() {
             self.fuse_pending(map, usize::MAX);
         }
@@ -849,7 +855,12 @@ pub fn traverse_grid(a: Vec3, b: Vec3, mut f: impl FnMut(IVec3)) {
 
 /// Reject a frame whose camera, plus the depth range and truncation band, reaches past
 /// the map's addressable extent (see [`MapConfig::extent_m`]).
-pub fn check_frame_extent(map: &crate::config::MapConfig, cfg: &FusionConfig, frame: &DepthFrame) -> Result<()> {
+pub fn check_frame_extent<'f>(
+    map: &crate::config::MapConfig,
+    cfg: &FusionConfig,
+    frame: impl Into<DepthView<'f>>,
+) -> Result<()> {
+    let frame = frame.into();
     let reach = cfg.max_depth_m + cfg.truncation_m(map) + map.brick_size_m();
     let t = frame.world_from_camera.translation;
     if map.within_extent(t, reach) {
@@ -922,6 +933,7 @@ pub fn check_cloud_extent(map: &crate::config::MapConfig, cfg: &FusionConfig, cl
 mod tests {
     use super::*;
     use crate::config::DynamicConfig;
+    use crate::types::{DepthData, DepthFrame};
 
     #[test]
     fn traversal_is_connected_and_ends() {

@@ -48,4 +48,4 @@ pub use keys::{BrickKey, SectorKey, VoxelIndex};
 pub use map::{Consumer, MapMemory, TsdfMap};
 pub use mesh::{Mesh, MeshUpdate, Mesher};
 pub use pipeline::{MemoryReport, Reconstruction};
-pub use types::{DepthData, DepthFrame, Intrinsics, PointCloud, Pose};
+pub use types::{DepthData, DepthFrame, DepthSamples, DepthView, Intrinsics, PointCloud, Pose};

@@ -7,7 +7,7 @@ use crate::fusion::{IntegrateStats, Integrator};
 use crate::map::{MapMemory, TsdfMap};
 use crate::mesh::{Mesh, MeshUpdate, Mesher};
 use crate::stats::StageTimes;
-use crate::types::{DepthFrame, PointCloud};
+use crate::types::PointCloud;
 
 /// Bytes held by a reconstruction, by kind.
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
@@ -53,7 +53,7 @@ impl Reconstruction {
         })
     }
     /// Fuse a depth frame (the map is untouched on error).
-    pub fn integrate(&mut self, frame: &DepthFrame) -> Result<IntegrateStats> {
+    pub fn integrate<'f>(&mut self, frame: impl Into<crate::types::DepthView<'f>>) -> Result<IntegrateStats> {
         let s = self.integrator.integrate_depth(&mut self.map, frame)?;
         self.record(&s);
         Ok(s)

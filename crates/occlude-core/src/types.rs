@@ -228,12 +228,83 @@ pub struct DepthFrame {
 impl DepthFrame {
     /// Validate intrinsics, pose and buffer size.
     pub fn validate(&self) -> Result<()> {
+        self.view().validate()
+    }
+    /// The frame as a borrowed view (what fusion reads).
+    pub fn view(&self) -> DepthView<'_> {
+        DepthView {
+            intrinsics: self.intrinsics,
+            depth: match &self.depth {
+                DepthData::U16 { data, scale_m } => DepthSamples::U16 { data, scale_m: *scale_m },
+                DepthData::F32(d) => DepthSamples::F32(d),
+            },
+            world_from_camera: self.world_from_camera,
+            timestamp_s: self.timestamp_s,
+            camera_id: self.camera_id,
+        }
+    }
+}
+
+/// Borrowed depth samples, row-major: [`DepthData`] without ownership.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub enum DepthSamples<'a> {
+    /// Raw sensor units; metres = value × `scale_m`. 0 means invalid.
+    U16 {
+        /// Row-major samples.
+        data: &'a [u16],
+        /// Metres per unit.
+        scale_m: f32,
+    },
+    /// Metres; 0, NaN and non-finite mean invalid.
+    F32(&'a [f32]),
+}
+
+impl DepthSamples<'_> {
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        match self {
+            DepthSamples::U16 { data, .. } => data.len(),
+            DepthSamples::F32(d) => d.len(),
+        }
+    }
+    /// True when there are no samples.
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// A depth frame over borrowed samples: fusion reads the caller's buffer in place (a
+/// numpy array, a C caller's image, a mapped file) with no copy. Every fusion entry
+/// point takes `impl Into<DepthView>`, so `&DepthFrame` works everywhere a view does.
+#[derive(Copy, Clone, Debug, PartialEq)]
+pub struct DepthView<'a> {
+    /// Camera intrinsics; the image is `width × height`.
+    pub intrinsics: Intrinsics,
+    /// Depth samples, row-major.
+    pub depth: DepthSamples<'a>,
+    /// Camera pose in the world.
+    pub world_from_camera: Pose,
+    /// Capture time, seconds.
+    pub timestamp_s: f64,
+    /// Which camera produced it.
+    pub camera_id: u32,
+}
+
+impl<'a> From<&'a DepthFrame> for DepthView<'a> {
+    fn from(f: &'a DepthFrame) -> Self {
+        f.view()
+    }
+}
+
+impl DepthView<'_> {
+    /// Validate intrinsics, pose and buffer size.
+    pub fn validate(&self) -> Result<()> {
         self.intrinsics.validate()?;
         self.world_from_camera.validate()?;
         if !self.timestamp_s.is_finite() {
             return Err(Error::InvalidConfig("timestamp_s must be finite".into()));
         }
-        if let DepthData::U16 { scale_m, .. } = self.depth {
+        if let DepthSamples::U16 { scale_m, .. } = self.depth {
             if !(scale_m.is_finite() && scale_m > 0.0) {
                 return Err(Error::InvalidConfig(format!("depth scale_m must be > 0, got {scale_m}")));
             }
@@ -243,6 +314,19 @@ impl DepthFrame {
             return Err(Error::BufferSize { what: "depth image", got: self.depth.len(), expected });
         }
         Ok(())
+    }
+    /// An owned copy (to queue the frame for later).
+    pub fn to_frame(&self) -> DepthFrame {
+        DepthFrame {
+            intrinsics: self.intrinsics,
+            depth: match self.depth {
+                DepthSamples::U16 { data, scale_m } => DepthData::U16 { data: data.to_vec(), scale_m },
+                DepthSamples::F32(d) => DepthData::F32(d.to_vec()),
+            },
+            world_from_camera: self.world_from_camera,
+            timestamp_s: self.timestamp_s,
+            camera_id: self.camera_id,
+        }
     }
 }
 

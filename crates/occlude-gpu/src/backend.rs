@@ -5,8 +5,7 @@ use crate::recon::GpuReconstruction;
 use crate::GpuError;
 use occlude_core::stats::StageTimes;
 use occlude_core::{
-    DepthFrame, FusionConfig, IntegrateStats, MapConfig, MemoryReport, Mesh, MeshUpdate, PointCloud, Reconstruction,
-    TsdfMap,
+    FusionConfig, IntegrateStats, MapConfig, MemoryReport, Mesh, MeshUpdate, PointCloud, Reconstruction, TsdfMap,
 };
 
 /// A reconstruction on the CPU or the GPU.
@@ -51,7 +50,8 @@ impl Backend {
         }
     }
     /// Fuse a depth frame.
-    pub fn integrate(&mut self, frame: &DepthFrame) -> Result<IntegrateStats, GpuError> {
+    pub fn integrate<'f>(&mut self, frame: impl Into<occlude_core::DepthView<'f>>) -> Result<IntegrateStats, GpuError> {
+        let frame = frame.into();
         match self {
             Backend::Cpu(r) => Ok(r.integrate(frame)?),
             Backend::Gpu(r) => r.integrate(frame),

@@ -13,8 +13,8 @@ use occlude_core::keys::BRICK_VOXELS;
 use occlude_core::mc_tables::{tri_table, EDGE_CORNERS};
 use occlude_core::stats::StageTimes;
 use occlude_core::{
-    BrickKey, Consumer, DepthFrame, FusionConfig, IntegrateStats, Integrator, MapConfig, MemoryReport, Mesh,
-    MeshUpdate, PointCloud, SectorKey, TsdfMap, Weighting,
+    BrickKey, Consumer, FusionConfig, IntegrateStats, Integrator, MapConfig, MemoryReport, Mesh, MeshUpdate,
+    PointCloud, SectorKey, TsdfMap, Weighting,
 };
 use rustc_hash::FxHashMap;
 use std::time::Instant;
@@ -568,7 +568,8 @@ impl GpuReconstruction {
     /// `integrate_brick_dynamic`); its per-brick outcome is read back so the CPU opens
     /// the change windows and marks exactly the changed bricks, as the CPU path does.
     /// Input is validated first; on error nothing changes.
-    pub fn integrate(&mut self, frame: &DepthFrame) -> Result<IntegrateStats, GpuError> {
+    pub fn integrate<'f>(&mut self, frame: impl Into<occlude_core::DepthView<'f>>) -> Result<IntegrateStats, GpuError> {
+        let frame = frame.into();
         let t0 = Instant::now();
         let mut stats = self.integrator.allocate_depth(&mut self.map, frame)?;
         let t1 = Instant::now();

@@ -25,6 +25,7 @@ class IntegrateStats(TypedDict):
     allocate_ms: float
     integrate_ms: float
     converted: bool  # True when the input had to be converted to another dtype first
+    copied: bool  # False when fused straight from the array's memory (C-contiguous, native dtype)
 
 class MeshUpdate(TypedDict):
     updated: List[SectorKey]
