@@ -474,7 +474,7 @@ impl PyEngine {
         carve_weight=0.0, dynamic=false, back_pressure="coalesce_per_camera", queue_limit=2,
         active_range=8.0, range_hysteresis=1.0, near_range=3.0, ram_budget_mb=1024.0, gpu_budget_mb=1024.0,
         ram_cache_mb=64.0, store_path=None, max_residency_moves_per_tick=16, cost_ewma_alpha=0.25,
-        initial_mesh_ms_per_brick=0.02, cost_model_learning=true, budget_margin=0.05, slice_fusion=true,
+        initial_mesh_ms_per_brick=0.02, cost_model_learning=true, budget_margin=0.1, slice_fusion=true,
         fusion_share=0.7, fail_over_to_cpu=true, lod=false,
         lod_distances=(3.0, 6.0), lod_leave_factor=0.9, backend="cpu", adapter=None,
         forbid_cpu_adapter=false))]
@@ -567,7 +567,7 @@ impl PyEngine {
         carve_weight=None, dynamic=None, back_pressure="coalesce_per_camera", queue_limit=2,
         active_range=8.0, range_hysteresis=1.0, near_range=3.0, ram_budget_mb=1024.0, gpu_budget_mb=1024.0,
         ram_cache_mb=64.0, store_path=None, max_residency_moves_per_tick=16, cost_ewma_alpha=0.25,
-        initial_mesh_ms_per_brick=0.02, cost_model_learning=true, budget_margin=0.05, slice_fusion=true,
+        initial_mesh_ms_per_brick=0.02, cost_model_learning=true, budget_margin=0.1, slice_fusion=true,
         fusion_share=0.7, fail_over_to_cpu=true, lod=false,
         lod_distances=(3.0, 6.0), lod_leave_factor=0.9, backend="cpu", adapter=None,
         forbid_cpu_adapter=false))]

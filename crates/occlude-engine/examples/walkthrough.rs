@@ -33,6 +33,7 @@ struct Args {
     whole_frames: bool,
     sector_bricks: i32,
     ticks_csv: Option<String>,
+    margin: Option<f64>,
 }
 
 fn parse() -> Result<Args, String> {
@@ -49,6 +50,7 @@ fn parse() -> Result<Args, String> {
         whole_frames: false,
         sector_bricks: 8,
         ticks_csv: None,
+        margin: None,
     };
     let mut it = std::env::args().skip(1);
     while let Some(k) = it.next() {
@@ -73,6 +75,7 @@ fn parse() -> Result<Args, String> {
             "--speed" => a.speed = v.parse().map_err(|e| bad(&e))?,
             "--sector-bricks" => a.sector_bricks = v.parse().map_err(|e| bad(&e))?,
             "--ticks-csv" => a.ticks_csv = Some(v),
+            "--budget-margin" => a.margin = Some(v.parse().map_err(|e| bad(&e))?),
             _ => return Err(format!("unknown argument {k}")),
         }
     }
@@ -123,6 +126,9 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         slice_fusion: !a.whole_frames,
         ..Default::default()
     };
+    if let Some(m) = a.margin {
+        config.budget_margin = m;
+    }
     config.map.voxel_size_m = a.voxel;
     config.map.sector_bricks = a.sector_bricks;
     let mut engine = Engine::cpu(config)?;

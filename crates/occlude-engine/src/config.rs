@@ -67,7 +67,10 @@ pub struct EngineConfig {
     /// Learn the meshing cost from measured timings. Default true; false keeps
     /// `initial_mesh_ms_per_brick` fixed (deterministic tests).
     pub cost_model_learning: bool,
-    /// Fraction of the tick budget kept free as a safety margin. Default 0.05.
+    /// Fraction of the tick budget kept free as a safety margin for what the cost models
+    /// cannot predict (timing noise, a costlier-than-usual sector). Default 0.1: on the
+    /// building walk at 8 ms it took the p99 tick from 9.2 to 8.8 ms for 4 % fewer
+    /// sectors meshed (0.05 before).
     pub budget_margin: f64,
     /// Time-slice depth fusion: a frame may be integrated over several ticks, a slice of
     /// bricks at a time, so one frame never overruns the budget (backends that cannot
@@ -115,7 +118,7 @@ impl Default for EngineConfig {
             cost_ewma_alpha: 0.25,
             initial_mesh_ms_per_brick: 0.02,
             cost_model_learning: true,
-            budget_margin: 0.05,
+            budget_margin: 0.1,
             slice_fusion: true,
             fusion_share: 0.7,
             fail_over_to_cpu: true,
