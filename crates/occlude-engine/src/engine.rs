@@ -626,23 +626,7 @@ impl Engine {
             }
         }
         for &key in &lost {
-            self.pending.remove(&key);
-            if let Some(st) = self.sectors.remove(&key) {
-                self.mesh_bytes -= st.mesh_bytes;
-                if st.mesh.is_some() {
-                    self.events.push(MeshEvent {
-                        kind: MeshEventKind::Removed,
-                        key,
-                        version: st.revision + 1,
-                        map_version: st.map_version,
-                        lod: st.lod,
-                        bounds: self.sector_box(key),
-                        triangles: 0,
-                        mesh: None,
-                        evicted: false,
-                    });
-                }
-            }
+            self.withdraw_sector(key, false);
         }
         let from = self.backend.name();
         self.backend = Box::new(cpu);
@@ -985,6 +969,28 @@ impl Engine {
         Ok(())
     }
 
+    /// Forget a sector's engine state (pending meshing, its mesh) and, when it had a mesh,
+    /// tell consumers with a `Removed` event. Returns the state it had.
+    fn withdraw_sector(&mut self, key: SectorKey, evicted: bool) -> SectorState {
+        self.pending.remove(&key);
+        let st = self.sectors.remove(&key).unwrap_or_default();
+        self.mesh_bytes -= st.mesh_bytes;
+        if st.mesh.is_some() {
+            self.events.push(MeshEvent {
+                kind: MeshEventKind::Removed,
+                key,
+                version: st.revision + 1,
+                map_version: st.map_version,
+                lod: st.lod,
+                bounds: self.sector_box(key),
+                triangles: 0,
+                mesh: None,
+                evicted,
+            });
+        }
+        st
+    }
+
     /// Move a resident sector to the RAM tier (and its mesh out of the engine).
     fn evict(&mut self, key: SectorKey) -> bool {
         if self.fusing.as_ref().is_some_and(|f| f.pinned.contains(&key)) {
@@ -1002,22 +1008,7 @@ impl Engine {
         let blob = codec::encode(&data);
         let crc = codec::stored_crc(&blob).unwrap_or_default();
         self.backend.remove_sector(key);
-        self.pending.remove(&key);
-        let st = self.sectors.remove(&key).unwrap_or_default();
-        self.mesh_bytes -= st.mesh_bytes;
-        if st.mesh.is_some() {
-            self.events.push(MeshEvent {
-                kind: MeshEventKind::Removed,
-                key,
-                version: st.revision + 1,
-                map_version: st.map_version,
-                lod: st.lod,
-                bounds: self.sector_box(key),
-                triangles: 0,
-                mesh: None,
-                evicted: true,
-            });
-        }
+        let st = self.withdraw_sector(key, true);
         let revision = st.revision + st.mesh.is_some() as u64;
         self.cold_ram_bytes += blob.len();
         self.cold.insert(
