@@ -8,7 +8,7 @@ use crate::report::{open_backend, BackendArg};
 use anyhow::Result;
 use occlude_core::{DynamicConfig, FusionConfig, MapConfig, Mesh};
 use occlude_gpu::Backend;
-use occlude_sim::dynamic::{ghost_area_m2, DynamicWorld, View, CLEAR_AREA_M2, GHOST_DIST_VOXELS};
+use occlude_sim::dynamic::{DynamicWorld, GhostTracker, View, GHOST_DIST_VOXELS};
 use occlude_sim::eval::{evaluate, Coverage, SurfaceMetrics};
 use occlude_sim::sensor::{DepthCamera, NoiseModel};
 use serde::Serialize;
@@ -71,10 +71,8 @@ fn scan(
     with_movers: bool,
     backend: &mut Backend,
 ) -> Result<WorldRun> {
-    let ghost_dist = GHOST_DIST_VOXELS * map.voxel_size_m;
     let mut coverage = Coverage::new(&world.static_scene, 60_000, 11);
-    let mut clear_since: Vec<Option<f64>> = vec![None; world.vacated.len()];
-    let mut ghost_series = Vec::new();
+    let mut ghosts = GhostTracker::new(world, map.voxel_size_m);
     for i in 0..(world.duration_s * 30.0) as usize {
         let t = i as f64 / 30.0;
         let truth = if with_movers { world.at(t) } else { world.static_scene.clone() };
@@ -83,29 +81,12 @@ fn scan(
         backend.integrate(&frame)?;
         coverage.observe(&camera.intrinsics, &pose, &clean, fusion.max_depth_m, 0.01);
         backend.update_mesh()?;
-        if !with_movers {
-            continue;
-        }
-        let mesh = current_mesh(backend)?;
-        ghost_series.push((t, ghost_area_m2(&mesh, &truth, ghost_dist, None, None)));
-        let view = View { intrinsics: &camera.intrinsics, world_from_camera: &pose, clean_depth: &clean };
-        for (k, v) in world.vacated.iter().enumerate() {
-            if t < v.left_s {
-                continue;
-            }
-            if ghost_area_m2(&mesh, &truth, ghost_dist, Some(&v.shape), Some(view)) >= CLEAR_AREA_M2 {
-                clear_since[k] = None;
-            } else if clear_since[k].is_none() {
-                clear_since[k] = Some(t);
-            }
+        if with_movers {
+            let view = View { intrinsics: &camera.intrinsics, world_from_camera: &pose, clean_depth: &clean };
+            ghosts.observe(world, t, &current_mesh(backend)?, &truth, view);
         }
     }
-    let time_to_clear_s = world
-        .vacated
-        .iter()
-        .zip(&clear_since)
-        .map(|(v, c)| (v.name.clone(), c.map(|c| (c - v.left_s).max(0.0))))
-        .collect();
+    let (ghost_series, time_to_clear_s) = ghosts.finish(world);
     let mesh = backend.mesh()?;
     let margin = GHOST_DIST_VOXELS * map.voxel_size_m;
     for (p, o) in coverage.samples.iter().zip(coverage.observed.iter_mut()) {

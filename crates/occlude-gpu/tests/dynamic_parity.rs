@@ -12,7 +12,7 @@
 
 use occlude_core::{DepthData, DepthFrame, DynamicConfig, FusionConfig, MapConfig, Mesh, Reconstruction, Weighting};
 use occlude_gpu::{Backend, DeviceConfig, GpuReconstruction};
-use occlude_sim::dynamic::{ghost_area_m2, DynamicWorld, View, CLEAR_AREA_M2, GHOST_DIST_VOXELS};
+use occlude_sim::dynamic::{ghost_area_m2, DynamicWorld, GhostTracker, View, GHOST_DIST_VOXELS};
 use occlude_sim::sensor::{DepthCamera, NoiseModel};
 use std::time::Instant;
 
@@ -343,9 +343,7 @@ type GhostRun = (Vec<(f64, f64)>, Vec<(String, Option<f64>)>);
 /// What `DynamicWorld::run` measures (ghost area per frame, time-to-clear per vacated
 /// spot), on either backend: the same loop at 30 Hz with a re-mesh after every frame.
 fn run_on(world: &DynamicWorld, cam: &DepthCamera, map: MapConfig, backend: &mut Backend) -> GhostRun {
-    let ghost_dist = GHOST_DIST_VOXELS * map.voxel_size_m;
-    let mut clear_since: Vec<Option<f64>> = vec![None; world.vacated.len()];
-    let mut series = Vec::new();
+    let mut ghosts = GhostTracker::new(world, map.voxel_size_m);
     for i in 0..(world.duration_s * 30.0) as usize {
         let t = i as f64 / 30.0;
         let truth = world.at(t);
@@ -353,27 +351,10 @@ fn run_on(world: &DynamicWorld, cam: &DepthCamera, map: MapConfig, backend: &mut
         let (frame, clean) = cam.capture(&truth, pose, t, 0, i as u64);
         backend.integrate(&frame).unwrap();
         backend.update_mesh().unwrap();
-        let mesh = backend.mesh().unwrap();
-        series.push((t, ghost_area_m2(&mesh, &truth, ghost_dist, None, None)));
         let view = View { intrinsics: &cam.intrinsics, world_from_camera: &pose, clean_depth: &clean };
-        for (k, v) in world.vacated.iter().enumerate() {
-            if t < v.left_s {
-                continue;
-            }
-            if ghost_area_m2(&mesh, &truth, ghost_dist, Some(&v.shape), Some(view)) >= CLEAR_AREA_M2 {
-                clear_since[k] = None;
-            } else if clear_since[k].is_none() {
-                clear_since[k] = Some(t);
-            }
-        }
+        ghosts.observe(world, t, &backend.mesh().unwrap(), &truth, view);
     }
-    let ttc = world
-        .vacated
-        .iter()
-        .zip(&clear_since)
-        .map(|(v, c)| (v.name.clone(), c.map(|c| (c - v.left_s).max(0.0))))
-        .collect();
-    (series, ttc)
+    ghosts.finish(world)
 }
 
 /// The ghost metric on the GPU backend: `Backend::open` no longer falls back for dynamic

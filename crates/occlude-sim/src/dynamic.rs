@@ -293,6 +293,57 @@ pub struct DynamicRun {
     pub time_to_clear_s: Vec<(String, Option<f64>)>,
 }
 
+/// Per-frame ghost bookkeeping of a run: ghost area anywhere, and for each vacated spot
+/// since when the ghost the sensor can see there stayed under [`CLEAR_AREA_M2`]. Any
+/// backend's loop feeds it one mesh per frame.
+#[derive(Debug)]
+pub struct GhostTracker {
+    ghost_dist_m: f32,
+    clear_since: Vec<Option<f64>>,
+    series: Vec<(f64, f64)>,
+}
+
+impl GhostTracker {
+    /// For `world` at voxel size `voxel_m` (ghosts are mesh beyond
+    /// [`GHOST_DIST_VOXELS`] voxels from every current surface).
+    pub fn new(world: &DynamicWorld, voxel_m: f32) -> Self {
+        GhostTracker {
+            ghost_dist_m: GHOST_DIST_VOXELS * voxel_m,
+            clear_since: vec![None; world.vacated.len()],
+            series: Vec::new(),
+        }
+    }
+
+    /// Record the mesh after the frame at time `t_s`, with the ground truth then and the
+    /// view that frame was taken from.
+    pub fn observe(&mut self, world: &DynamicWorld, t_s: f64, mesh: &Mesh, truth: &ShapeScene, view: View<'_>) {
+        self.series.push((t_s, ghost_area_m2(mesh, truth, self.ghost_dist_m, None, None)));
+        for (k, v) in world.vacated.iter().enumerate() {
+            if t_s < v.left_s {
+                continue;
+            }
+            // Only what the sensor can see now can be expected to clear.
+            if ghost_area_m2(mesh, truth, self.ghost_dist_m, Some(&v.shape), Some(view)) >= CLEAR_AREA_M2 {
+                self.clear_since[k] = None;
+            } else if self.clear_since[k].is_none() {
+                self.clear_since[k] = Some(t_s);
+            }
+        }
+    }
+
+    /// Ghost area per frame `(t, m²)` and time-to-clear per vacated spot.
+    #[allow(clippy::type_complexity)]
+    pub fn finish(self, world: &DynamicWorld) -> (Vec<(f64, f64)>, Vec<(String, Option<f64>)>) {
+        let ttc = world
+            .vacated
+            .iter()
+            .zip(&self.clear_since)
+            .map(|(v, c)| (v.name.clone(), c.map(|c| (c - v.left_s).max(0.0))))
+            .collect();
+        (self.series, ttc)
+    }
+}
+
 impl DynamicWorld {
     /// Scan the world with `camera` at 30 Hz, re-meshing after every frame. With
     /// `with_movers` false only the static part is shown (the reference run).
@@ -304,11 +355,9 @@ impl DynamicWorld {
         with_movers: bool,
     ) -> occlude_core::Result<DynamicRun> {
         let mut recon = occlude_core::Reconstruction::new(map, fusion)?;
-        let ghost_dist = GHOST_DIST_VOXELS * map.voxel_size_m;
         let mut coverage = crate::eval::Coverage::new(&self.static_scene, 60_000, 11);
         let frames = (self.duration_s * 30.0) as usize;
-        let mut clear_since: Vec<Option<f64>> = vec![None; self.vacated.len()];
-        let mut ghost_series = Vec::new();
+        let mut ghosts = GhostTracker::new(self, map.voxel_size_m);
         for i in 0..frames {
             let t = i as f64 / 30.0;
             let truth = if with_movers { self.at(t) } else { self.static_scene.clone() };
@@ -317,30 +366,12 @@ impl DynamicWorld {
             recon.integrate(&frame)?;
             coverage.observe(&camera.intrinsics, &pose, &clean, fusion.max_depth_m, 0.01);
             recon.update_mesh();
-            if !with_movers {
-                continue;
-            }
-            let mesh = recon.mesher.merged();
-            ghost_series.push((t, ghost_area_m2(&mesh, &truth, ghost_dist, None, None)));
-            let view = View { intrinsics: &camera.intrinsics, world_from_camera: &pose, clean_depth: &clean };
-            for (k, v) in self.vacated.iter().enumerate() {
-                if t < v.left_s {
-                    continue;
-                }
-                // Only what the sensor can see now can be expected to clear.
-                if ghost_area_m2(&mesh, &truth, ghost_dist, Some(&v.shape), Some(view)) >= CLEAR_AREA_M2 {
-                    clear_since[k] = None;
-                } else if clear_since[k].is_none() {
-                    clear_since[k] = Some(t);
-                }
+            if with_movers {
+                let view = View { intrinsics: &camera.intrinsics, world_from_camera: &pose, clean_depth: &clean };
+                ghosts.observe(self, t, &recon.mesher.merged(), &truth, view);
             }
         }
-        let time_to_clear_s = self
-            .vacated
-            .iter()
-            .zip(&clear_since)
-            .map(|(v, c)| (v.name.clone(), c.map(|c| (c - v.left_s).max(0.0))))
-            .collect();
+        let (ghost_series, time_to_clear_s) = ghosts.finish(self);
         Ok(DynamicRun { recon, coverage, ghost_area_m2: ghost_series, time_to_clear_s })
     }
 
