@@ -1,6 +1,9 @@
 //! Mesh export: binary PLY, OBJ and glTF 2.0 binary (`.glb`). `save` picks the format
 //! from the file extension.
 
+// `% n != 0` rather than `is_multiple_of`: the workspace's MSRV is 1.80.
+#![allow(unknown_lints, clippy::manual_is_multiple_of)]
+
 use crate::error::{Error, Result};
 use crate::mesh::Mesh;
 use std::io::Write;
@@ -30,14 +33,12 @@ impl Format {
     }
 }
 
-/// Write a mesh to a file, format from the extension.
+/// Write a mesh to a file, format from the extension. The file is replaced atomically
+/// ([`crate::atomic::write_atomic`]): a crash or error mid-write leaves the previous file.
 pub fn save(mesh: &Mesh, path: &Path) -> Result<()> {
     let format = Format::from_path(path)?;
     let io = |e: std::io::Error| Error::Io { path: path.display().to_string(), message: e.to_string() };
-    let file = std::fs::File::create(path).map_err(io)?;
-    let mut w = std::io::BufWriter::new(file);
-    write(mesh, format, &mut w).map_err(io)?;
-    w.flush().map_err(io)
+    crate::atomic::write_atomic(path, |w| write(mesh, format, w)).map_err(io)
 }
 
 /// Write a mesh in a format.
@@ -181,6 +182,27 @@ mod tests {
         let mut buf = Vec::new();
         write(&tri(), Format::Obj, &mut buf).unwrap();
         assert!(String::from_utf8(buf).unwrap().contains("f 1//1 2//2 3//3"));
+    }
+
+    #[test]
+    fn save_replaces_the_file_atomically() {
+        // Issue 17 item 2: `save` used to truncate the target in place, so a kill mid-write
+        // lost the previous mesh. A reader of the old file must keep seeing it whole.
+        let dir = std::env::temp_dir().join(format!("occlude-export-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let p = dir.join("m.ply");
+        let big = Mesh { positions: vec![Vec3::ONE; 3000], normals: vec![Vec3::Z; 3000], indices: (0..3000).collect() };
+        save(&big, &p).unwrap();
+        let before = std::fs::read(&p).unwrap();
+        let mut old = std::fs::File::open(&p).unwrap();
+        save(&tri(), &p).unwrap();
+        let mut seen = Vec::new();
+        std::io::Read::read_to_end(&mut old, &mut seen).unwrap();
+        assert_eq!(seen, before, "the previous file was rewritten in place");
+        assert!(std::fs::read(&p).unwrap().len() < before.len());
+        let left: Vec<_> = std::fs::read_dir(&dir).unwrap().map(|e| e.unwrap().file_name()).collect();
+        assert_eq!(left, ["m.ply"], "no temp or lock file left");
+        let _ = std::fs::remove_dir_all(&dir);
     }
 
     #[test]

@@ -28,6 +28,7 @@
 //! # Ok::<(), occlude_core::Error>(())
 //! ```
 
+pub mod atomic;
 pub mod config;
 pub mod error;
 pub mod export;

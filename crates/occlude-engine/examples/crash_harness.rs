@@ -221,7 +221,14 @@ pub fn verify(mode: Mode, dir: &Path) -> Result<Verified, String> {
     match mode {
         Mode::Save => {
             let map = dir.join("map.occl");
-            v.interrupted_save = dir.join("map.occl.tmp").exists();
+            // Temp files are `map.occl.<pid>-<n>.tmp` (one per save; see occlude_core::atomic).
+            v.interrupted_save = std::fs::read_dir(dir).is_ok_and(|mut es| {
+                es.any(|e| {
+                    e.ok()
+                        .and_then(|e| e.file_name().into_string().ok())
+                        .is_some_and(|n| n.starts_with("map.occl.") && n.ends_with(".tmp"))
+                })
+            });
             let e = Engine::load_cpu(&map, config(dir)).map_err(|e| format!("previous map does not load: {e}"))?;
             let d = e.content_digest().map_err(|e| e.to_string())?;
             if d == committed.digest {

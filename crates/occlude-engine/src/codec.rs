@@ -11,6 +11,15 @@ use occlude_core::keys::{BrickKey, SectorKey, BRICK_VOXELS};
 const MAGIC: u32 = u32::from_le_bytes(*b"OCS1");
 const HEADER: usize = 4 + 12 + 4 + 4 + 4;
 
+/// Shortest possible encoded blob (no bricks: header and the LZ4 size prefix).
+pub const MIN_ENCODED_LEN: usize = HEADER + 4;
+
+/// Longest possible encoded blob of a sector with `bricks` bricks: header, keys, the LZ4
+/// size prefix and LZ4's worst case on incompressible words. Map loading bounds records by it.
+pub fn max_encoded_len(bricks: usize) -> usize {
+    HEADER + bricks * 12 + 4 + lz4_flex::block::get_maximum_output_size(bricks * BRICK_VOXELS * 4)
+}
+
 /// CRC-32 of a sector's raw content (brick keys and voxel words, little endian).
 pub fn raw_crc(data: &SectorVoxels) -> u32 {
     let mut h = crc32fast::Hasher::new();
@@ -144,5 +153,21 @@ mod tests {
         assert!(decode(&bad).is_err());
         assert!(decode(&blob[..blob.len() - 3]).is_err());
         assert!(decode(&[1, 2, 3]).is_err());
+        assert!(blob.len() >= MIN_ENCODED_LEN && blob.len() <= max_encoded_len(2));
+        let empty = encode(&SectorVoxels { key: d.key, bricks: vec![], voxels: vec![] });
+        assert!(empty.len() >= MIN_ENCODED_LEN);
+        // Incompressible words stay within the bound too.
+        let mut x = 0x9e37_79b9u32;
+        let noise: Vec<u32> = (0..2 * BRICK_VOXELS)
+            .map(|_| {
+                x ^= x << 13;
+                x ^= x >> 17;
+                x ^= x << 5;
+                x
+            })
+            .collect();
+        let bricks = vec![BrickKey(IVec3::new(-1, 2, 3)), BrickKey(IVec3::new(0, 2, 3))];
+        let noisy = encode(&SectorVoxels { key: d.key, bricks, voxels: noise });
+        assert!(noisy.len() <= max_encoded_len(2));
     }
 }

@@ -9,15 +9,22 @@
 //! CRC-32                 u32 over every byte before it
 //! "OCCLEND\0"            8 bytes
 //! ```
-//! Saving writes `<file>.tmp`, fsyncs it, renames it over the target and fsyncs the
-//! folder, so an interrupted save leaves the previous file intact. Loading checks the
-//! magic, version, length and CRC before it changes anything.
+//! Saving goes through [`occlude_core::atomic::write_atomic`]: a temp file unique to the
+//! save, fsynced, renamed over the target, folder fsynced, under an advisory lock on
+//! `<file>.lock`, so an interrupted save leaves the previous file intact and a second
+//! concurrent save to the same file fails with a clear error instead of racing.
+//!
+//! Loading accepts regular files only (a FIFO, device or folder is refused before it is
+//! read), checks magic, version, end marker and the header against the file size before it
+//! reads on, bounds every record by the largest sector the header's geometry allows, and
+//! streams records one at a time (no copy of the whole file); the CRC is checked at the end
+//! and nothing is built from a file that fails it.
 
 use crate::engine::Engine;
 use crate::error::{EngineError, Result};
 use occlude_core::{FusionConfig, MapConfig};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::io::{Read, Seek, SeekFrom, Write};
+use std::path::Path;
 
 /// Current map file version.
 pub const FORMAT_VERSION: u32 = 1;
@@ -37,12 +44,6 @@ pub struct MapFileHeader {
     pub frames_fused: u64,
     /// Writer.
     pub writer: String,
-}
-
-fn tmp_path(path: &Path) -> PathBuf {
-    let mut s = path.as_os_str().to_owned();
-    s.push(".tmp");
-    PathBuf::from(s)
 }
 
 /// Summary of a save.
@@ -70,39 +71,27 @@ impl Engine {
         };
         let json = serde_json::to_vec(&header)
             .map_err(|e| EngineError::Format { what: path.display().to_string(), reason: format!("header: {e}") })?;
-        let tmp = tmp_path(path);
-        let io = |e| EngineError::io(&tmp, e);
-        let file = std::fs::File::create(&tmp).map_err(io)?;
-        let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
-        let mut crc = crc32fast::Hasher::new();
         let mut total = 0u64;
-        let mut put = |w: &mut std::io::BufWriter<std::fs::File>, b: &[u8]| -> std::io::Result<()> {
-            crc.update(b);
-            total += b.len() as u64;
-            w.write_all(b)
-        };
-        put(&mut w, MAGIC).map_err(io)?;
-        put(&mut w, &FORMAT_VERSION.to_le_bytes()).map_err(io)?;
-        put(&mut w, &(json.len() as u32).to_le_bytes()).map_err(io)?;
-        put(&mut w, &json).map_err(io)?;
-        for (_, rev, blob) in &sectors {
-            put(&mut w, &rev.to_le_bytes()).map_err(io)?;
-            put(&mut w, &(blob.len() as u32).to_le_bytes()).map_err(io)?;
-            put(&mut w, blob).map_err(io)?;
-        }
-        let c = crc.finalize();
-        w.write_all(&c.to_le_bytes()).map_err(io)?;
-        w.write_all(END).map_err(io)?;
-        let file = w.into_inner().map_err(|e| EngineError::io(&tmp, e.into_error()))?;
-        file.sync_all().map_err(io)?;
-        drop(file);
-        std::fs::rename(&tmp, path).map_err(|e| EngineError::io(path, e))?;
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            // Make the rename itself durable.
-            if let Ok(d) = std::fs::File::open(dir) {
-                let _ = d.sync_all();
+        occlude_core::atomic::write_atomic(path, |w| {
+            let mut crc = crc32fast::Hasher::new();
+            let mut put = |w: &mut std::io::BufWriter<std::fs::File>, b: &[u8]| -> std::io::Result<()> {
+                crc.update(b);
+                total += b.len() as u64;
+                w.write_all(b)
+            };
+            put(w, MAGIC)?;
+            put(w, &FORMAT_VERSION.to_le_bytes())?;
+            put(w, &(json.len() as u32).to_le_bytes())?;
+            put(w, &json)?;
+            for (_, rev, blob) in &sectors {
+                put(w, &rev.to_le_bytes())?;
+                put(w, &(blob.len() as u32).to_le_bytes())?;
+                put(w, blob)?;
             }
-        }
+            w.write_all(&crc.finalize().to_le_bytes())?;
+            w.write_all(END)
+        })
+        .map_err(|e| EngineError::io(path, e))?;
         Ok(SaveReport { sectors: sectors.len() as u64, bytes: total + 12 })
     }
 
@@ -114,7 +103,8 @@ impl Engine {
         config: crate::config::EngineConfig,
         backend: Box<dyn crate::backend::FusionBackend>,
     ) -> Result<Engine> {
-        let (header, records) = read_map_file(path)?;
+        let mut reader = MapReader::open(path)?;
+        let header = reader.header().clone();
         if header.map != config.map {
             return Err(EngineError::InvalidConfig(format!(
                 "map file {} has map config {:?}, engine wants {:?}",
@@ -124,12 +114,25 @@ impl Engine {
             )));
         }
         let mut e = Engine::new(config, backend)?;
-        for (rev, blob) in records {
-            let key = crate::codec::peek_key(&blob).ok_or_else(|| EngineError::Format {
-                what: path.display().to_string(),
-                reason: "sector record without a valid header".into(),
-            })?;
-            e.insert_cold(key, rev, blob)?;
+        // Records go straight into the cold tiers (RAM up to its budget, then disk). A
+        // record that does not decode is most likely damage: read on so the CRC can say
+        // so, and report the record's own error only when the checksum holds.
+        let mut first_err = None;
+        while let Some((rev, blob)) = reader.next_record()? {
+            if first_err.is_some() {
+                continue;
+            }
+            let r = match crate::codec::peek_key(&blob) {
+                Some(key) => e.insert_cold(key, rev, blob),
+                None => Err(reader.fail("sector record without a valid header".into())),
+            };
+            if let Err(err) = r {
+                first_err = Some(err);
+            }
+        }
+        reader.finish()?;
+        if let Some(err) = first_err {
+            return Err(err);
         }
         e.set_frames_fused(header.frames_fused);
         Ok(e)
@@ -145,50 +148,165 @@ impl Engine {
 /// One sector record of a map file: mesh revision and encoded blob.
 pub type SectorRecord = (u64, Vec<u8>);
 
-/// Read and fully verify a map file: header and sector records `(revision, blob)`.
+/// Read and fully verify a map file: header and sector records `(revision, blob)`. Holds
+/// every record in memory; [`Engine::load`] streams instead, and [`read_map_header`]
+/// reads only the header.
 pub fn read_map_file(path: &Path) -> Result<(MapFileHeader, Vec<SectorRecord>)> {
-    let bytes = std::fs::read(path).map_err(|e| EngineError::io(path, e))?;
-    let fail = |reason: String| EngineError::Format { what: path.display().to_string(), reason };
-    let min = 8 + 4 + 4 + 4 + 8;
-    if bytes.len() < min || &bytes[..8] != MAGIC {
-        return Err(fail("not an Occlude map file (bad magic or too short)".into()));
+    let mut reader = MapReader::open(path)?;
+    // The header's count is untrusted, but `open` checked it against the file size.
+    let mut records = Vec::with_capacity(reader.header.sectors as usize);
+    while let Some(r) = reader.next_record()? {
+        records.push(r);
     }
-    let n = bytes.len();
-    if &bytes[n - 8..] != END {
-        return Err(fail("truncated (end marker missing)".into()));
+    reader.finish()?;
+    Ok((reader.header, records))
+}
+
+/// Read a map file's header after the checks that need no more than the header (regular
+/// file, magic, version, end marker, size against the sector count); the records and the
+/// CRC are not read.
+pub fn read_map_header(path: &Path) -> Result<MapFileHeader> {
+    Ok(MapReader::open(path)?.header)
+}
+
+/// Longest header JSON accepted (a real one is a few hundred bytes).
+const MAX_HEADER_BYTES: usize = 1 << 20;
+/// Bytes of a record before its blob: revision and length.
+const RECORD_HEAD: u64 = 12;
+/// Bytes after the last record: CRC and end marker.
+const TRAILER: u64 = 12;
+
+/// Streaming, verifying reader of a map file.
+struct MapReader<'a> {
+    path: &'a Path,
+    r: std::io::BufReader<std::fs::File>,
+    crc: crc32fast::Hasher,
+    header: MapFileHeader,
+    /// Offset of the next unread byte.
+    at: u64,
+    /// Offset of the trailer (CRC + end marker).
+    body_end: u64,
+    stored_crc: u32,
+    records_left: u64,
+    max_blob: u64,
+}
+
+impl<'a> MapReader<'a> {
+    fn fail(&self, reason: String) -> EngineError {
+        EngineError::Format { what: self.path.display().to_string(), reason }
     }
-    let body = &bytes[..n - 12];
-    let stored = u32::from_le_bytes([bytes[n - 12], bytes[n - 11], bytes[n - 10], bytes[n - 9]]);
-    if crc32fast::hash(body) != stored {
-        return Err(fail("checksum mismatch (file damaged)".into()));
+
+    fn open(path: &'a Path) -> Result<MapReader<'a>> {
+        let fail = |reason: String| EngineError::Format { what: path.display().to_string(), reason };
+        let io = |e| EngineError::io(path, e);
+        // Refuse FIFOs, devices and folders before opening: opening a FIFO blocks until a
+        // writer appears, and a device like /dev/zero never ends.
+        let kind = |m: &std::fs::Metadata| -> Result<()> {
+            if m.is_file() {
+                Ok(())
+            } else {
+                Err(fail(format!("not a regular file ({:?}): map files must be regular files", m.file_type())))
+            }
+        };
+        kind(&std::fs::metadata(path).map_err(io)?)?;
+        let mut file = std::fs::File::open(path).map_err(io)?;
+        let meta = file.metadata().map_err(io)?;
+        kind(&meta)?;
+        let len = meta.len();
+        let min = 16 + TRAILER;
+        let mut head = [0u8; 16];
+        if len < min || file.read_exact(&mut head).is_err() || &head[..8] != MAGIC {
+            return Err(fail("not an Occlude map file (bad magic or too short)".into()));
+        }
+        let version = u32::from_le_bytes([head[8], head[9], head[10], head[11]]);
+        if version != FORMAT_VERSION {
+            return Err(fail(format!("format version {version}, this build reads {FORMAT_VERSION}")));
+        }
+        let mut tail = [0u8; 12];
+        file.seek(SeekFrom::Start(len - TRAILER)).map_err(io)?;
+        file.read_exact(&mut tail).map_err(io)?;
+        if &tail[4..] != END {
+            return Err(fail("truncated (end marker missing)".into()));
+        }
+        let stored_crc = u32::from_le_bytes([tail[0], tail[1], tail[2], tail[3]]);
+        let hlen = u32::from_le_bytes([head[12], head[13], head[14], head[15]]) as u64;
+        if hlen > MAX_HEADER_BYTES as u64 || 16 + hlen > len - TRAILER {
+            return Err(fail(format!("header length {hlen} runs past the end or over {MAX_HEADER_BYTES} bytes")));
+        }
+        file.seek(SeekFrom::Start(16)).map_err(io)?;
+        let mut hjson = vec![0u8; hlen as usize];
+        file.read_exact(&mut hjson).map_err(io)?;
+        let header: MapFileHeader = serde_json::from_slice(&hjson).map_err(|e| fail(format!("header: {e}")))?;
+        header.map.validate().map_err(|e| fail(format!("header: {e}")))?;
+        let max_blob = crate::codec::max_encoded_len(header.map.sector_bricks.pow(3) as usize) as u64;
+        let body = len - TRAILER - 16 - hlen;
+        let (min_rec, max_rec) = (RECORD_HEAD + crate::codec::MIN_ENCODED_LEN as u64, RECORD_HEAD + max_blob);
+        if header.sectors.checked_mul(min_rec).is_none_or(|b| b > body)
+            || header.sectors.checked_mul(max_rec).is_some_and(|b| b < body)
+        {
+            return Err(fail(format!(
+                "header says {} sectors, which cannot fill the {body} bytes of records in the file",
+                header.sectors
+            )));
+        }
+        let mut crc = crc32fast::Hasher::new();
+        crc.update(&head);
+        crc.update(&hjson);
+        Ok(MapReader {
+            path,
+            r: std::io::BufReader::with_capacity(1 << 20, file),
+            crc,
+            records_left: header.sectors,
+            header,
+            at: 16 + hlen,
+            body_end: len - TRAILER,
+            stored_crc,
+            max_blob,
+        })
     }
-    let u32_at = |at: usize| -> Result<u32> {
-        body.get(at..at + 4)
-            .map(|b| u32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-            .ok_or_else(|| fail("record runs past the end".into()))
-    };
-    let version = u32_at(8)?;
-    if version != FORMAT_VERSION {
-        return Err(fail(format!("format version {version}, this build reads {FORMAT_VERSION}")));
+
+    fn header(&self) -> &MapFileHeader {
+        &self.header
     }
-    let hlen = u32_at(12)? as usize;
-    let hjson = body.get(16..16 + hlen).ok_or_else(|| fail("header runs past the end".into()))?;
-    let header: MapFileHeader = serde_json::from_slice(hjson).map_err(|e| fail(format!("header: {e}")))?;
-    let mut at = 16 + hlen;
-    // The header's count is untrusted: never reserve more records than the body can hold.
-    let mut records = Vec::with_capacity((header.sectors as usize).min(body.len() / 12));
-    while at < body.len() {
-        let rev = body
-            .get(at..at + 8)
-            .map(|b| u64::from_le_bytes([b[0], b[1], b[2], b[3], b[4], b[5], b[6], b[7]]))
-            .ok_or_else(|| fail("record runs past the end".into()))?;
-        let len = u32_at(at + 8)? as usize;
-        let blob = body.get(at + 12..at + 12 + len).ok_or_else(|| fail("record runs past the end".into()))?;
-        records.push((rev, blob.to_vec()));
-        at += 12 + len;
+
+    fn read(&mut self, n: u64) -> Result<Vec<u8>> {
+        if self.at + n > self.body_end {
+            return Err(self.fail("record runs past the end".into()));
+        }
+        let mut b = vec![0u8; n as usize];
+        self.r.read_exact(&mut b).map_err(|e| EngineError::io(self.path, e))?;
+        self.crc.update(&b);
+        self.at += n;
+        Ok(b)
     }
-    if records.len() as u64 != header.sectors {
-        return Err(fail(format!("header says {} sectors, file has {}", header.sectors, records.len())));
+
+    /// The next record, or `None` after the header's count.
+    fn next_record(&mut self) -> Result<Option<SectorRecord>> {
+        if self.records_left == 0 {
+            return Ok(None);
+        }
+        self.records_left -= 1;
+        let h = self.read(RECORD_HEAD)?;
+        let rev = u64::from_le_bytes([h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7]]);
+        let len = u32::from_le_bytes([h[8], h[9], h[10], h[11]]) as u64;
+        if len > self.max_blob {
+            return Err(self.fail(format!("record of {len} bytes, a sector encodes to at most {}", self.max_blob)));
+        }
+        Ok(Some((rev, self.read(len)?)))
     }
-    Ok((header, records))
+
+    /// After the last record: no bytes left over, CRC matches.
+    fn finish(&self) -> Result<()> {
+        if self.at != self.body_end {
+            return Err(self.fail(format!(
+                "header says {} sectors, but {} bytes follow them",
+                self.header.sectors,
+                self.body_end - self.at
+            )));
+        }
+        if self.crc.clone().finalize() != self.stored_crc {
+            return Err(self.fail("checksum mismatch (file damaged)".into()));
+        }
+        Ok(())
+    }
 }

@@ -90,3 +90,212 @@ fn load_rejects_other_geometry_and_missing_files() {
         Err(EngineError::Io { .. })
     ));
 }
+
+/// Issue 17 item 1: concurrent saves to one path used to share one fixed `<file>.tmp` and
+/// could leave a damaged file while both reported success. Now every save that returns
+/// Ok left a complete file, a refused one says why, and the file always loads.
+#[test]
+fn concurrent_saves_to_one_path_never_damage_it() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("map.occl");
+    let frames = common::frames(3, 0);
+    let mut engines: Vec<Engine> = (1..=2)
+        .map(|n| {
+            let mut e = common::engine();
+            for f in &frames[..n] {
+                e.submit(f.clone()).unwrap();
+                e.tick(f64::INFINITY);
+            }
+            e
+        })
+        .collect();
+    let digests: Vec<u64> = engines.iter().map(|e| e.content_digest().unwrap()).collect();
+    assert_ne!(digests[0], digests[1]);
+    let (mut oks, mut refused) = (0, 0);
+    for _round in 0..30 {
+        let barrier = std::sync::Barrier::new(2);
+        let results: Vec<Result<_, EngineError>> = std::thread::scope(|s| {
+            let hs: Vec<_> = engines
+                .iter_mut()
+                .map(|e| {
+                    let (b, p) = (&barrier, &path);
+                    s.spawn(move || {
+                        b.wait();
+                        e.save(p)
+                    })
+                })
+                .collect();
+            hs.into_iter().map(|h| h.join().unwrap()).collect()
+        });
+        let loaded =
+            Engine::load_cpu(&path, common::config()).expect("the file loads after every round").content_digest();
+        let d = loaded.unwrap();
+        let ok: Vec<usize> = (0..2).filter(|&i| results[i].is_ok()).collect();
+        assert!(!ok.is_empty(), "at least one save succeeds");
+        assert!(ok.iter().any(|&i| digests[i] == d), "file holds a save that reported success");
+        for r in &results {
+            match r {
+                Ok(_) => oks += 1,
+                Err(EngineError::Io { source, .. }) if source.kind() == std::io::ErrorKind::WouldBlock => {
+                    assert!(source.to_string().contains("in progress"), "{source}");
+                    refused += 1;
+                }
+                Err(e) => panic!("unexpected save error: {e}"),
+            }
+        }
+    }
+    assert!(oks >= 30, "{oks} saves succeeded, {refused} refused");
+    let names: Vec<_> = std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name()).collect();
+    assert_eq!(names, ["map.occl"], "no temp or lock files left");
+}
+
+/// Child half of `two_processes_saving_one_path` (runs only when that test starts it).
+#[test]
+#[ignore]
+fn save_child() {
+    let Ok(spec) = std::env::var("OCCLUDE_SAVE_CHILD") else { return };
+    let (path, n) = spec.split_once('|').unwrap();
+    let n: usize = n.parse().unwrap();
+    let mut e = common::engine();
+    for f in &common::frames(n, 0) {
+        e.submit(f.clone()).unwrap();
+        e.tick(f64::INFINITY);
+    }
+    let mut ok = 0;
+    for _ in 0..40 {
+        match e.save(std::path::Path::new(path)) {
+            Ok(_) => ok += 1,
+            Err(EngineError::Io { source, .. }) if source.kind() == std::io::ErrorKind::WouldBlock => {}
+            Err(err) => panic!("unexpected save error: {err}"),
+        }
+    }
+    println!("saves-ok={ok} digest={}", e.content_digest().unwrap());
+}
+
+/// Issue 17 item 1, across processes: two processes saving to one path in a loop leave a
+/// file that loads and equals one of them; the lock (flock) works between processes.
+#[test]
+fn two_processes_saving_one_path() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("map.occl");
+    let exe = std::env::current_exe().unwrap();
+    let children: Vec<_> = [1, 2]
+        .iter()
+        .map(|n| {
+            std::process::Command::new(&exe)
+                .args(["--exact", "save_child", "--ignored", "--nocapture", "--test-threads=1"])
+                .env("OCCLUDE_SAVE_CHILD", format!("{}|{n}", path.display()))
+                .stdout(std::process::Stdio::piped())
+                .spawn()
+                .unwrap()
+        })
+        .collect();
+    let mut digests = Vec::new();
+    for c in children {
+        let out = c.wait_with_output().unwrap();
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success(), "child failed: {text}");
+        let line = text
+            .lines()
+            .find_map(|l| l.find("saves-ok=").map(|i| &l[i..]))
+            .unwrap_or_else(|| panic!("no report: {text}"));
+        let (ok, d) = line.trim_start_matches("saves-ok=").split_once(" digest=").unwrap();
+        assert!(ok.parse::<u32>().unwrap() > 0, "every save of one child was refused: {line}");
+        digests.push(d.parse::<u64>().unwrap());
+    }
+    let d = Engine::load_cpu(&path, common::config()).unwrap().content_digest().unwrap();
+    assert!(digests.contains(&d), "file {d:#x} equals neither process ({digests:?})");
+}
+
+fn expect_format_error_fast(path: &std::path::Path, what: &str) -> String {
+    // On a worker thread so that a loader that blocks (the FIFO case) fails the test
+    // after a generous deadline instead of hanging it.
+    let (tx, rx) = std::sync::mpsc::channel();
+    let p = path.to_path_buf();
+    std::thread::spawn(move || {
+        let _ = tx.send(Engine::load_cpu(&p, common::config()).map(|_| ()));
+    });
+    let r = rx.recv_timeout(std::time::Duration::from_secs(120)).unwrap_or_else(|_| panic!("{what}: load hangs"));
+    match r {
+        Err(EngineError::Format { reason, .. }) => reason,
+        other => panic!("{what}: expected a format error, got {other:?}"),
+    }
+}
+
+/// Issue 17 item 5: the loader refuses what is not a regular file before reading it.
+#[cfg(unix)]
+#[test]
+fn load_refuses_fifos_and_devices() {
+    let dir = tempfile::tempdir().unwrap();
+    let fifo = dir.path().join("fifo.occl");
+    let st = std::process::Command::new("mkfifo").arg(&fifo).status().unwrap();
+    assert!(st.success(), "mkfifo failed");
+    let r = expect_format_error_fast(&fifo, "FIFO");
+    assert!(r.contains("not a regular file"), "{r}");
+    let zero = dir.path().join("zero.occl");
+    std::os::unix::fs::symlink("/dev/zero", &zero).unwrap();
+    let r = expect_format_error_fast(&zero, "link to /dev/zero");
+    assert!(r.contains("not a regular file"), "{r}");
+    let r = expect_format_error_fast(dir.path(), "folder");
+    assert!(r.contains("not a regular file"), "{r}");
+    assert!(occlude_engine::persist::read_map_header(&zero).is_err());
+}
+
+/// Issue 17 item 5: a huge sparse file is rejected from its first bytes, whether it has no
+/// map header at all or a valid one followed by garbage, without reading the whole file
+/// (the old loader read it all into memory first).
+#[test]
+fn load_rejects_huge_sparse_files_from_the_header() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut e = common::engine();
+    e.submit(common::frames(1, 0).remove(0)).unwrap();
+    e.tick(f64::INFINITY);
+    let good = dir.path().join("good.occl");
+    e.save(&good).unwrap();
+    let bytes = std::fs::read(&good).unwrap();
+    let hlen = u32::from_le_bytes(bytes[12..16].try_into().unwrap()) as usize;
+    let sparse = |name: &str, prefix: &[u8]| {
+        let p = dir.path().join(name);
+        let f = std::fs::File::create(&p).unwrap();
+        std::io::Write::write_all(&mut &f, prefix).unwrap();
+        // 1 TiB where the file system allows it, else 8 GiB: far more than is sane to read.
+        if f.set_len(1 << 40).is_err() {
+            f.set_len(8 << 30).unwrap();
+        }
+        p
+    };
+    let r = expect_format_error_fast(&sparse("zeros.occl", &[]), "sparse zeros");
+    assert!(r.contains("bad magic"), "{r}");
+    let r = expect_format_error_fast(&sparse("header.occl", &bytes[..16 + hlen]), "valid header, then zeros");
+    assert!(r.contains("end marker") || r.contains("sectors"), "{r}");
+    // With a plausible end marker too, the header's sector count cannot fill the file.
+    let p = sparse("ended.occl", &bytes[..16 + hlen]);
+    let len = std::fs::metadata(&p).unwrap().len();
+    let f = std::fs::OpenOptions::new().write(true).open(&p).unwrap();
+    std::os::unix::fs::FileExt::write_all_at(&f, &bytes[bytes.len() - 12..], len - 12).unwrap();
+    let r = expect_format_error_fast(&p, "valid header and end, zeros between");
+    assert!(r.contains("cannot fill"), "{r}");
+}
+
+/// Issue 17 item 5: a record may not claim more bytes than a sector can encode to.
+#[test]
+fn load_bounds_each_record() {
+    let dir = tempfile::tempdir().unwrap();
+    let mut e = common::engine();
+    e.submit(common::frames(1, 0).remove(0)).unwrap();
+    e.tick(f64::INFINITY);
+    let good = dir.path().join("good.occl");
+    let rep = e.save(&good).unwrap();
+    assert!(rep.sectors >= 2);
+    let mut bytes = std::fs::read(&good).unwrap();
+    let hlen = u32::from_le_bytes(bytes[12..16].try_into().unwrap()) as usize;
+    let at = 16 + hlen + 8;
+    bytes[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
+    let bad = dir.path().join("bad.occl");
+    std::fs::write(&bad, &bytes).unwrap();
+    let r = expect_format_error_fast(&bad, "oversized record");
+    assert!(r.contains("at most"), "{r}");
+    // Header-only reads see the header of a good file without reading the records.
+    let h = occlude_engine::persist::read_map_header(&good).unwrap();
+    assert_eq!(h.sectors, rep.sectors);
+}

@@ -7,7 +7,7 @@
 
 #![allow(clippy::unwrap_used)]
 
-#[allow(dead_code)]
+// The example allows dead_code itself (its `main` is unused here).
 #[path = "../examples/crash_harness.rs"]
 mod harness;
 
