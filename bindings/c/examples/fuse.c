@@ -22,7 +22,7 @@ static int check(OccludeStatus s, const char *what) {
   if (s == OCCLUDE_STATUS_OK) return 1;
   char msg[512];
   occlude_last_error(msg, sizeof msg, NULL);
-  fprintf(stderr, "%s failed with status %d: %s\n", what, (int)s, msg);
+  fprintf(stderr, "%s failed with %s: %s\n", what, occlude_status_string(s), msg);
   return 0;
 }
 
@@ -32,7 +32,7 @@ static int check(OccludeStatus s, const char *what) {
   } while (0)
 
 int main(void) {
-  OccludeConfig cfg;
+  OccludeConfig cfg = {.struct_size = sizeof cfg}; /* sized struct: set struct_size first */
   CHECK(occlude_config_default(&cfg));
   cfg.voxel_size_m = 0.02f;
   cfg.sector_bricks = 2; /* small sectors: several mesh events */
@@ -55,9 +55,9 @@ int main(void) {
     }
     OccludeIntegrateStats st;
     if (f % 2 == 0)
-      CHECK(occlude_integrate_depth_f32(recon, depth_m, W * H, &k, pose, f / 30.0, 0, &st));
+      CHECK(occlude_integrate_depth_f32(recon, depth_m, sizeof depth_m, 0, &k, pose, f / 30.0, 0, &st));
     else
-      CHECK(occlude_integrate_depth_u16(recon, depth_mm, W * H, &k, 0.001f, pose, f / 30.0, 1, &st));
+      CHECK(occlude_integrate_depth_u16(recon, depth_mm, sizeof depth_mm, 0, &k, 0.001f, pose, f / 30.0, 1, &st));
     printf("frame %d: %llu valid pixels, %llu bricks allocated, %.2f ms\n", f, (unsigned long long)st.valid,
            (unsigned long long)st.bricks_allocated, st.allocate_ms + st.integrate_ms);
 
@@ -125,14 +125,16 @@ int main(void) {
   double bad_pose[16] = {2, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
   OccludeMemory before, after;
   CHECK(occlude_memory(recon, &before));
-  OccludeStatus s = occlude_integrate_depth_f32(recon, depth_m, W * H, &k, bad_pose, 1.0, 0, NULL);
+  OccludeStatus s = occlude_integrate_depth_f32(recon, depth_m, sizeof depth_m, 0, &k, bad_pose, 1.0, 0, NULL);
   char msg[256];
   size_t len = 0;
   occlude_last_error(msg, sizeof msg, &len);
-  printf("bad pose -> status %d: %s\n", (int)s, msg);
+  printf("bad pose -> %s: %s\n", occlude_status_string(s), msg);
   CHECK(occlude_memory(recon, &after));
   if (s != OCCLUDE_STATUS_INVALID_POSE || len == 0 || before.bricks != after.bricks) return 1;
-  if (occlude_integrate_depth_f32(recon, depth_m, W * H - 1, &k, bad_pose, 1.0, 0, NULL) !=
+  /* A buffer one byte short of width x height samples. */
+  double good_pose[16] = {1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, -0.7, 0, 0, 0, 1};
+  if (occlude_integrate_depth_f32(recon, depth_m, sizeof depth_m - 1, 0, &k, good_pose, 1.0, 0, NULL) !=
       OCCLUDE_STATUS_BUFFER_SIZE)
     return 1;
 

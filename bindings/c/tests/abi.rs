@@ -33,7 +33,7 @@ fn fuse_events_and_copy_out() {
     // SAFETY: all buffers sized as declared.
     unsafe {
         assert_eq!(
-            occlude_integrate_depth_f32(h, depth.as_ptr(), depth.len(), &K, POSE.as_ptr(), 0.0, 0, &mut stats),
+            occlude_integrate_depth_f32(h, depth.as_ptr(), 4 * depth.len(), 0, &K, POSE.as_ptr(), 0.0, 0, &mut stats),
             OccludeStatus::Ok
         );
         assert_eq!(stats.valid, u64::from(W * H));
@@ -65,7 +65,7 @@ fn fuse_events_and_copy_out() {
         assert!(pos.chunks(3).all(|p| p[2].abs() < 0.002), "vertices on the wall z = 0");
         assert!(nrm.chunks(3).all(|n| n[2] < -0.9), "normals towards the camera");
         // Same frame again: existing sectors are updated, not added.
-        occlude_integrate_depth_f32(h, depth.as_ptr(), depth.len(), &K, POSE.as_ptr(), 0.1, 0, null_mut());
+        occlude_integrate_depth_f32(h, depth.as_ptr(), 4 * depth.len(), 0, &K, POSE.as_ptr(), 0.1, 0, null_mut());
         occlude_update_mesh(h, &mut n);
         occlude_mesh_events(h, events.as_mut_ptr(), events.len(), &mut written);
         assert!(events[..written].iter().all(|e| e.kind == OccludeMeshEventKind::Updated));
@@ -94,17 +94,18 @@ fn errors_are_categorised_and_leave_the_map_alone() {
         let mut nan = POSE;
         nan[3] = f64::NAN;
         let call = |k: &OccludeIntrinsics, pose: &[f64; 16], len: usize, scale: f32| {
-            occlude_integrate_depth_u16(h, depth.as_ptr(), len, k, scale, pose.as_ptr(), 0.0, 0, null_mut())
+            occlude_integrate_depth_u16(h, depth.as_ptr(), 2 * len, 0, k, scale, pose.as_ptr(), 0.0, 0, null_mut())
         };
         assert_eq!(call(&K, &nan, depth.len(), 0.001), OccludeStatus::InvalidPose);
         assert!(last_error().starts_with("invalid pose"), "{}", last_error());
         let zero_f = OccludeIntrinsics { fx: 0.0, ..K };
         assert_eq!(call(&zero_f, &POSE, depth.len(), 0.001), OccludeStatus::InvalidIntrinsics);
         assert_eq!(call(&K, &POSE, depth.len() - 1, 0.001), OccludeStatus::BufferSize);
-        assert!(last_error().contains("expected 3072"), "{}", last_error());
+        assert!(last_error().contains("expected 6144"), "{}", last_error());
         assert_eq!(call(&K, &POSE, depth.len(), 0.0), OccludeStatus::InvalidConfig);
         assert_eq!(call(&K, &POSE, depth.len(), 1.0), OccludeStatus::NoValidDepth); // 1000 m: out of range
-        let ok = occlude_integrate_depth_u16(h, null(), depth.len(), &K, 0.001, POSE.as_ptr(), 0.0, 0, null_mut());
+        let ok =
+            occlude_integrate_depth_u16(h, null(), 2 * depth.len(), 0, &K, 0.001, POSE.as_ptr(), 0.0, 0, null_mut());
         assert_eq!(ok, OccludeStatus::InvalidArgument);
         let pts = [0.0f32, f32::NAN, 1.0];
         let origin = [0.0f32; 3];
@@ -122,11 +123,14 @@ fn errors_are_categorised_and_leave_the_map_alone() {
 
 #[test]
 fn config_defaults_and_validation() {
-    let mut c = std::mem::MaybeUninit::<OccludeConfig>::uninit();
-    // SAFETY: valid out pointers.
+    // SAFETY: valid out pointers; struct_size set before each call.
     unsafe {
-        assert_eq!(occlude_config_default(c.as_mut_ptr()), OccludeStatus::Ok);
-        let mut c = c.assume_init();
+        let mut c: OccludeConfig = std::mem::zeroed();
+        assert_eq!(occlude_config_default(&mut c), OccludeStatus::StructSize, "struct_size 0 is refused");
+        assert!(last_error().contains("sizeof(OccludeConfig)"), "{}", last_error());
+        assert_eq!(c.voxel_size_m, 0.0, "nothing written");
+        c.struct_size = std::mem::size_of::<OccludeConfig>() as u32;
+        assert_eq!(occlude_config_default(&mut c), OccludeStatus::Ok);
         assert_eq!((c.voxel_size_m, c.sector_bricks, c.allocation_stride_px), (0.02, 8, 4));
         c.voxel_size_m = 0.0;
         let mut h = std::ptr::NonNull::<OccludeReconstruction>::dangling().as_ptr();
@@ -142,7 +146,11 @@ fn last_error_truncates_and_reports_length() {
     let mut h = null_mut();
     // SAFETY: valid pointers.
     unsafe {
-        let bad = OccludeConfig { sector_bricks: 0, ..std::mem::zeroed() };
+        let bad = OccludeConfig {
+            struct_size: std::mem::size_of::<OccludeConfig>() as u32,
+            sector_bricks: 0,
+            ..std::mem::zeroed()
+        };
         occlude_create(&bad, &mut h);
         let mut len = 0;
         assert_eq!(occlude_last_error(null_mut(), 0, &mut len), OccludeStatus::BufferSize);
@@ -150,5 +158,51 @@ fn last_error_truncates_and_reports_length() {
         let mut buf = [1u8; 8];
         assert_eq!(occlude_last_error(buf.as_mut_ptr().cast(), 8, &mut len), OccludeStatus::BufferSize);
         assert_eq!(buf[7], 0);
+    }
+}
+
+#[test]
+fn strided_depth_fuses_like_packed() {
+    let (a, b) = (create(), create());
+    let packed = vec![1.0f32; (W * H) as usize];
+    // Rows of 70 floats, the last 6 of each row garbage that must be ignored.
+    let stride = 70usize;
+    let mut strided = vec![f32::NAN; stride * H as usize];
+    for y in 0..H as usize {
+        strided[y * stride..y * stride + W as usize].fill(1.0);
+    }
+    // SAFETY: buffers sized as declared.
+    unsafe {
+        let st =
+            occlude_integrate_depth_f32(a, packed.as_ptr(), 4 * packed.len(), 0, &K, POSE.as_ptr(), 0.0, 0, null_mut());
+        assert_eq!(st, OccludeStatus::Ok);
+        // The buffer may end right after the last row's samples.
+        let bytes = 4 * (stride * (H as usize - 1) + W as usize);
+        let mut stats = OccludeIntegrateStats::default();
+        let st =
+            occlude_integrate_depth_f32(b, strided.as_ptr(), bytes, 4 * stride, &K, POSE.as_ptr(), 0.0, 0, &mut stats);
+        assert_eq!(st, OccludeStatus::Ok, "{}", last_error());
+        assert_eq!(stats.valid, u64::from(W * H), "padding is not read as depth");
+        let st = occlude_integrate_depth_f32(
+            b,
+            strided.as_ptr(),
+            bytes - 1,
+            4 * stride,
+            &K,
+            POSE.as_ptr(),
+            0.0,
+            0,
+            null_mut(),
+        );
+        assert_eq!(st, OccludeStatus::BufferSize);
+        let (mut na, mut ia, mut nb, mut ib) = (0, 0, 0, 0);
+        occlude_update_mesh(a, null_mut());
+        occlude_update_mesh(b, null_mut());
+        occlude_merged_mesh_size(a, &mut na, &mut ia);
+        occlude_merged_mesh_size(b, &mut nb, &mut ib);
+        assert!(ia > 0);
+        assert_eq!((na, ia), (nb, ib));
+        occlude_destroy(a);
+        occlude_destroy(b);
     }
 }
