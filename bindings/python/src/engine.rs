@@ -9,8 +9,8 @@
 //! engine (whose state may then be half-updated) refuses further calls.
 
 use crate::{
-    mesh_arrays, parse_intrinsics, parse_pose, read_depth, read_points, to_py, BackendError, FormatError,
-    InvalidConfig, IoError, OccludeError,
+    check_image, depth_scale_hint, mesh_arrays, parse_intrinsics, parse_pose, read_depth, read_points, to_py,
+    BackendError, FormatError, InvalidConfig, IoError, OccludeError, PoseCheckMode, PoseGuard,
 };
 use glam::IVec3;
 use numpy::{PyArray1, PyArray2, PyArrayMethods};
@@ -33,6 +33,8 @@ const MIB: f64 = (1u64 << 20) as f64;
 enum Failure {
     /// The engine panicked (now or in an earlier call); its state cannot be trusted.
     Poisoned(String),
+    /// `close()` has run.
+    Closed,
 }
 
 fn panic_message(p: &(dyn std::any::Any + Send)) -> String {
@@ -46,6 +48,7 @@ impl From<Failure> for PyErr {
     fn from(f: Failure) -> PyErr {
         match f {
             Failure::Poisoned(m) => OccludeError::new_err(m),
+            Failure::Closed => OccludeError::new_err("the Engine is closed"),
         }
     }
 }
@@ -187,6 +190,7 @@ struct Kw {
     backend: String,
     adapter: Option<String>,
     forbid_cpu_adapter: bool,
+    pose_check: PoseCheckMode,
 }
 
 impl Kw {
@@ -291,8 +295,10 @@ fn config_dict<'py>(
     c: &EngineConfig,
     backend: &str,
     device: &DeviceConfig,
+    pose_check: PoseCheckMode,
 ) -> PyResult<Bound<'py, PyDict>> {
     let d = PyDict::new(py);
+    d.set_item("pose_check", pose_check.name())?;
     let (m, f) = (&c.map, &c.fusion);
     d.set_item("voxel_size", m.voxel_size_m)?;
     d.set_item("sector_bricks", m.sector_bricks)?;
@@ -378,6 +384,22 @@ impl MeshEvent {
         }
     }
 
+    /// This event's mesh as a `trimesh.Trimesh`; `ValueError` for removed events.
+    fn to_trimesh<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let mesh = self.mesh(py)?.ok_or_else(|| {
+            pyo3::exceptions::PyValueError::new_err("a removed event has no mesh (check ev.kind first)")
+        })?;
+        crate::convert(py, "to_trimesh", mesh)
+    }
+
+    /// This event's mesh as an `open3d.geometry.TriangleMesh`; `ValueError` for removed events.
+    fn to_open3d<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let mesh = self.mesh(py)?.ok_or_else(|| {
+            pyo3::exceptions::PyValueError::new_err("a removed event has no mesh (check ev.kind first)")
+        })?;
+        crate::convert(py, "to_open3d", mesh)
+    }
+
     fn __repr__(&self) -> String {
         format!(
             "MeshEvent(kind={:?}, key={:?}, version={}, lod={}, triangles={}{})",
@@ -399,7 +421,10 @@ impl MeshEvent {
 #[pyclass(name = "Engine", module = "occlude")]
 #[derive(Debug)]
 struct PyEngine {
-    inner: Mutex<occlude_engine::Engine>,
+    /// `None` once `close()` has run.
+    inner: Mutex<Option<occlude_engine::Engine>>,
+    /// Watches submitted depth frames for `camera_from_world` poses.
+    pose_guard: Mutex<PoseGuard>,
     /// Requested backend and device (for `config()`).
     requested: String,
     device: DeviceConfig,
@@ -414,7 +439,10 @@ impl PyEngine {
             let mut g = inner.lock().map_err(|_| {
                 Failure::Poisoned("the engine is unusable after an earlier internal error (a panic)".into())
             })?;
-            Ok::<R, Failure>(f(&mut g))
+            match g.as_mut() {
+                Some(engine) => Ok::<R, Failure>(f(engine)),
+                None => Err(Failure::Closed),
+            }
         })?;
         Ok(r?)
     }
@@ -440,7 +468,8 @@ impl PyEngine {
         })?;
         let (engine, fallback_reason) = made.map_err(|e| engine_err(e, store.as_ref()))?;
         Ok(PyEngine {
-            inner: Mutex::new(engine),
+            inner: Mutex::new(Some(engine)),
+            pose_guard: Mutex::new(PoseGuard::new(kw.pose_check)),
             requested: kw.backend.clone(),
             device: kw.gpu()?.unwrap_or_default(),
             fallback_reason,
@@ -477,7 +506,7 @@ impl PyEngine {
         initial_mesh_ms_per_brick=0.02, cost_model_learning=true, budget_margin=0.1, slice_fusion=true,
         fusion_share=0.7, fail_over_to_cpu=true, lod=false,
         lod_distances=(3.0, 6.0), lod_leave_factor=0.9, backend="cpu", adapter=None,
-        forbid_cpu_adapter=false))]
+        forbid_cpu_adapter=false, pose_check="warn"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         py: Python<'_>,
@@ -515,6 +544,7 @@ impl PyEngine {
         backend: &str,
         adapter: Option<String>,
         forbid_cpu_adapter: bool,
+        pose_check: &str,
     ) -> PyResult<Self> {
         let kw = Kw {
             voxel_size: Some(voxel_size),
@@ -551,6 +581,7 @@ impl PyEngine {
             backend: backend.to_string(),
             adapter,
             forbid_cpu_adapter,
+            pose_check: PoseCheckMode::parse(pose_check)?,
         };
         let config = kw.config(MapConfig::default(), FusionConfig::default())?;
         Self::build(py, &kw, config, None)
@@ -570,7 +601,7 @@ impl PyEngine {
         initial_mesh_ms_per_brick=0.02, cost_model_learning=true, budget_margin=0.1, slice_fusion=true,
         fusion_share=0.7, fail_over_to_cpu=true, lod=false,
         lod_distances=(3.0, 6.0), lod_leave_factor=0.9, backend="cpu", adapter=None,
-        forbid_cpu_adapter=false))]
+        forbid_cpu_adapter=false, pose_check="warn"))]
     #[allow(clippy::too_many_arguments)]
     fn load(
         py: Python<'_>,
@@ -609,6 +640,7 @@ impl PyEngine {
         backend: &str,
         adapter: Option<String>,
         forbid_cpu_adapter: bool,
+        pose_check: &str,
     ) -> PyResult<Self> {
         let kw = Kw {
             voxel_size,
@@ -645,6 +677,7 @@ impl PyEngine {
             backend: backend.to_string(),
             adapter,
             forbid_cpu_adapter,
+            pose_check: PoseCheckMode::parse(pose_check)?,
         };
         // Settings left as None come from the file's header (the loader reads and verifies
         // the file again before it builds anything).
@@ -664,7 +697,7 @@ impl PyEngine {
     /// backend) under the constructor's keyword names; budgets in MiB.
     #[staticmethod]
     fn defaults(py: Python<'_>) -> PyResult<Bound<'_, PyDict>> {
-        config_dict(py, &EngineConfig::default(), "cpu", &DeviceConfig::default())
+        config_dict(py, &EngineConfig::default(), "cpu", &DeviceConfig::default(), PoseCheckMode::Warn)
     }
 
     /// `EngineConfig::default()` as serde writes it (Rust field names), for the test that
@@ -678,14 +711,17 @@ impl PyEngine {
     /// one asked for; the `backend` property says which one runs).
     fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let c = self.with(py, |e| e.config().clone())?;
-        config_dict(py, &c, &self.requested, &self.device)
+        let mode = self.pose_guard.lock().map(|g| g.mode).unwrap_or(PoseCheckMode::Warn);
+        config_dict(py, &c, &self.requested, &self.device, mode)
     }
 
     /// Queue one z-depth image (HxW `uint16` with `depth_scale` metres per unit, default
     /// 0.001, or `float32` metres; other dtypes are converted) from camera `camera_id`
-    /// with `world_from_camera` (4x4). Validated here: on error nothing is queued and the
+    /// with `world_from_camera` (4x4). `intrinsics` and `image_size` as in
+    /// `Reconstruction.integrate_depth`. Validated here: on error nothing is queued and the
     /// engine is unchanged. The camera's pose takes effect at once (activation, priorities).
-    #[pyo3(signature = (depth, *, intrinsics, world_from_camera, camera_id=0, depth_scale=None, timestamp=0.0))]
+    #[pyo3(signature = (depth, intrinsics, world_from_camera, depth_scale=None, *, camera_id=0, timestamp=0.0,
+        image_size=None))]
     #[allow(clippy::too_many_arguments)]
     fn submit_depth(
         &self,
@@ -693,22 +729,75 @@ impl PyEngine {
         depth: &Bound<'_, PyAny>,
         intrinsics: &Bound<'_, PyAny>,
         world_from_camera: &Bound<'_, PyAny>,
-        camera_id: u32,
         depth_scale: Option<f32>,
+        camera_id: u32,
         timestamp: f64,
+        image_size: Option<(usize, usize)>,
     ) -> PyResult<()> {
         let k = parse_intrinsics(py, intrinsics)?;
         let pose = parse_pose(py, world_from_camera)?;
         // The queue keeps the frame until a tick fuses it, so its samples are copied
         // once into a buffer the frame owns.
         let (data, w, h, _) = read_depth(py, depth, depth_scale, &mut Vec::new(), &mut Vec::new())?;
-        let frame = crate::depth_frame(data, w, h, k, pose, timestamp, camera_id)?;
-        self.with(py, move |e| e.submit(frame))?.map_err(|e| self.err(py, e))
+        check_image(py, &k, image_size, w, h)?;
+        let frame = crate::depth_frame(data, w, h, k.k, pose, timestamp, camera_id)?;
+        {
+            let mut guard = self
+                .pose_guard
+                .lock()
+                .map_err(|_| OccludeError::new_err("the pose check is unusable after an earlier panic"))?;
+            guard.observe(py, &frame.view())?;
+        }
+        // Queued frames are validated on submit, so "no valid depth" surfaces here.
+        self.with(py, move |e| e.submit(frame))?
+            .map_err(|e| self.err(py, e))
+            .map_err(|e| depth_scale_hint(e, py, depth_scale))
+    }
+
+    /// Close the engine: the store's writer thread finishes its queued writes and the
+    /// files close. Every later call raises `OccludeError`; closing twice is harmless.
+    /// `with occlude.Engine(...) as e:` closes on leaving the block.
+    fn close(&self, py: Python<'_>) -> PyResult<()> {
+        let inner = &self.inner;
+        guarded(py, || {
+            // A poisoned lock still holds the engine: take it so its threads and files close.
+            let mut g = inner.lock().unwrap_or_else(|p| p.into_inner());
+            drop(g.take());
+        })?;
+        Ok(())
+    }
+
+    /// True once `close()` has run.
+    #[getter]
+    fn closed(&self) -> bool {
+        self.inner.lock().map(|g| g.is_none()).unwrap_or(false)
+    }
+
+    fn __enter__(slf: Py<Self>) -> Py<Self> {
+        slf
+    }
+
+    #[pyo3(signature = (*_exc))]
+    fn __exit__(&self, py: Python<'_>, _exc: &Bound<'_, PyTuple>) -> PyResult<bool> {
+        self.close(py)?;
+        Ok(false)
+    }
+
+    /// The merged mesh as a `trimesh.Trimesh` (needs `pip install trimesh`).
+    fn to_trimesh<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let mesh = self.merged_mesh(py)?;
+        crate::convert(py, "to_trimesh", mesh)
+    }
+
+    /// The merged mesh as an `open3d.geometry.TriangleMesh` (needs `pip install open3d`).
+    fn to_open3d<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let mesh = self.merged_mesh(py)?;
+        crate::convert(py, "to_open3d", mesh)
     }
 
     /// Queue an Nx3 point cloud (world frame, metres) measured from the sensor `origin`,
     /// as sensor `camera_id` (its origin drives activation like a camera's position).
-    #[pyo3(signature = (points, *, origin, camera_id=0, timestamp=0.0))]
+    #[pyo3(signature = (points, origin, *, camera_id=0, timestamp=0.0))]
     fn submit_points(
         &self,
         py: Python<'_>,
@@ -737,7 +826,7 @@ impl PyEngine {
         world_from_camera: &Bound<'_, PyAny>,
         far: Option<f32>,
     ) -> PyResult<()> {
-        let [fx, fy, cx, cy] = parse_intrinsics(py, intrinsics)?;
+        let [fx, fy, cx, cy] = parse_intrinsics(py, intrinsics)?.k;
         let intrinsics = Intrinsics {
             width: image_size.0,
             height: image_size.1,

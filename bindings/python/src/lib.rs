@@ -14,7 +14,7 @@ use occlude_core::{
     export, DepthData, DepthFrame, DepthSamples, DepthView, Error, FusionConfig, IntegrateStats, Intrinsics, MapConfig,
     Mesh, PointCloud, Pose, SectorKey, Weighting,
 };
-use pyo3::exceptions::{PyException, PyTypeError};
+use pyo3::exceptions::{PyException, PyTypeError, PyUserWarning};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
 
@@ -28,6 +28,18 @@ pyo3::create_exception!(occlude, InvalidPointCloud, OccludeError, "A point cloud
 pyo3::create_exception!(occlude, IoError, OccludeError, "Reading or writing a file failed.");
 pyo3::create_exception!(occlude, FormatError, OccludeError, "A map file or stored sector is corrupt or incompatible.");
 pyo3::create_exception!(occlude, BackendError, OccludeError, "The fusion backend failed (e.g. a GPU device was lost).");
+pyo3::create_exception!(
+    occlude,
+    PoseWarning,
+    PyUserWarning,
+    "The depth agrees better with the poses inverted: they look like camera_from_world."
+);
+pyo3::create_exception!(
+    occlude,
+    IntrinsicsWarning,
+    PyUserWarning,
+    "The principal point is far from the depth array's centre (transposed array or another resolution?)."
+);
 
 mod engine;
 
@@ -61,18 +73,46 @@ fn to_py(e: Error) -> PyErr {
     })
 }
 
-/// Parse `(fx, fy, cx, cy)` or a 3x3 K (no skew) into focal lengths and principal point.
-fn parse_intrinsics(py: Python<'_>, k: &Bound<'_, PyAny>) -> PyResult<[f64; 4]> {
+/// Intrinsics as the caller gave them: focal lengths and principal point, and the image
+/// size when the form carries one (Open3D's `PinholeCameraIntrinsic`, a 6-tuple).
+#[derive(Copy, Clone, Debug)]
+struct ParsedIntrinsics {
+    k: [f64; 4],
+    /// `(width, height)`.
+    size: Option<(usize, usize)>,
+}
+
+/// Parse `(fx, fy, cx, cy)`, `(width, height, fx, fy, cx, cy)` (Open3D's constructor
+/// order), a 3x3 K (no skew), or an object with `width`, `height` and `intrinsic_matrix`
+/// (Open3D's `PinholeCameraIntrinsic`).
+fn parse_intrinsics(py: Python<'_>, k: &Bound<'_, PyAny>) -> PyResult<ParsedIntrinsics> {
+    if k.hasattr("intrinsic_matrix")? && k.hasattr("width")? && k.hasattr("height")? {
+        let w: usize = k.getattr("width")?.extract()?;
+        let h: usize = k.getattr("height")?.extract()?;
+        let m = parse_intrinsics(py, &k.getattr("intrinsic_matrix")?)?;
+        return Ok(ParsedIntrinsics { k: m.k, size: Some((w, h)) });
+    }
     let np = py.import("numpy")?;
     let arr = np.call_method1("asarray", (k, "float64")).map_err(|e| {
-        InvalidIntrinsics::new_err(format!("intrinsics must be (fx, fy, cx, cy) or a 3x3 K matrix: {e}"))
+        InvalidIntrinsics::new_err(format!(
+            "intrinsics must be (fx, fy, cx, cy), (width, height, fx, fy, cx, cy) or a 3x3 K matrix: {e}"
+        ))
     })?;
     let arr: Bound<'_, numpy::PyArrayDyn<f64>> =
         arr.cast_into().map_err(|_| InvalidIntrinsics::new_err("intrinsics must be numeric"))?;
     let ro = arr.readonly();
     let v = ro.as_array();
-    match v.shape() {
-        [4] => Ok([v[[0]], v[[1]], v[[2]], v[[3]]]),
+    let k = match v.shape() {
+        [4] => [v[[0]], v[[1]], v[[2]], v[[3]]],
+        [6] => {
+            let (w, h) = (v[[0]], v[[1]]);
+            if !(w >= 1.0 && h >= 1.0 && w.fract() == 0.0 && h.fract() == 0.0 && w <= 1e6 && h <= 1e6) {
+                return Err(InvalidIntrinsics::new_err(format!(
+                    "(width, height, fx, fy, cx, cy): width and height must be whole pixel counts, got {w} x {h}"
+                )));
+            }
+            return Ok(ParsedIntrinsics { k: [v[[2]], v[[3]], v[[4]], v[[5]]], size: Some((w as usize, h as usize)) });
+        }
         [3, 3] => {
             let bottom = [v[[2, 0]], v[[2, 1]], v[[2, 2]]];
             if bottom != [0.0, 0.0, 1.0] || v[[1, 0]] != 0.0 {
@@ -84,11 +124,142 @@ fn parse_intrinsics(py: Python<'_>, k: &Bound<'_, PyAny>) -> PyResult<[f64; 4]> 
             if v[[0, 1]] != 0.0 {
                 return Err(InvalidIntrinsics::new_err(format!("skew K[0,1] = {} is not supported", v[[0, 1]])));
             }
-            Ok([v[[0, 0]], v[[1, 1]], v[[0, 2]], v[[1, 2]]])
+            [v[[0, 0]], v[[1, 1]], v[[0, 2]], v[[1, 2]]]
         }
-        s => Err(InvalidIntrinsics::new_err(format!(
-            "intrinsics must be (fx, fy, cx, cy) or a 3x3 K matrix, got shape {s:?}"
+        s => return Err(InvalidIntrinsics::new_err(format!(
+            "intrinsics must be (fx, fy, cx, cy), (width, height, fx, fy, cx, cy) or a 3x3 K matrix, got shape {s:?}"
         ))),
+    };
+    Ok(ParsedIntrinsics { k, size: None })
+}
+
+/// Check a `w × h` depth array against the intrinsics meant for it. With a known image
+/// size (from the intrinsics or `image_size`) the shape must match exactly; without one,
+/// a principal point outside the array is an error and one far from its centre a
+/// warning, since that is what a transposed array or another resolution looks like.
+fn check_image(
+    py: Python<'_>,
+    k: &ParsedIntrinsics,
+    image_size: Option<(usize, usize)>,
+    w: usize,
+    h: usize,
+) -> PyResult<()> {
+    if let (Some(a), Some(b)) = (k.size, image_size) {
+        if a != b {
+            return Err(InvalidIntrinsics::new_err(format!(
+                "image_size {b:?} disagrees with the intrinsics' own size {a:?} (width, height)"
+            )));
+        }
+    }
+    let [fx, fy, cx, cy] = k.k;
+    if let Some((ew, eh)) = image_size.or(k.size) {
+        if (ew, eh) != (w, h) {
+            let hint = if (ew, eh) == (h, w) { " (is the array transposed?)" } else { "" };
+            return Err(BufferSizeError::new_err(format!(
+                "depth array has shape (H, W) = ({h}, {w}) but the intrinsics are for a {ew}x{eh} image{hint}"
+            )));
+        }
+        return Ok(());
+    }
+    if ![fx, fy, cx, cy].iter().all(|v| v.is_finite()) || fx <= 0.0 || fy <= 0.0 {
+        return Ok(()); // the core rejects these intrinsics with its own message
+    }
+    if cx < -0.5 || cy < -0.5 || cx > w as f64 || cy > h as f64 {
+        return Err(InvalidIntrinsics::new_err(format!(
+            "principal point ({cx}, {cy}) lies outside the depth array of shape (H, W) = ({h}, {w}): is the array \
+             transposed, or are the intrinsics for another resolution? Pass image_size=(width, height) to check exactly"
+        )));
+    }
+    let off = ((cx - w as f64 / 2.0).abs() / w as f64).max((cy - h as f64 / 2.0).abs() / h as f64);
+    if off > 0.15 {
+        let msg = format!(
+            "principal point ({cx}, {cy}) is far from the centre of the depth array of shape (H, W) = ({h}, {w}): \
+             is the array transposed, or are the intrinsics for another resolution? Pass image_size=(width, height) \
+             to check exactly"
+        );
+        let warnings = py.import("warnings")?;
+        warnings.call_method1("warn", (msg, py.get_type::<IntrinsicsWarning>(), 1))?;
+    }
+    Ok(())
+}
+
+/// What to do when the depth says the poses are `camera_from_world`.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+enum PoseCheckMode {
+    Off,
+    Warn,
+    Error,
+}
+
+impl PoseCheckMode {
+    fn parse(s: &str) -> PyResult<Self> {
+        match s {
+            "off" => Ok(PoseCheckMode::Off),
+            "warn" => Ok(PoseCheckMode::Warn),
+            "error" => Ok(PoseCheckMode::Error),
+            other => Err(InvalidConfig::new_err(format!("pose_check must be 'warn', 'error' or 'off', got {other:?}"))),
+        }
+    }
+    fn name(self) -> &'static str {
+        match self {
+            PoseCheckMode::Off => "off",
+            PoseCheckMode::Warn => "warn",
+            PoseCheckMode::Error => "error",
+        }
+    }
+}
+
+/// The pose-convention check of one object (see `occlude_core::pose_check`).
+#[derive(Debug)]
+struct PoseGuard {
+    mode: PoseCheckMode,
+    check: occlude_core::PoseConventionCheck,
+    flagged: bool,
+}
+
+impl PoseGuard {
+    fn new(mode: PoseCheckMode) -> Self {
+        PoseGuard { mode, check: occlude_core::PoseConventionCheck::new(), flagged: false }
+    }
+    /// Look at a frame before it is fused: warns once, or (mode "error") refuses this and
+    /// every later frame once the depth has shown the poses to be inverted.
+    fn observe(&mut self, py: Python<'_>, view: &DepthView<'_>) -> PyResult<()> {
+        if self.mode == PoseCheckMode::Off || view.validate().is_err() {
+            return Ok(()); // invalid frames get the core's own error
+        }
+        if self.flagged && self.mode == PoseCheckMode::Error {
+            if let Some(v) = self.check.verdict() {
+                return Err(InvalidPose::new_err(v.message()));
+            }
+        }
+        let Some(verdict) = self.check.observe(view) else { return Ok(()) };
+        if !verdict.looks_inverted() || (self.flagged && self.mode == PoseCheckMode::Warn) {
+            return Ok(());
+        }
+        self.flagged = true;
+        let msg = format!("{} (pose_check='off' silences this check)", verdict.message());
+        match self.mode {
+            PoseCheckMode::Error => Err(InvalidPose::new_err(msg)),
+            _ => {
+                let warnings = py.import("warnings")?;
+                warnings.call_method1("warn", (msg, py.get_type::<PoseWarning>(), 1))?;
+                Ok(())
+            }
+        }
+    }
+}
+
+/// Add a hint to "no valid depth" when the scale looks like Open3D's (units per metre)
+/// instead of ours (metres per unit).
+fn depth_scale_hint(e: PyErr, py: Python<'_>, depth_scale: Option<f32>) -> PyErr {
+    match depth_scale {
+        Some(s) if s >= 1.0 && e.is_instance_of::<NoValidDepth>(py) => NoValidDepth::new_err(format!(
+            "{}; depth_scale is metres per unit (0.001 for millimetre depth) and {s} looks like units per metre \
+             (Open3D's convention): pass depth_scale={}",
+            e.value(py),
+            1.0 / s
+        )),
+        _ => e,
     }
 }
 
@@ -302,6 +473,12 @@ fn key_tuple<'py>(py: Python<'py>, k: SectorKey) -> PyResult<Bound<'py, PyTuple>
     PyTuple::new(py, [k.0.x, k.0.y, k.0.z])
 }
 
+/// Turn a `(vertices, faces, normals)` tuple into another library's mesh through
+/// `occlude._convert` (optional imports, with an install hint when missing).
+fn convert<'py>(py: Python<'py>, func: &str, mesh: Bound<'py, PyTuple>) -> PyResult<Bound<'py, PyAny>> {
+    py.import("occlude._convert")?.call_method1(func, (mesh,))
+}
+
 /// Hand a mesh to numpy without copying: the vectors become the arrays' buffers.
 fn mesh_arrays<'py>(py: Python<'py>, mesh: Mesh) -> PyResult<Bound<'py, PyTuple>> {
     let nv = mesh.positions.len();
@@ -325,6 +502,8 @@ struct Reconstruction {
     u16_buf: Vec<u16>,
     f32_buf: Vec<f32>,
     points_buf: Vec<Vec3>,
+    /// Watches depth frames for `camera_from_world` poses.
+    pose_guard: PoseGuard,
 }
 
 impl std::fmt::Debug for Reconstruction {
@@ -339,12 +518,81 @@ enum Depth {
     F32,
 }
 
+impl Reconstruction {
+    #[allow(clippy::too_many_arguments)]
+    fn integrate_depth_inner<'py>(
+        &mut self,
+        py: Python<'py>,
+        depth: &Bound<'py, PyAny>,
+        intrinsics: &Bound<'py, PyAny>,
+        world_from_camera: &Bound<'py, PyAny>,
+        depth_scale: Option<f32>,
+        timestamp: f64,
+        camera_id: u32,
+        image_size: Option<(usize, usize)>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let parsed = parse_intrinsics(py, intrinsics)?;
+        let [fx, fy, cx, cy] = parsed.k;
+        let pose = parse_pose(py, world_from_camera)?;
+        // Zero-copy: a C-contiguous uint16 array, or float32 metres without a scale, is
+        // fused straight from numpy's buffer (fusion converts to metres in its one pass
+        // anyway). Do not write to the array from another thread during the call.
+        // Intrinsics from the array's shape (validated with the frame by the fusion).
+        let header = |w: usize, h: usize| {
+            check_image(py, &parsed, image_size, w, h)?;
+            depth_frame(DepthData::F32(Vec::new()), w, h, [fx, fy, cx, cy], pose, timestamp, camera_id)
+        };
+        // (`as_slice` also accepts Fortran order, which is not row-major: check C order.)
+        if let Ok(a) = depth.extract::<PyReadonlyArray2<'py, u16>>().map_err(|_| ()).and_then(c_order) {
+            if let Ok(data) = a.as_slice() {
+                let f = header(a.shape()[1], a.shape()[0])?;
+                let view =
+                    DepthView { depth: DepthSamples::U16 { data, scale_m: depth_scale.unwrap_or(0.001) }, ..f.view() };
+                self.pose_guard.observe(py, &view)?;
+                let inner = &mut self.inner;
+                let stats = py.detach(|| inner.integrate(view)).map_err(to_py)?;
+                return stats_dict(py, &stats, false, false);
+            }
+        }
+        if depth_scale.is_none() {
+            if let Ok(a) = depth.extract::<PyReadonlyArray2<'py, f32>>().map_err(|_| ()).and_then(c_order) {
+                if let Ok(data) = a.as_slice() {
+                    let f = header(a.shape()[1], a.shape()[0])?;
+                    let view = DepthView { depth: DepthSamples::F32(data), ..f.view() };
+                    self.pose_guard.observe(py, &view)?;
+                    let inner = &mut self.inner;
+                    let stats = py.detach(|| inner.integrate(view)).map_err(to_py)?;
+                    return stats_dict(py, &stats, false, false);
+                }
+            }
+        }
+        // Strided or scaled input is gathered once into a reused buffer; other dtypes are
+        // converted first.
+        let (data, w, h, converted) = read_depth(py, depth, depth_scale, &mut self.u16_buf, &mut self.f32_buf)?;
+        check_image(py, &parsed, image_size, w, h)?;
+        let frame = depth_frame(data, w, h, [fx, fy, cx, cy], pose, timestamp, camera_id)?;
+        let checked = self.pose_guard.observe(py, &frame.view());
+        let result = match checked {
+            Ok(()) => {
+                let inner = &mut self.inner;
+                py.detach(|| inner.integrate(&frame)).map_err(to_py)
+            }
+            Err(e) => Err(e),
+        };
+        match frame.depth {
+            DepthData::U16 { data, .. } => self.u16_buf = data,
+            DepthData::F32(data) => self.f32_buf = data,
+        }
+        stats_dict(py, &result?, converted, true)
+    }
+}
+
 #[pymethods]
 impl Reconstruction {
     #[new]
     #[pyo3(signature = (*, voxel_size=0.02, sector_bricks=8, truncation_voxels=4.0, max_weight=64.0,
         min_weight_for_mesh=1.0, max_depth=5.0, min_depth=0.1, depth_weighting=false, allocation_stride=4,
-        carve_weight=0.0))]
+        carve_weight=0.0, pose_check="warn"))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         voxel_size: f32,
@@ -357,7 +605,9 @@ impl Reconstruction {
         depth_weighting: bool,
         allocation_stride: u32,
         carve_weight: f32,
+        pose_check: &str,
     ) -> PyResult<Self> {
+        let pose_guard = PoseGuard::new(PoseCheckMode::parse(pose_check)?);
         let map = MapConfig { voxel_size_m: voxel_size, sector_bricks };
         let fusion = FusionConfig {
             truncation_voxels,
@@ -375,13 +625,17 @@ impl Reconstruction {
             u16_buf: Vec::new(),
             f32_buf: Vec::new(),
             points_buf: Vec::new(),
+            pose_guard,
         })
     }
 
     /// Fuse one z-depth image (HxW `uint16` with `depth_scale` metres per unit, default
-    /// 0.001, or `float32` metres; other dtypes are converted). Validated first: on error
-    /// the map is unchanged. Returns a dict of stats.
-    #[pyo3(signature = (depth, *, intrinsics, world_from_camera, depth_scale=None, timestamp=0.0, camera_id=0))]
+    /// 0.001, or `float32` metres; other dtypes are converted). `intrinsics` is
+    /// `(fx, fy, cx, cy)`, `(width, height, fx, fy, cx, cy)`, a 3x3 K or an Open3D
+    /// `PinholeCameraIntrinsic`; `image_size=(width, height)` checks the array's shape.
+    /// Validated first: on error the map is unchanged. Returns a dict of stats.
+    #[pyo3(signature = (depth, intrinsics, world_from_camera, depth_scale=None, *, timestamp=0.0, camera_id=0,
+        image_size=None))]
     #[allow(clippy::too_many_arguments)]
     fn integrate_depth<'py>(
         &mut self,
@@ -392,55 +646,24 @@ impl Reconstruction {
         depth_scale: Option<f32>,
         timestamp: f64,
         camera_id: u32,
+        image_size: Option<(usize, usize)>,
     ) -> PyResult<Bound<'py, PyDict>> {
-        let [fx, fy, cx, cy] = parse_intrinsics(py, intrinsics)?;
-        let pose = parse_pose(py, world_from_camera)?;
-        // Zero-copy: a C-contiguous uint16 array, or float32 metres without a scale, is
-        // fused straight from numpy's buffer (fusion converts to metres in its one pass
-        // anyway). Do not write to the array from another thread during the call.
-        // Intrinsics from the array's shape (validated with the frame by the fusion).
-        let header = |w: usize, h: usize| {
-            depth_frame(DepthData::F32(Vec::new()), w, h, [fx, fy, cx, cy], pose, timestamp, camera_id)
-        };
-        // (`as_slice` also accepts Fortran order, which is not row-major: check C order.)
-        if let Ok(a) = depth.extract::<PyReadonlyArray2<'py, u16>>().map_err(|_| ()).and_then(c_order) {
-            if let Ok(data) = a.as_slice() {
-                let f = header(a.shape()[1], a.shape()[0])?;
-                let view =
-                    DepthView { depth: DepthSamples::U16 { data, scale_m: depth_scale.unwrap_or(0.001) }, ..f.view() };
-                let inner = &mut self.inner;
-                let stats = py.detach(|| inner.integrate(view)).map_err(to_py)?;
-                return stats_dict(py, &stats, false, false);
-            }
-        }
-        if depth_scale.is_none() {
-            if let Ok(a) = depth.extract::<PyReadonlyArray2<'py, f32>>().map_err(|_| ()).and_then(c_order) {
-                if let Ok(data) = a.as_slice() {
-                    let f = header(a.shape()[1], a.shape()[0])?;
-                    let view = DepthView { depth: DepthSamples::F32(data), ..f.view() };
-                    let inner = &mut self.inner;
-                    let stats = py.detach(|| inner.integrate(view)).map_err(to_py)?;
-                    return stats_dict(py, &stats, false, false);
-                }
-            }
-        }
-        // Strided or scaled input is gathered once into a reused buffer; other dtypes are
-        // converted first.
-        let (data, w, h, converted) = read_depth(py, depth, depth_scale, &mut self.u16_buf, &mut self.f32_buf)?;
-        let frame = depth_frame(data, w, h, [fx, fy, cx, cy], pose, timestamp, camera_id)?;
-        let inner = &mut self.inner;
-        let result = py.detach(|| inner.integrate(&frame));
-        match frame.depth {
-            DepthData::U16 { data, .. } => self.u16_buf = data,
-            DepthData::F32(data) => self.f32_buf = data,
-        }
-        let stats = result.map_err(to_py)?;
-        stats_dict(py, &stats, converted, true)
+        self.integrate_depth_inner(
+            py,
+            depth,
+            intrinsics,
+            world_from_camera,
+            depth_scale,
+            timestamp,
+            camera_id,
+            image_size,
+        )
+        .map_err(|e| depth_scale_hint(e, py, depth_scale))
     }
 
     /// Fuse an Nx3 point cloud (world frame, metres; float32 read in place, float64
     /// converted per element) along rays from the sensor `origin`.
-    #[pyo3(signature = (points, *, origin, timestamp=0.0))]
+    #[pyo3(signature = (points, origin, *, timestamp=0.0))]
     fn integrate_points<'py>(
         &mut self,
         py: Python<'py>,
@@ -484,6 +707,18 @@ impl Reconstruction {
         let inner = &self.inner;
         let mesh = py.detach(|| inner.mesh());
         mesh_arrays(py, mesh)
+    }
+
+    /// The merged mesh as a `trimesh.Trimesh` (needs `pip install trimesh`).
+    fn to_trimesh<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let mesh = self.mesh(py)?;
+        convert(py, "to_trimesh", mesh)
+    }
+
+    /// The merged mesh as an `open3d.geometry.TriangleMesh` (needs `pip install open3d`).
+    fn to_open3d<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let mesh = self.mesh(py)?;
+        convert(py, "to_open3d", mesh)
     }
 
     /// One sector's mesh as `(vertices, faces, normals)`, or `None` when it has none.
@@ -575,6 +810,7 @@ impl Reconstruction {
         d.set_item("depth_weighting", f.weighting == Weighting::InverseDepthSquared)?;
         d.set_item("allocation_stride", f.allocation_stride_px)?;
         d.set_item("carve_weight", f.carve_weight)?;
+        d.set_item("pose_check", self.pose_guard.mode.name())?;
         Ok(d)
     }
 
@@ -605,6 +841,8 @@ fn occlude_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("IoError", py.get_type::<IoError>())?;
     m.add("FormatError", py.get_type::<FormatError>())?;
     m.add("BackendError", py.get_type::<BackendError>())?;
+    m.add("PoseWarning", py.get_type::<PoseWarning>())?;
+    m.add("IntrinsicsWarning", py.get_type::<IntrinsicsWarning>())?;
     engine::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())

@@ -117,7 +117,8 @@ def test_every_rust_config_field_has_a_keyword_with_the_rust_default():
     covered = set()
     for v in RUST_FIELDS.values():
         covered |= {v} if isinstance(v, str) else set(v)
-    assert covered | {"backend", "adapter", "forbid_cpu_adapter"} == set(d)
+    # Python-only keywords: backend choice and the pose-convention check.
+    assert covered | {"backend", "adapter", "forbid_cpu_adapter", "pose_check"} == set(d)
     # Scalar fields carry the Rust default (budgets converted from bytes to MiB).
     for path, value in rust.items():
         kw = RUST_FIELDS.get(path)

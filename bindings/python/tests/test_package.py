@@ -34,7 +34,8 @@ def test_engine_stubs_match_the_classes():
         stubbed = {n.name for n in body if isinstance(n, ast.FunctionDef)}
         stubbed |= {n.target.id for n in body if isinstance(n, ast.AnnAssign)}
         public = {n for n in dir(getattr(occlude, name)) if not n.startswith("_")}
-        assert public == stubbed - {"__init__"}, (name, public ^ (stubbed - {"__init__"}))
+        dunders = {"__init__", "__enter__", "__exit__"}
+        assert public == stubbed - dunders, (name, public ^ (stubbed - dunders))
 
 
 def test_stub_signature_matches_defaults():
@@ -44,7 +45,11 @@ def test_stub_signature_matches_defaults():
     stubbed = {a.arg: ast.literal_eval(d) for a, d in zip(init.args.kwonlyargs, init.args.kw_defaults)}
     actual = occlude.Reconstruction().config()
     assert stubbed.keys() == actual.keys()
-    assert all(abs(stubbed[k] - v) < 1e-6 for k, v in actual.items())
+    for k, v in actual.items():
+        if isinstance(v, str):
+            assert stubbed[k] == v, k
+        else:
+            assert abs(stubbed[k] - v) < 1e-6, k
 
 
 def test_version():

@@ -33,6 +33,7 @@ def test_defaults_mirror_rust():
         voxel_size=0.02, sector_bricks=8, truncation_voxels=4.0, max_weight=64.0, min_weight_for_mesh=1.0,
         max_depth=5.0, min_depth=0.1, depth_weighting=False, allocation_stride=4, carve_weight=0.0,
     )
+    assert cfg.pop("pose_check") == "warn"  # Python-only: no Rust counterpart
     assert cfg.keys() == expected.keys()
     for k, v in expected.items():
         assert cfg[k] == pytest.approx(v), k

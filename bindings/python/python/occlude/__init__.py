@@ -11,6 +11,8 @@ Poses are ``world_from_camera`` 4x4 rigid transforms; the camera frame is OpenCV
 from ._occlude import (
     BackendError,
     BufferSizeError,
+    IntrinsicsWarning,
+    PoseWarning,
     Engine,
     FormatError,
     InvalidConfig,
@@ -39,5 +41,7 @@ __all__ = [
     "IoError",
     "FormatError",
     "BackendError",
+    "PoseWarning",
+    "IntrinsicsWarning",
     "__version__",
 ]

@@ -14,7 +14,10 @@ Mesh = Tuple[
     npt.NDArray[np.uint32],  # faces, Mx3, counter-clockwise seen from free space
     npt.NDArray[np.float32],  # normals, Nx3, unit, pointing into free space
 ]
-IntrinsicsLike = Union[Sequence[float], npt.ArrayLike]  # (fx, fy, cx, cy) or 3x3 K
+# (fx, fy, cx, cy), (width, height, fx, fy, cx, cy), a 3x3 K, or an object with
+# width, height and intrinsic_matrix (Open3D's PinholeCameraIntrinsic)
+IntrinsicsLike = Union[Sequence[float], npt.ArrayLike, object]
+PoseCheck = Literal["warn", "error", "off"]
 
 class IntegrateStats(TypedDict):
     valid: int
@@ -59,6 +62,7 @@ class Config(TypedDict):
     depth_weighting: bool
     allocation_stride: int
     carve_weight: float
+    pose_check: PoseCheck
 
 class OccludeError(Exception): ...
 class InvalidPose(OccludeError): ...
@@ -84,6 +88,9 @@ class FormatError(OccludeError):
 class BackendError(OccludeError):
     backend: str
 
+class PoseWarning(UserWarning): ...  # the depth agrees better with the poses inverted
+class IntrinsicsWarning(UserWarning): ...  # principal point far from the array's centre
+
 class Reconstruction:
     def __init__(
         self,
@@ -98,22 +105,26 @@ class Reconstruction:
         depth_weighting: bool = False,
         allocation_stride: int = 4,
         carve_weight: float = 0.0,
+        pose_check: PoseCheck = "warn",
     ) -> None: ...
     def integrate_depth(
         self,
         depth: npt.ArrayLike,
-        *,
         intrinsics: IntrinsicsLike,
         world_from_camera: npt.ArrayLike,
-        depth_scale: Optional[float] = None,
+        depth_scale: Optional[float] = None,  # metres per unit (0.001 for mm): 1 / Open3D's
+        *,
         timestamp: float = 0.0,
         camera_id: int = 0,
+        image_size: Optional[Tuple[int, int]] = None,  # (width, height): checks the array
     ) -> IntegrateStats: ...
     def integrate_points(
-        self, points: npt.ArrayLike, *, origin: npt.ArrayLike, timestamp: float = 0.0
+        self, points: npt.ArrayLike, origin: npt.ArrayLike, *, timestamp: float = 0.0
     ) -> IntegrateStats: ...
     def update_mesh(self) -> MeshUpdate: ...
     def mesh(self) -> Mesh: ...
+    def to_trimesh(self) -> "trimesh.Trimesh": ...  # type: ignore[name-defined]  # noqa: F821
+    def to_open3d(self) -> "open3d.geometry.TriangleMesh": ...  # type: ignore[name-defined]  # noqa: F821
     def sector_mesh(self, key: SectorKey) -> Optional[Mesh]: ...
     def sector_keys(self) -> List[SectorKey]: ...
     def save_mesh(self, path: Union[str, os.PathLike[str]]) -> None: ...
@@ -168,6 +179,7 @@ class EngineConfig(TypedDict):
     backend: Literal["cpu", "gpu"]
     adapter: Optional[str]
     forbid_cpu_adapter: bool
+    pose_check: PoseCheck
 
 class EngineMemory(TypedDict):
     backend_host_bytes: int
@@ -253,6 +265,8 @@ class MeshEvent:
     normals: Optional[npt.NDArray[np.float32]]
     @property
     def mesh(self) -> Optional[Mesh]: ...
+    def to_trimesh(self) -> "trimesh.Trimesh": ...  # type: ignore[name-defined]  # noqa: F821  # ValueError if removed
+    def to_open3d(self) -> "open3d.geometry.TriangleMesh": ...  # type: ignore[name-defined]  # noqa: F821
 
 class Engine:
     def __init__(
@@ -292,6 +306,7 @@ class Engine:
         backend: Literal["cpu", "gpu"] = "cpu",
         adapter: Optional[str] = None,
         forbid_cpu_adapter: bool = False,
+        pose_check: PoseCheck = "warn",
     ) -> None: ...
     @staticmethod
     def load(
@@ -331,6 +346,7 @@ class Engine:
         backend: Literal["cpu", "gpu"] = "cpu",
         adapter: Optional[str] = None,
         forbid_cpu_adapter: bool = False,
+        pose_check: PoseCheck = "warn",
     ) -> "Engine": ...
     @staticmethod
     def defaults() -> EngineConfig: ...
@@ -338,16 +354,24 @@ class Engine:
     def submit_depth(
         self,
         depth: npt.ArrayLike,
-        *,
         intrinsics: IntrinsicsLike,
         world_from_camera: npt.ArrayLike,
-        camera_id: int = 0,
         depth_scale: Optional[float] = None,
+        *,
+        camera_id: int = 0,
         timestamp: float = 0.0,
+        image_size: Optional[Tuple[int, int]] = None,
     ) -> None: ...
     def submit_points(
-        self, points: npt.ArrayLike, *, origin: npt.ArrayLike, camera_id: int = 0, timestamp: float = 0.0
+        self, points: npt.ArrayLike, origin: npt.ArrayLike, *, camera_id: int = 0, timestamp: float = 0.0
     ) -> None: ...
+    def close(self) -> None: ...  # finishes the store's writes; later calls raise OccludeError
+    @property
+    def closed(self) -> bool: ...
+    def __enter__(self) -> "Engine": ...
+    def __exit__(self, *exc: object) -> bool: ...
+    def to_trimesh(self) -> "trimesh.Trimesh": ...  # type: ignore[name-defined]  # noqa: F821
+    def to_open3d(self) -> "open3d.geometry.TriangleMesh": ...  # type: ignore[name-defined]  # noqa: F821
     def set_camera(
         self,
         camera_id: int,
