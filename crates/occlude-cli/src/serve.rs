@@ -17,10 +17,13 @@ pub enum SceneArg {
 
 #[derive(Args, Debug)]
 pub struct ServeArgs {
-    /// Address to listen on. Anything but loopback needs --token.
+    /// Address to listen on. Anything but loopback needs a token: --token, or one is
+    /// generated and printed.
     #[arg(long, default_value = "127.0.0.1:8765")]
     pub bind: SocketAddr,
-    /// Access token clients must present (`?token=` on the page URL or the socket).
+    /// Access token clients must present (`?token=` on the page URL or the socket): 32 to
+    /// 256 printable characters (128 bits or more). Without it a non-loopback server
+    /// generates a random 128-bit token and prints the page URL with it.
     #[arg(long)]
     pub token: Option<String>,
     /// Scene to scan.
@@ -76,10 +79,23 @@ pub fn run(a: ServeArgs) -> Result<()> {
         live_config.sector_size_m(),
         occlude_serve::protocol::DEFAULT_MAX_SECTOR_MESSAGE,
     ));
-    let config = ServerConfig { bind: a.bind, token: a.token.clone(), files };
+    // A server reachable from other machines always has a token: generate one if needed.
+    let (token, generated) = match &a.token {
+        Some(t) => (Some(t.clone()), false),
+        None if !a.bind.ip().is_loopback() => (Some(occlude_serve::generate_token()?), true),
+        None => (None, false),
+    };
+    let config = ServerConfig { bind: a.bind, token: token.clone(), files };
     let mut server = Server::start(config, hub.clone())?;
     let addr = server.local_addr();
-    let query = if a.token.is_some() { "?token=<token>" } else { "" };
+    let query = match (&token, generated) {
+        (Some(t), true) => format!("?token={t}"),
+        (Some(_), false) => "?token=<token>".to_owned(),
+        (None, _) => String::new(),
+    };
+    if generated {
+        println!("occlude serve: no --token given for a non-loopback address; generated one (in the URL below)");
+    }
     println!("occlude serve: http://{addr}/{query}  (WebSocket at ws://{addr}/ws)");
     let stop = Arc::new(AtomicBool::new(false));
     let engine = live::spawn_room(hub.clone(), live_config, stop.clone());

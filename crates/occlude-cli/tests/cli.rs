@@ -1,5 +1,7 @@
 //! The `occlude` binary as a user runs it.
 
+#![allow(clippy::unwrap_used)]
+
 use std::path::PathBuf;
 use std::process::Command;
 

@@ -154,9 +154,17 @@ pub fn client_input(read: Result<tungstenite::Message, tungstenite::Error>) -> R
     }
 }
 
-/// Constant-time token comparison.
-pub fn token_eq(a: &str, b: &str) -> bool {
-    a.len() == b.len() && a.bytes().zip(b.bytes()).fold(0u8, |acc, (x, y)| acc | (x ^ y)) == 0
+/// Token comparison in time that depends only on the length of `expected` (the server's
+/// token), never on where `given` first differs or how long it is.
+pub fn token_eq(expected: &str, given: &str) -> bool {
+    let (e, g) = (expected.as_bytes(), given.as_bytes());
+    let mut diff = (e.len() ^ g.len()) as u64 | (((e.len() ^ g.len()) >> 32) as u64);
+    for (i, &x) in e.iter().enumerate() {
+        // Past the end of `given` compare against 0 (the length differs anyway).
+        let y = std::hint::black_box(g.get(i).copied().unwrap_or(0));
+        diff |= (x ^ y) as u64;
+    }
+    std::hint::black_box(diff) == 0
 }
 
 /// `127.x.x.x[:port]`, `localhost[:port]` or `[::1][:port]`, nothing else: the port is
@@ -193,6 +201,11 @@ mod tests {
         assert!(token_eq("abc", "abc"));
         assert!(!token_eq("abc", "abd"));
         assert!(!token_eq("abc", "abcd"));
+        assert!(!token_eq("abc", "ab"));
+        assert!(!token_eq("abc", ""));
+        assert!(!token_eq("", "a"));
+        assert!(token_eq("", ""));
+        assert!(!token_eq("abc\0", "abc"), "a NUL past the end is no match");
         for h in ["127.0.0.1:8765", "localhost:1", "[::1]:9", "127.1.2.3", "LOCALHOST", "[::1]", "localhost:"] {
             assert!(is_loopback_host(h), "{h}");
         }

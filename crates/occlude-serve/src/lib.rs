@@ -3,6 +3,8 @@
 //! - [`protocol`]: the versioned little-endian binary messages (`PROTOCOL.md`).
 //! - [`inbound`]: everything parsed from the network (request head, routing, client
 //!   messages), as pure functions; fuzzed by `fuzz/fuzz_targets/viewer_*.rs`.
+//! - [`limits`]: connection quotas, the thread cap, back-off after failed logins, and
+//!   the summary log that replaces one line per refused or timed-out connection.
 //! - [`hub`]: the latest version of every sector and camera, shared by all clients,
 //!   so a (re)connecting client gets a full snapshot and then live deltas.
 //! - [`server`]: HTTP (the page) and WebSocket (`/ws`) on std::net threads, loopback by
@@ -11,13 +13,15 @@
 
 pub mod hub;
 pub mod inbound;
+pub mod limits;
 pub mod live;
 pub mod protocol;
 pub mod server;
 
 pub use hub::{Hub, HubStats};
+pub use limits::Limits;
 pub use live::{run_room, spawn_room, LiveConfig};
-pub use server::{ServeError, Server, ServerConfig, StaticFiles};
+pub use server::{generate_token, ServeError, Server, ServerConfig, ServerStats, StaticFiles};
 
 use std::path::PathBuf;
 

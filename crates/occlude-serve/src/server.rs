@@ -4,9 +4,13 @@
 //!   at start; only files found there are served, so no path ever reaches the disk).
 //! - `GET /ws` with a WebSocket upgrade: Hello, a full snapshot, then live deltas.
 //!
-//! Security: loopback by default; any other bind address needs a token. With a token,
-//! a client presents it as `?token=` on `/ws` or as an `Auth` first message within
-//! [`AUTH_TIMEOUT`], or is closed (1008). Cross-origin WebSocket requests (an `Origin`
+//! Security: loopback by default; any other bind address needs a token of at least
+//! [`MIN_TOKEN_LEN`] characters (`occlude serve` generates one). With a token, a client
+//! presents it as `?token=` on `/ws` or as an `Auth` first message within the login
+//! deadline ([`AUTH_TIMEOUT`] by default), or is closed (1008); failed attempts back off
+//! per address. Connection quotas, the thread cap and the back-off are in
+//! [`crate::limits`]; timeouts and refusals are counted and logged as a summary line at
+//! most every 10 s, never one line per connection. Cross-origin WebSocket requests (an `Origin`
 //! whose host is not the `Host` header) are refused unless they carry the token in the
 //! URL, so another site open in the browser cannot read the map; without a token the
 //! `Host` must be a loopback name (no DNS rebinding). Incoming messages over
@@ -16,12 +20,13 @@
 
 use crate::hub::{Batch, Hub};
 use crate::inbound::{self, token_eq, CloseReason, Route};
+use crate::limits::{Admission, Event, Limits, QuietLog, Refusal, Ticket};
 use crate::protocol::{self, Message};
 use std::collections::HashMap;
 use std::io::{self, Read, Write};
 use std::net::{SocketAddr, TcpListener, TcpStream};
 use std::path::Path;
-use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
+use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
@@ -30,11 +35,44 @@ use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::CloseFrame;
 use tungstenite::WebSocket;
 
-/// How long a client without a URL token has to send `Auth`.
+/// Default login deadline: from accept to authenticated (request head, handshake and,
+/// without a URL token, the `Auth` message). See [`Limits::login_deadline`].
 pub const AUTH_TIMEOUT: Duration = Duration::from_secs(5);
 pub use crate::inbound::MAX_REQUEST_HEAD;
-/// Most simultaneous connections; more get 503.
+/// Default cap on authenticated sessions; more get 503 (see [`Limits`]).
 pub const MAX_CONNECTIONS: usize = 64;
+/// Shortest token accepted: 32 characters, e.g. 32 hex digits = 128 bits.
+pub const MIN_TOKEN_LEN: usize = 32;
+
+/// A fresh token: 128 bits from the operating system's random source, as 32 hex digits.
+pub fn generate_token() -> Result<String, ServeError> {
+    loop {
+        let mut b = [0u8; 16];
+        getrandom::getrandom(&mut b).map_err(|e| ServeError::Io(io::Error::other(format!("random source: {e}"))))?;
+        let t: String = b.iter().map(|x| format!("{x:02x}")).collect();
+        // Almost never fails; keeps generated tokens inside the validation rules.
+        if check_token(&t).is_ok() {
+            return Ok(t);
+        }
+    }
+}
+
+fn check_token(t: &str) -> Result<(), ServeError> {
+    if t.len() < MIN_TOKEN_LEN || t.len() > protocol::MAX_TOKEN_LEN {
+        return Err(ServeError::BadToken(
+            "must be 32 to 256 characters (128 bits or more; omit --token to have one generated)",
+        ));
+    }
+    if !t.bytes().all(|b| b.is_ascii_graphic() && b != b'&' && b != b'#' && b != b'%') {
+        return Err(ServeError::BadToken("use printable ASCII without spaces, '&', '#' or '%'"));
+    }
+    let mut seen = [false; 256];
+    t.bytes().for_each(|b| seen[b as usize] = true);
+    if seen.iter().filter(|&&x| x).count() < 8 {
+        return Err(ServeError::BadToken("use at least 8 different characters (a random token)"));
+    }
+    Ok(())
+}
 
 /// Server errors.
 #[derive(Debug, thiserror::Error)]
@@ -133,12 +171,7 @@ impl ServerConfig {
     /// Check the bind / token rules.
     pub fn validate(&self) -> Result<(), ServeError> {
         if let Some(t) = &self.token {
-            if t.is_empty() || t.len() > protocol::MAX_TOKEN_LEN {
-                return Err(ServeError::BadToken("must be 1 to 256 bytes"));
-            }
-            if !t.bytes().all(|b| b.is_ascii_graphic() && b != b'&' && b != b'#' && b != b'%') {
-                return Err(ServeError::BadToken("use printable ASCII without spaces, '&', '#' or '%'"));
-            }
+            check_token(t)?;
         } else if !self.bind.ip().is_loopback() {
             return Err(ServeError::TokenRequired(self.bind));
         }
@@ -152,41 +185,132 @@ pub struct Server {
     addr: SocketAddr,
     stop: Arc<AtomicBool>,
     thread: Option<JoinHandle<()>>,
+    shared: Arc<Shared>,
+}
+
+/// Connection counts of a running server (see [`Limits`]).
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
+pub struct ServerStats {
+    /// Connections not yet authenticated (each holds a thread).
+    pub pending: usize,
+    /// Authenticated sessions (each holds a thread).
+    pub sessions: usize,
+    /// Most connection threads held at once.
+    pub peak_threads: usize,
+    /// Connections closed for missing the login deadline or going silent.
+    pub timed_out: u64,
+    /// Refused at accept for a quota or the thread cap (503).
+    pub refused_busy: u64,
+    /// Refused at accept while their address backs off (429).
+    pub refused_backoff: u64,
+    /// Wrong or missing tokens.
+    pub failed_logins: u64,
+}
+
+/// Write a short refusal without blocking (the socket is fresh, its send buffer empty)
+/// and drop the connection.
+fn refuse(stream: TcpStream, status: &str, body: &str) {
+    let mut stream = stream;
+    let _ = stream.set_nonblocking(true);
+    let _ = stream.write_all(
+        format!(
+            "HTTP/1.1 {status}\r\nContent-Type: text/plain\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}",
+            body.len()
+        )
+        .as_bytes(),
+    );
 }
 
 impl Server {
-    /// Bind and start accepting connections in a background thread.
+    /// Bind and start accepting connections in a background thread, with the default
+    /// [`Limits`].
     pub fn start(config: ServerConfig, hub: Arc<Hub>) -> Result<Server, ServeError> {
+        Self::start_with_limits(config, hub, Limits::default())
+    }
+
+    /// [`Server::start`] with other quotas and deadlines.
+    pub fn start_with_limits(config: ServerConfig, hub: Arc<Hub>, limits: Limits) -> Result<Server, ServeError> {
         config.validate()?;
         let listener = TcpListener::bind(config.bind)?;
         let addr = listener.local_addr()?;
         listener.set_nonblocking(true)?;
         let stop = Arc::new(AtomicBool::new(false));
-        let shared = Arc::new(Shared { hub, token: config.token, files: config.files, active: AtomicUsize::new(0) });
-        let stop2 = stop.clone();
+        let shared = Arc::new(Shared {
+            hub,
+            token: config.token,
+            files: config.files,
+            admission: Admission::new(limits),
+            log: QuietLog::new(Duration::from_secs(10)),
+        });
+        let (stop2, shared2) = (stop.clone(), shared.clone());
         let thread = std::thread::Builder::new().name("occlude-serve-accept".into()).spawn(move || {
+            let shared = shared2;
             while !stop2.load(Ordering::Relaxed) {
                 match listener.accept() {
                     Ok((stream, peer)) => {
-                        let shared = shared.clone();
-                        let stop = stop2.clone();
-                        let _ = std::thread::Builder::new().name("occlude-serve-conn".into()).spawn(move || {
-                            if let Err(e) = handle(stream, &shared, &stop) {
-                                if !matches!(e.kind(), io::ErrorKind::ConnectionReset | io::ErrorKind::BrokenPipe) {
-                                    eprintln!("occlude serve: {peer}: {e}");
+                        let ticket = match shared.admission.enter(peer.ip(), Instant::now()) {
+                            Ok(t) => t,
+                            Err(Refusal::Busy) => {
+                                shared.note(Event::RefusedBusy, "");
+                                refuse(stream, "503 Service Unavailable", "too many connections\n");
+                                continue;
+                            }
+                            Err(Refusal::BackOff(wait)) => {
+                                shared.note(Event::RefusedBackOff, &format!("{} backing off", peer.ip()));
+                                let body = format!("too many failed logins; retry in {} s\n", wait.as_secs() + 1);
+                                refuse(stream, "429 Too Many Requests", &body);
+                                continue;
+                            }
+                        };
+                        let (conn_shared, stop) = (shared.clone(), stop2.clone());
+                        let spawned = std::thread::Builder::new().name("occlude-serve-conn".into()).spawn(move || {
+                            let shared = conn_shared;
+                            let deadline = Instant::now() + shared.admission.limits().login_deadline;
+                            let conn = Conn { peer, deadline, ticket };
+                            match handle(stream, &shared, &stop, conn) {
+                                Ok(()) => {}
+                                Err(e) if matches!(e.kind(), io::ErrorKind::WouldBlock | io::ErrorKind::TimedOut) => {
+                                    shared.note(Event::TimedOut, "")
                                 }
+                                Err(e)
+                                    if matches!(
+                                        e.kind(),
+                                        io::ErrorKind::ConnectionReset
+                                            | io::ErrorKind::BrokenPipe
+                                            | io::ErrorKind::UnexpectedEof
+                                    ) => {}
+                                Err(e) => shared.note(Event::Error, &format!("{peer}: {e}")),
                             }
                         });
+                        if let Err(e) = spawned {
+                            // The ticket went down with the closure; the client sees a reset.
+                            shared.note(Event::RefusedBusy, &format!("spawning a thread: {e}"));
+                        }
                     }
                     Err(e) if e.kind() == io::ErrorKind::WouldBlock => std::thread::sleep(Duration::from_millis(20)),
                     Err(e) => {
-                        eprintln!("occlude serve: accept: {e}");
+                        shared.note(Event::Error, &format!("accept: {e}"));
                         std::thread::sleep(Duration::from_millis(100));
                     }
                 }
             }
         })?;
-        Ok(Server { addr, stop, thread: Some(thread) })
+        Ok(Server { addr, stop, thread: Some(thread), shared })
+    }
+
+    /// Connection counts so far.
+    pub fn stats(&self) -> ServerStats {
+        let o = self.shared.admission.snapshot();
+        let log = &self.shared.log;
+        ServerStats {
+            pending: o.pending,
+            sessions: o.sessions,
+            peak_threads: o.peak_threads,
+            timed_out: log.total(Event::TimedOut),
+            refused_busy: log.total(Event::RefusedBusy),
+            refused_backoff: log.total(Event::RefusedBackOff),
+            failed_logins: log.total(Event::LoginFailed),
+        }
     }
 
     /// The bound address.
@@ -199,6 +323,9 @@ impl Server {
         self.stop.store(true, Ordering::Relaxed);
         if let Some(t) = self.thread.take() {
             let _ = t.join();
+            if let Some(line) = self.shared.log.flush() {
+                eprintln!("occlude serve: {line}");
+            }
         }
     }
 }
@@ -214,13 +341,45 @@ struct Shared {
     hub: Arc<Hub>,
     token: Option<String>,
     files: StaticFiles,
-    active: AtomicUsize,
+    admission: Arc<Admission>,
+    log: QuietLog,
 }
 
-struct ActiveGuard<'a>(&'a AtomicUsize);
-impl Drop for ActiveGuard<'_> {
-    fn drop(&mut self) {
-        self.0.fetch_sub(1, Ordering::Relaxed);
+impl Shared {
+    fn note(&self, event: Event, detail: &str) {
+        if let Some(line) = self.log.note(event, detail, Instant::now()) {
+            eprintln!("occlude serve: {line}");
+        }
+    }
+}
+
+/// Where a WebSocket client stands after its request head.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+enum Login {
+    /// No token needed, or the right URL token.
+    In,
+    /// A wrong URL token: closed with 1008 after the handshake.
+    Refused,
+    /// Must send `Auth` before the login deadline.
+    AuthMessage,
+}
+
+/// One connection's place and login deadline.
+struct Conn {
+    peer: SocketAddr,
+    deadline: Instant,
+    ticket: Ticket,
+}
+
+impl Conn {
+    /// Time left to log in; a `TimedOut` error once it is spent.
+    fn left(&self) -> io::Result<Duration> {
+        let left = self.deadline.saturating_duration_since(Instant::now());
+        if left.is_zero() {
+            Err(io::Error::new(io::ErrorKind::TimedOut, "login deadline passed"))
+        } else {
+            Ok(left)
+        }
     }
 }
 
@@ -266,9 +425,8 @@ fn respond(stream: &mut TcpStream, status: &str, ctype: &str, body: &[u8], head_
     stream.flush()
 }
 
-fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool) -> io::Result<()> {
+fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool, mut conn: Conn) -> io::Result<()> {
     stream.set_nonblocking(false)?;
-    stream.set_read_timeout(Some(Duration::from_secs(10)))?;
     stream.set_write_timeout(Some(Duration::from_secs(10)))?;
     let _ = stream.set_nodelay(true);
     // Read the request head (bounded).
@@ -287,6 +445,8 @@ fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool) -> io::Resu
                 false,
             );
         }
+        // The whole head must arrive by the login deadline (no slow drip of bytes).
+        stream.set_read_timeout(Some(conn.left()?))?;
         let n = stream.read(&mut buf)?;
         if n == 0 {
             return Ok(());
@@ -311,22 +471,53 @@ fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool) -> io::Resu
             return respond(&mut stream, "403 Forbidden", "text/plain", b"Host must be a loopback name\n", false)
         }
         Route::CrossOrigin => {
-            return respond(&mut stream, "403 Forbidden", "text/plain", b"cross-origin WebSocket refused\n", false)
+            // A wrong URL token is one reason for this answer: count it as a failed login,
+            // or the 403 would be a guessing oracle without back-off.
+            if shared.token.is_some() && inbound::query_param(&request.query, "token").is_some() {
+                shared.admission.failed_login(conn.peer.ip(), Instant::now());
+                shared.note(Event::LoginFailed, "cross-origin request with a wrong token");
+            }
+            return respond(&mut stream, "403 Forbidden", "text/plain", b"cross-origin WebSocket refused\n", false);
         }
         Route::WebSocket { url_token } => url_token,
     };
-    if shared.active.fetch_add(1, Ordering::Relaxed) >= MAX_CONNECTIONS {
-        shared.active.fetch_sub(1, Ordering::Relaxed);
+    // Without a token everyone is let in; a URL token is checked now. A client let in
+    // takes a session place before the handshake, so a full server says 503 in plain HTTP.
+    let login = match (&shared.token, &url_token) {
+        (None, _) => Login::In,
+        (Some(expected), Some(given)) if token_eq(expected, given) => {
+            shared.admission.logged_in(conn.peer.ip());
+            Login::In
+        }
+        (Some(_), Some(_)) => {
+            shared.admission.failed_login(conn.peer.ip(), Instant::now());
+            shared.note(Event::LoginFailed, "wrong token");
+            Login::Refused
+        }
+        (Some(_), None) => Login::AuthMessage,
+    };
+    let authed = login == Login::In;
+    if authed && !conn.ticket.promote() {
+        shared.note(Event::RefusedBusy, "every session place is taken");
         return respond(&mut stream, "503 Service Unavailable", "text/plain", b"too many connections\n", false);
     }
-    let _guard = ActiveGuard(&shared.active);
     let config = inbound::client_ws_config();
     let replay = Replay { prefix: head, pos: 0, inner: stream.try_clone()? };
+    stream.set_read_timeout(Some(if authed { Duration::from_secs(10) } else { conn.left()? }))?;
     let ws = tungstenite::accept_hdr_with_config(replay, |_: &Request, r: Response| Ok(r), Some(config))
         .map_err(|e| io::Error::other(format!("handshake: {e}")))?;
     let mut client = Client { ws, stream };
-    let result = client.run(shared, url_token.as_deref(), stop);
+    let result = match login {
+        Login::Refused => Err((CloseCode::Policy, "wrong token".into())),
+        _ => client.run(shared, &mut conn, authed, stop),
+    };
     if let Err(reason) = &result {
+        match reason.0 {
+            CloseCode::Away => {}
+            CloseCode::Policy => {}
+            CloseCode::Again => {}
+            _ => shared.note(Event::Error, &format!("{}: closed ({}): {}", conn.peer, reason.0, reason.1)),
+        }
         client.close(reason.0, &reason.1);
     }
     Ok(())
@@ -343,9 +534,6 @@ fn io_close(e: impl std::fmt::Display) -> CloseReason {
 
 impl Client {
     fn close(&mut self, code: CloseCode, reason: &str) {
-        if code != CloseCode::Away {
-            eprintln!("occlude serve: closing client ({code}): {reason}");
-        }
         let mut reason = reason.to_owned();
         reason.truncate(100);
         let _ = self.stream.set_read_timeout(Some(Duration::from_millis(500)));
@@ -376,25 +564,30 @@ impl Client {
         inbound::client_input(self.ws.read())
     }
 
-    fn run(&mut self, shared: &Shared, url_token: Option<&str>, stop: &AtomicBool) -> Result<(), CloseReason> {
-        if let Some(expected) = &shared.token {
-            match url_token {
-                Some(t) if token_eq(expected, t) => {}
-                Some(_) => return Err((CloseCode::Policy, "wrong token".into())),
-                None => {
-                    let deadline = Instant::now() + AUTH_TIMEOUT;
-                    loop {
-                        let left = deadline.saturating_duration_since(Instant::now());
-                        if left.is_zero() {
-                            return Err((CloseCode::Policy, "token required".into()));
-                        }
-                        match self.poll(left)? {
-                            Some(Message::Auth { token }) if token_eq(expected, &token) => break,
-                            Some(_) => return Err((CloseCode::Policy, "wrong or missing token".into())),
-                            None => {}
-                        }
+    fn run(&mut self, shared: &Shared, conn: &mut Conn, authed: bool, stop: &AtomicBool) -> Result<(), CloseReason> {
+        if let (false, Some(expected)) = (authed, &shared.token) {
+            let ip = conn.peer.ip();
+            loop {
+                let Ok(left) = conn.left() else {
+                    shared.note(Event::TimedOut, "");
+                    return Err((CloseCode::Policy, "token required".into()));
+                };
+                match self.poll(left) {
+                    Ok(Some(Message::Auth { token })) if token_eq(expected, &token) => break,
+                    Ok(None) => {}
+                    // Gone before logging in: not a guess.
+                    Err(e) if e.0 == CloseCode::Away => return Err(e),
+                    Ok(Some(_)) | Err(_) => {
+                        shared.admission.failed_login(ip, Instant::now());
+                        shared.note(Event::LoginFailed, "wrong or missing token");
+                        return Err((CloseCode::Policy, "wrong or missing token".into()));
                     }
                 }
+            }
+            shared.admission.logged_in(ip);
+            if !conn.ticket.promote() {
+                shared.note(Event::RefusedBusy, "every session place is taken");
+                return Err((CloseCode::Again, "too many connections".into()));
             }
         }
         let hub = &shared.hub;
@@ -441,9 +634,19 @@ mod tests {
         c.bind = "[::]:0".parse().unwrap();
         assert!(matches!(c.validate(), Err(ServeError::TokenRequired(_))));
         c.token = Some("abc".into());
+        assert!(matches!(c.validate(), Err(ServeError::BadToken(_))), "under 128 bits");
+        c.token = Some("a".repeat(40));
+        assert!(matches!(c.validate(), Err(ServeError::BadToken(_))), "one character repeated");
+        c.token = Some("0123456789abcdef0123456789abcdef".into());
         assert!(c.validate().is_ok());
-        c.token = Some("a b".into());
+        c.token = Some("0123456789abcdef 0123456789abcdef".into());
         assert!(matches!(c.validate(), Err(ServeError::BadToken(_))));
+        // Generated tokens: 32 hex digits, fresh every time, always valid.
+        let (a, b) = (generate_token().unwrap(), generate_token().unwrap());
+        assert_ne!(a, b);
+        assert!(a.len() == 32 && a.bytes().all(|x| x.is_ascii_hexdigit()));
+        c.token = Some(a);
+        assert!(c.validate().is_ok());
         let ok = ServerConfig { bind: "127.0.0.1:0".parse().unwrap(), token: None, files: StaticFiles::default() };
         assert!(ok.validate().is_ok());
         let v6 = ServerConfig { bind: "[::1]:0".parse().unwrap(), ..ok };

@@ -7,7 +7,7 @@ use occlude_core::keys::SectorKey;
 use occlude_core::Mesh;
 use occlude_engine::{Aabb, MeshEvent, MeshEventKind};
 use occlude_serve::protocol::{self, CameraPose, Message, MAX_MESSAGE};
-use occlude_serve::{Hub, ServeError, Server, ServerConfig, StaticFiles};
+use occlude_serve::{Hub, Limits, ServeError, Server, ServerConfig, StaticFiles};
 use std::io::{Read, Write};
 use std::net::{SocketAddr, TcpStream};
 use std::sync::Arc;
@@ -37,14 +37,30 @@ fn event(kind: MeshEventKind, x: i32, version: u64) -> MeshEvent {
 }
 
 fn start(token: Option<&str>) -> (Server, Arc<Hub>) {
+    start_with(token, Limits::default())
+}
+
+fn start_with(token: Option<&str>, limits: Limits) -> (Server, Arc<Hub>) {
     let hub = Arc::new(Hub::new(0.02, 1.28, 1 << 20));
     let mut files = StaticFiles::default();
     files.insert("/index.html", b"<!doctype html><title>t</title>".to_vec());
     let config = ServerConfig { bind: "127.0.0.1:0".parse().unwrap(), token: token.map(Into::into), files };
-    (Server::start(config, hub.clone()).unwrap(), hub)
+    (Server::start_with_limits(config, hub.clone(), limits).unwrap(), hub)
+}
+
+/// Polls `cond` until it holds (generous deadline for a loaded machine).
+fn wait_for(what: &str, mut cond: impl FnMut() -> bool) {
+    let t0 = std::time::Instant::now();
+    while !cond() {
+        assert!(t0.elapsed() < Duration::from_secs(120), "timed out waiting for {what}");
+        std::thread::sleep(Duration::from_millis(10));
+    }
 }
 
 type Ws = WebSocket<TcpStream>;
+
+/// A valid token (tokens need 32+ characters).
+const TOKEN: &str = "0pen-sesame-0123456789abcdefghij";
 
 fn connect(addr: SocketAddr, query: &str) -> Ws {
     let stream = TcpStream::connect(addr).unwrap();
@@ -138,7 +154,8 @@ fn snapshot_then_deltas_then_resync() {
 
 #[test]
 fn token_is_enforced() {
-    let (server, _hub) = start(Some("open-sesame"));
+    // Back-off has its own test; here every failure is allowed.
+    let (server, _hub) = start_with(Some(TOKEN), Limits { free_failures: 100, ..Limits::default() });
     let addr = server.local_addr();
     // Wrong token in the URL: closed with a policy violation.
     let mut ws = connect(addr, "?token=nope");
@@ -152,11 +169,10 @@ fn token_is_enforced() {
     ws.send(tungstenite::Message::Binary(protocol::encode(&Message::SnapshotEnd { seq: 0 }).unwrap())).unwrap();
     assert_eq!(close_code(&mut ws), Some(CloseCode::Policy));
     // Right token either way: greeted.
-    let mut ws = connect(addr, "?token=open-sesame");
+    let mut ws = connect(addr, &format!("?token={TOKEN}"));
     assert!(matches!(next(&mut ws), Message::Hello(_)));
     let mut ws = connect(addr, "");
-    ws.send(tungstenite::Message::Binary(protocol::encode(&Message::Auth { token: "open-sesame".into() }).unwrap()))
-        .unwrap();
+    ws.send(tungstenite::Message::Binary(protocol::encode(&Message::Auth { token: TOKEN.into() }).unwrap())).unwrap();
     assert!(matches!(next(&mut ws), Message::Hello(_)));
 }
 
@@ -217,4 +233,132 @@ fn http_page_limits_and_origin_check() {
     let mut buf = [0u8; 12];
     s.read_exact(&mut buf).unwrap();
     assert_eq!(&buf, b"HTTP/1.1 101");
+}
+
+/// Issue 17 item 3: connections that never authenticate used to count against the same
+/// 64-connection cap as real clients, so a loop of them locked everyone out (503). Now
+/// they hold pending places only; a client with the token still gets a session.
+#[test]
+fn unauthenticated_connections_cannot_lock_out_a_client_with_the_token() {
+    // One test address for attacker and client, so lift the per-address quota here (its
+    // own test is below) and keep the idle ones alive long enough.
+    let limits = Limits { max_pending_per_addr: 1000, login_deadline: Duration::from_secs(300), ..Limits::default() };
+    let (server, _hub) = start_with(Some(TOKEN), limits);
+    let addr = server.local_addr();
+    let idle: Vec<Ws> = (0..100).map(|_| connect(addr, "")).collect();
+    wait_for("100 pending connections", || server.stats().pending == 100);
+    let mut ws = connect(addr, &format!("?token={TOKEN}"));
+    let _ = snapshot(&mut ws);
+    let mut ws2 = connect(addr, "");
+    ws2.send(tungstenite::Message::Binary(protocol::encode(&Message::Auth { token: TOKEN.into() }).unwrap())).unwrap();
+    let _ = snapshot(&mut ws2);
+    wait_for("two sessions", || server.stats().sessions == 2);
+    assert_eq!(server.stats().refused_busy, 0);
+    drop(idle);
+}
+
+fn raw_idle(addr: SocketAddr) -> TcpStream {
+    let s = TcpStream::connect(addr).unwrap();
+    s.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
+    s
+}
+
+/// Reads what the server sends before it closes (empty if it closed without a word).
+fn read_all(mut s: TcpStream) -> String {
+    let mut out = Vec::new();
+    let _ = s.read_to_end(&mut out);
+    String::from_utf8_lossy(&out).into_owned()
+}
+
+/// Issue 17 item 3: unauthenticated connections have a small quota per address, and
+/// connection threads are capped (a slowloris of 5,000 connections used to reach 1,521
+/// threads).
+#[test]
+fn pending_quota_per_address_and_thread_cap() {
+    let limits = Limits { login_deadline: Duration::from_secs(300), ..Limits::default() };
+    let (server, _hub) = start_with(None, limits);
+    let addr = server.local_addr();
+    let held: Vec<TcpStream> = (0..limits.max_pending_per_addr).map(|_| raw_idle(addr)).collect();
+    wait_for("the quota held", || server.stats().pending == limits.max_pending_per_addr);
+    let extra = read_all(raw_idle(addr));
+    assert!(extra.starts_with("HTTP/1.1 503"), "{extra}");
+    assert_eq!(server.stats().refused_busy, 1);
+    drop(held);
+    wait_for("places given back", || server.stats().pending == 0);
+    drop(server);
+
+    // The thread cap, with the per-address quota out of the way: pending connections get
+    // at most max_threads - max_sessions threads, the rest are refused at accept.
+    let limits = Limits {
+        max_threads: 24,
+        max_sessions: 8,
+        max_pending_per_addr: 1000,
+        login_deadline: Duration::from_secs(300),
+        ..Limits::default()
+    };
+    let (server, _hub) = start_with(None, limits);
+    let addr = server.local_addr();
+    let flood: Vec<TcpStream> = (0..200).map(|_| raw_idle(addr)).collect();
+    wait_for("every connection accepted or refused", || {
+        let s = server.stats();
+        s.pending as u64 + s.refused_busy == 200
+    });
+    let s = server.stats();
+    assert_eq!(s.pending, 16, "{s:?}");
+    assert!(s.peak_threads <= 24, "{s:?}");
+    // Sessions still have their places while the flood holds every pending one... once a
+    // pending place frees up for the client's own connection.
+    drop(flood);
+    wait_for("the flood gone", || server.stats().pending == 0);
+    let mut ws = connect(addr, "");
+    let _ = snapshot(&mut ws);
+}
+
+/// Issue 17 item 3: a connection that sends nothing is closed at the login deadline and
+/// counted, not logged one line each.
+#[test]
+fn silent_connections_time_out_and_are_counted() {
+    let limits = Limits { login_deadline: Duration::from_millis(200), ..Limits::default() };
+    let (server, _hub) = start_with(Some(TOKEN), limits);
+    let addr = server.local_addr();
+    let silent: Vec<TcpStream> = (0..3).map(|_| raw_idle(addr)).collect();
+    // A WebSocket client that never sends Auth. On a loaded machine its handshake may
+    // itself miss the short deadline; it times out either way.
+    let stream = TcpStream::connect(addr).unwrap();
+    stream.set_read_timeout(Some(Duration::from_secs(120))).unwrap();
+    if let Ok((mut ws, _)) = tungstenite::client(format!("ws://{addr}/ws"), stream) {
+        assert_eq!(close_code(&mut ws), Some(CloseCode::Policy));
+    }
+    for s in silent {
+        assert_eq!(read_all(s), "", "closed without an answer");
+    }
+    wait_for("4 timeouts counted", || server.stats().timed_out == 4);
+    wait_for("all places given back", || server.stats().pending == 0);
+    assert_eq!(server.stats().failed_logins, 0, "silence is not a wrong token");
+}
+
+/// Issue 17 item 4: failed logins back off per address: after the free attempts, new
+/// connections from that address get 429 until the back-off ends, whatever they carry.
+#[test]
+fn failed_logins_back_off() {
+    let limits = Limits { free_failures: 2, backoff_base: Duration::from_secs(600), ..Limits::default() };
+    let (server, _hub) = start_with(Some(TOKEN), limits);
+    let addr = server.local_addr();
+    for _ in 0..2 {
+        let mut ws = connect(addr, "?token=0pen-sesame-0123456789abcdefghiX");
+        assert_eq!(close_code(&mut ws), Some(CloseCode::Policy));
+    }
+    // A wrong Auth message counts too.
+    let mut ws = connect(addr, "");
+    ws.send(tungstenite::Message::Binary(protocol::encode(&Message::Auth { token: "guess".into() }).unwrap())).unwrap();
+    assert_eq!(close_code(&mut ws), Some(CloseCode::Policy));
+    assert_eq!(server.stats().failed_logins, 3);
+    let stream = raw_idle(addr);
+    let answer = read_all(stream);
+    assert!(answer.starts_with("HTTP/1.1 429") && answer.contains("retry in"), "{answer}");
+    let stream = TcpStream::connect(addr).unwrap();
+    let refused = tungstenite::client(format!("ws://{addr}/ws?token={TOKEN}"), stream);
+    assert!(refused.is_err(), "backing off: even the right token waits");
+    assert_eq!(server.stats().refused_backoff, 2);
+    assert_eq!(server.stats().sessions, 0);
 }
