@@ -407,3 +407,40 @@ fn gpu_backend_reports_fallback_or_fails_over() {
         occlude_engine_destroy(e);
     }
 }
+
+/// The handle is internally locked: a camera thread submits while another thread ticks.
+#[test]
+fn one_engine_from_two_threads() {
+    struct Shared(*mut OccludeEngine);
+    // SAFETY: the engine serializes calls itself (its documented contract).
+    unsafe impl Send for Shared {}
+    unsafe impl Sync for Shared {}
+    let e = Shared(create(&default_config()));
+    let frames = 40;
+    std::thread::scope(|s| {
+        let e = &e;
+        let submitter = s.spawn(move || {
+            for f in 0..frames {
+                assert_eq!(submit_strided(e.0, 0.01 * f as f64, 128), OccludeStatus::Ok);
+            }
+        });
+        let mut ticks = 0;
+        while !submitter.is_finished() || ticks < 3 {
+            tick(e.0, 2.0);
+            drain(e.0);
+            ticks += 1;
+        }
+        submitter.join().unwrap();
+    });
+    tick(e.0, f64::INFINITY);
+    let mut t = OccludeEngineTotals { struct_size: sized::<OccludeEngineTotals>(), ..Default::default() };
+    // SAFETY: valid pointers; no other thread uses the engine now.
+    unsafe {
+        assert_eq!(occlude_engine_totals(e.0, &mut t), OccludeStatus::Ok);
+        let mut queued = 1;
+        occlude_engine_counters(e.0, null_mut(), &mut queued);
+        assert_eq!(queued, 0);
+        assert_eq!(t.frames_fused + t.frames_dropped, frames as u64, "every frame fused or dropped, none lost");
+        occlude_engine_destroy(e.0);
+    }
+}
