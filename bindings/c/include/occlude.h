@@ -801,6 +801,17 @@ OCCLUDE_API
 enum OccludeStatus occlude_engine_content_digest(struct OccludeEngine *handle,
                                                  uint64_t *out);
 
+// The effective configuration (what the engine runs with; `backend`, `adapter` and
+// `forbid_cpu_adapter` as asked for, see `occlude_engine_backend` for what runs). Its
+// `store_path` / `adapter` strings are owned by the engine, valid until it is
+// destroyed. Set `config->struct_size` first.
+//
+// # Safety
+// `config` valid for its `struct_size`.
+OCCLUDE_API
+enum OccludeStatus occlude_engine_config(struct OccludeEngine *handle,
+                                         struct OccludeEngineConfig *config);
+
 // The backend that runs now (after a GPU fallback or a fail-over: `CPU`).
 //
 // # Safety

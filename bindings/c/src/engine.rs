@@ -23,7 +23,7 @@ use occlude_engine::{
     CameraView, CpuBackend, DeviceConfig, Engine, EngineConfig, EngineError, FusionBackend, GpuBackend, InjectedFault,
     MeshEventKind,
 };
-use std::ffi::c_char;
+use std::ffi::{c_char, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 use std::sync::{Arc, Mutex};
@@ -47,6 +47,11 @@ struct EngineState {
     poisoned: bool,
     /// Fallback reason of a GPU engine loaded from a file (the engine keeps the others).
     load_fallback: Option<String>,
+    /// The configuration as asked for (backend, adapter), with its strings kept alive
+    /// for `occlude_engine_config`.
+    requested: OccludeEngineConfig,
+    store_path: Option<CString>,
+    adapter: Option<CString>,
     tick_errors: String,
     events: Vec<OccludeEngineEvent>,
     event_meshes: Vec<Arc<Mesh>>,
@@ -56,12 +61,26 @@ struct EngineState {
     sector: Option<Arc<Mesh>>,
 }
 
+// SAFETY: the raw pointers in `events` and `draw` are views into meshes this struct owns
+// (`event_meshes`, `draw_meshes`: immutable `Arc<Mesh>`); Rust never dereferences them,
+// and the struct is only reached through the handle's mutex. Everything else is `Send`.
+unsafe impl Send for EngineState {}
+
 impl EngineState {
-    fn new(engine: Engine, load_fallback: Option<String>) -> Self {
+    fn new(
+        engine: Engine,
+        load_fallback: Option<String>,
+        requested: OccludeEngineConfig,
+        device: Option<&DeviceConfig>,
+    ) -> Self {
+        let c = |s: Option<&str>| s.and_then(|s| CString::new(s).ok());
         EngineState {
+            store_path: c(engine.config().store_path.as_ref().and_then(|p| p.to_str())),
+            adapter: c(device.and_then(|d| d.adapter.as_deref())),
             engine,
             poisoned: false,
             load_fallback,
+            requested,
             tick_errors: String::new(),
             events: Vec::new(),
             event_meshes: Vec::new(),
@@ -132,16 +151,17 @@ fn open_gpu_backend(
 unsafe fn build(cfg: &OccludeEngineConfig, load: Option<&Path>, out: *mut *mut OccludeEngine) -> Result<(), Fail> {
     // SAFETY: caller's contract.
     let (config, device) = unsafe { cfg.to_rust() }?;
-    let (engine, load_fallback) = match (device, load) {
+    let (engine, load_fallback) = match (&device, load) {
         (None, None) => (Engine::cpu(config)?, None),
-        (Some(dev), None) => (Engine::gpu(config, &dev)?.0, None),
+        (Some(dev), None) => (Engine::gpu(config, dev)?.0, None),
         (None, Some(path)) => (Engine::load_cpu(path, config)?, None),
         (Some(dev), Some(path)) => {
-            let (backend, reason) = open_gpu_backend(&config, &dev)?;
+            let (backend, reason) = open_gpu_backend(&config, dev)?;
             (Engine::load(path, config, backend)?, reason)
         }
     };
-    let handle = Box::new(OccludeEngine { inner: Mutex::new(EngineState::new(engine, load_fallback)) });
+    let state = EngineState::new(engine, load_fallback, *cfg, device.as_ref());
+    let handle = Box::new(OccludeEngine { inner: Mutex::new(state) });
     // SAFETY: `out` checked non-null by the callers.
     unsafe { *out = Box::into_raw(handle) };
     Ok(())
@@ -810,6 +830,31 @@ pub unsafe extern "C" fn occlude_engine_content_digest(handle: *mut OccludeEngin
     }
 }
 
+/// The effective configuration (what the engine runs with; `backend`, `adapter` and
+/// `forbid_cpu_adapter` as asked for, see `occlude_engine_backend` for what runs). Its
+/// `store_path` / `adapter` strings are owned by the engine, valid until it is
+/// destroyed. Set `config->struct_size` first.
+///
+/// # Safety
+/// `config` valid for its `struct_size`.
+#[no_mangle]
+pub unsafe extern "C" fn occlude_engine_config(
+    handle: *mut OccludeEngine,
+    config: *mut OccludeEngineConfig,
+) -> OccludeStatus {
+    // SAFETY: caller's contract.
+    unsafe {
+        with_engine(handle, |st| {
+            let mut c = OccludeEngineConfig::of(st.engine.config());
+            c.backend = st.requested.backend;
+            c.forbid_cpu_adapter = st.requested.forbid_cpu_adapter;
+            c.store_path = st.store_path.as_ref().map_or(std::ptr::null(), |s| s.as_ptr());
+            c.adapter = st.adapter.as_ref().map_or(std::ptr::null(), |s| s.as_ptr());
+            write_sized(config, c, "config")
+        })
+    }
+}
+
 /// The backend that runs now (after a GPU fallback or a fail-over: `CPU`).
 ///
 /// # Safety
@@ -872,6 +917,12 @@ pub unsafe extern "C" fn occlude_engine_inject_fault(
         })
     }
 }
+
+// The handle may be shared between threads (the mutex serializes every call).
+const _: fn() = || {
+    fn shareable<T: Send + Sync>() {}
+    shareable::<OccludeEngine>();
+};
 
 #[cfg(test)]
 mod tests {

@@ -216,6 +216,13 @@ fn sized_structs_are_checked_never_overrun() {
         assert_eq!(occlude_engine_tick(e, f64::NAN, null_mut()), OccludeStatus::InvalidArgument);
         assert_eq!(occlude_engine_tick(e, 5.0, null_mut()), OccludeStatus::Ok);
 
+        // The effective config reads back what was asked for.
+        let mut got: OccludeEngineConfig = std::mem::zeroed();
+        got.struct_size = sized::<OccludeEngineConfig>();
+        assert_eq!(occlude_engine_config(e, &mut got), OccludeStatus::Ok);
+        assert_eq!((got.voxel_size_m, got.sector_bricks, got.backend), (0.02, 8, OccludeBackend::Cpu as u32));
+        assert!(got.store_path.is_null() && got.adapter.is_null());
+
         // Enum-valued fields are range-checked.
         let mut bad = default_config();
         bad.backend = 7;
@@ -369,7 +376,19 @@ fn eviction_removes_with_empty_mesh_and_save_load_round_trips() {
 fn gpu_backend_reports_fallback_or_fails_over() {
     let mut c = default_config();
     c.backend = OccludeBackend::Gpu as u32;
+    let dir = std::env::temp_dir().join(format!("occlude-c-gpu-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let store = CString::new(dir.join("store.redb").to_str().unwrap()).unwrap();
+    c.store_path = store.as_ptr();
     let e = create(&c);
+    let mut got: OccludeEngineConfig = unsafe { std::mem::zeroed() };
+    got.struct_size = sized::<OccludeEngineConfig>();
+    // SAFETY: valid pointers; the returned string lives as long as the engine.
+    unsafe {
+        assert_eq!(occlude_engine_config(e, &mut got), OccludeStatus::Ok);
+        assert_eq!(got.backend, OccludeBackend::Gpu as u32, "as asked for");
+        assert_eq!(std::ffi::CStr::from_ptr(got.store_path), store.as_c_str());
+    }
     let mut backend = OccludeBackend::Cpu;
     let mut len = 0;
     // SAFETY: valid pointers throughout.
@@ -382,6 +401,7 @@ fn gpu_backend_reports_fallback_or_fails_over() {
             assert!(len > 0, "a fallback has a reason");
             eprintln!("no GPU adapter: fail-over not tested here");
             occlude_engine_destroy(e);
+            let _ = std::fs::remove_dir_all(&dir);
             return;
         }
         assert_eq!(len, 0);
@@ -406,6 +426,7 @@ fn gpu_backend_reports_fallback_or_fails_over() {
         assert_eq!(t.fail_overs, 1);
         occlude_engine_destroy(e);
     }
+    let _ = std::fs::remove_dir_all(&dir);
 }
 
 /// The handle is internally locked: a camera thread submits while another thread ticks.

@@ -247,6 +247,8 @@ static class EngineTest
         using (var g = Engine.Create(gpu, null, "no-such-adapter-occlude-test"))
         {
             Check(g.Backend == Backend.Cpu, "unknown adapter: CPU backend");
+            var eff = g.Config();
+            Check(eff.Backend == Backend.Gpu && Marshal.PtrToStringAnsi(eff.Adapter) == "no-such-adapter-occlude-test", "effective config as asked for");
             string reason = g.FallbackReason();
             Console.WriteLine("fallback reason: " + reason);
             Check(reason.Length > 0, "a fallback has a reason");

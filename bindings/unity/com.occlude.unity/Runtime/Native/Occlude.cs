@@ -325,6 +325,7 @@ namespace Occlude
         [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_engine_tick_timing(EngineHandle e, out Timing timing);
         [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_engine_counters(EngineHandle e, out ulong ticks, out UIntPtr queued);
         [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_engine_content_digest(EngineHandle e, out ulong digest);
+        [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_engine_config(EngineHandle e, ref EngineConfig config);
         [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_engine_backend(EngineHandle e, out Backend backend);
         [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_engine_fallback_reason(EngineHandle e, byte* buffer, UIntPtr capacity, out UIntPtr length);
         [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_engine_inject_fault(EngineHandle e, Fault fault, out uint injected);
@@ -656,6 +657,15 @@ namespace Occlude
             ulong d;
             OccludeException.Check(Native.occlude_engine_content_digest(h, out d));
             return d;
+        }
+
+        /// <summary>The effective configuration (Backend / Adapter as asked for; the
+        /// StorePath / Adapter pointers stay valid while the engine lives).</summary>
+        public EngineConfig Config()
+        {
+            var c = new EngineConfig { StructSize = (uint)Marshal.SizeOf(typeof(EngineConfig)) };
+            OccludeException.Check(Native.occlude_engine_config(h, ref c));
+            return c;
         }
 
         /// <summary>The backend that runs now.</summary>

@@ -1,7 +1,8 @@
 // Feeds ARFoundation's environment depth (AROcclusionManager's CPU image: ARKit scene
 // depth, float metres; ARCore depth, uint16 millimetres) and the AR camera's pose into
-// the engine of an OccludeSectorMeshes, once per frame. Compiled when the project has
-// com.unity.xr.arfoundation (the asmdef defines OCCLUDE_ARFOUNDATION).
+// the engine of an OccludeSectorMeshes, once per frame. Its own assembly
+// (Occlude.ARFoundation) is only compiled when the project has com.unity.xr.arfoundation
+// >= 4.1 (versionDefines sets OCCLUDE_ARFOUNDATION, defineConstraints requires it).
 #if OCCLUDE_ARFOUNDATION
 using System;
 using Unity.Collections.LowLevel.Unsafe;
