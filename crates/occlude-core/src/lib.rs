@@ -51,4 +51,4 @@ pub use map::{Consumer, MapMemory, TsdfMap};
 pub use mesh::{Mesh, MeshUpdate, Mesher};
 pub use pipeline::{MemoryReport, Reconstruction};
 pub use pose_check::{PoseConventionCheck, PoseVerdict};
-pub use types::{DepthData, DepthFrame, DepthSamples, DepthView, Intrinsics, PointCloud, Pose};
+pub use types::{DepthData, DepthFrame, DepthSamples, DepthView, Intrinsics, PixelCentre, PointCloud, Pose};

@@ -4,7 +4,39 @@
 use crate::error::{Error, Result};
 use glam::{Mat3, Mat4, Vec3};
 
-/// Pinhole intrinsics in pixels (OpenCV convention: pixel centres at integer coordinates).
+/// Where a camera model puts the centre of pixel `i` (column or row index) in continuous
+/// image coordinates, the coordinates `u = fx·x/z + cx` in which `cx`, `cy` are stated.
+/// The same image has principal points half a pixel apart in the two conventions, and
+/// a mix-up costs a half-pixel bias in every back-projected ray.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, Hash)]
+pub enum PixelCentre {
+    /// Pixel `i` is centred at `i`; the image spans `[-0.5, width - 0.5]` (OpenCV, ROS,
+    /// and **this crate**: [`Intrinsics`] always use it).
+    Integer,
+    /// Pixel `i` is centred at `i + 0.5`; the image spans `[0, width]` (rasterisers and
+    /// ray tracers that sample pixel centres, Open3D's TSDF integration, the Replica
+    /// renders).
+    HalfInteger,
+}
+
+impl PixelCentre {
+    /// What to add to a coordinate stated in this convention to state it in
+    /// [`PixelCentre::Integer`], the convention of [`Intrinsics`].
+    pub fn offset_to_integer(self) -> f32 {
+        match self {
+            PixelCentre::Integer => 0.0,
+            PixelCentre::HalfInteger => -0.5,
+        }
+    }
+}
+
+/// Pinhole intrinsics in pixels, in the [`PixelCentre::Integer`] convention (OpenCV's):
+/// pixel `(u, v)` (column, row) is centred at `(u, v)`, so its ray is
+/// [`Intrinsics::unproject`]`(u, v)`, and a point projecting to `(x, y)` lands in pixel
+/// `(round(x), round(y))`. Fusion, rendering, meshing and the dataset readers all use this
+/// one convention; intrinsics published in another one come in through
+/// [`Intrinsics::from_pixel_centre_convention`] and go out (to another library) through
+/// [`Intrinsics::to_pixel_centre_convention`].
 #[derive(Copy, Clone, Debug, PartialEq, serde::Serialize, serde::Deserialize)]
 pub struct Intrinsics {
     /// Image width in pixels.
@@ -39,11 +71,26 @@ impl Intrinsics {
         }
         Ok(())
     }
+    /// Intrinsics whose principal point was stated in `convention`, restated in this
+    /// crate's ([`PixelCentre::Integer`]); focal lengths and size are unchanged.
+    pub fn from_pixel_centre_convention(self, convention: PixelCentre) -> Intrinsics {
+        let d = convention.offset_to_integer();
+        Intrinsics { cx: self.cx + d, cy: self.cy + d, ..self }
+    }
+    /// These intrinsics with the principal point stated in `convention` (for a system
+    /// that uses that convention); the inverse of
+    /// [`Intrinsics::from_pixel_centre_convention`].
+    pub fn to_pixel_centre_convention(self, convention: PixelCentre) -> Intrinsics {
+        let d = convention.offset_to_integer();
+        Intrinsics { cx: self.cx - d, cy: self.cy - d, ..self }
+    }
     /// Number of pixels.
     pub fn pixels(&self) -> usize {
         self.width as usize * self.height as usize
     }
-    /// Same camera at an integer downscale factor (for reduced-resolution renders).
+    /// Same camera at an integer downscale factor (for reduced-resolution renders). Pixel
+    /// edges scale, centres do not: with integer centres the image spans
+    /// `[-0.5, width - 0.5]`, hence the ±0.5 around the division.
     pub fn downscaled(&self, factor: u32) -> Intrinsics {
         let f = factor.max(1) as f32;
         Intrinsics {
@@ -55,7 +102,8 @@ impl Intrinsics {
             cy: (self.cy + 0.5) / f - 0.5,
         }
     }
-    /// Ray direction (camera frame, z = 1) through pixel centre (u, v).
+    /// Ray direction (camera frame, z = 1) through image point (u, v); for integer `u`,
+    /// `v` that is the centre of pixel (u, v).
     #[inline]
     pub fn unproject(&self, u: f32, v: f32) -> Vec3 {
         Vec3::new((u - self.cx) / self.fx, (v - self.cy) / self.fy, 1.0)
@@ -377,6 +425,22 @@ mod tests {
         let q = p.mul(&p.inverse());
         assert!((q.rotation - Mat3::IDENTITY).abs_diff_eq(Mat3::ZERO, 1e-5));
         assert!(q.translation.length() < 1e-5);
+    }
+
+    #[test]
+    fn pixel_centre_conventions_round_trip() {
+        let k = Intrinsics { width: 1200, height: 680, fx: 600.0, fy: 600.0, cx: 599.5, cy: 339.5 };
+        assert_eq!(k.from_pixel_centre_convention(PixelCentre::Integer), k);
+        let core = k.from_pixel_centre_convention(PixelCentre::HalfInteger);
+        assert_eq!((core.cx, core.cy, core.fx, core.width), (599.0, 339.0, 600.0, 1200));
+        assert_eq!(core.to_pixel_centre_convention(PixelCentre::HalfInteger), k);
+        // The same continuous image point, pixel 0's centre, in both conventions: the ray
+        // through it does not depend on the convention it was described in.
+        let half = Intrinsics { width: 4, height: 2, fx: 2.0, fy: 2.0, cx: 2.0, cy: 1.0 };
+        let int = half.from_pixel_centre_convention(PixelCentre::HalfInteger);
+        assert_eq!(int.unproject(0.0, 0.0), Vec3::new((0.5 - 2.0) / 2.0, (0.5 - 1.0) / 2.0, 1.0));
+        // A symmetric image: the principal point is the middle in either convention.
+        assert_eq!((int.cx, int.cy), ((4.0 - 1.0) / 2.0, (2.0 - 1.0) / 2.0));
     }
 
     #[test]

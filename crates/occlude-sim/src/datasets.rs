@@ -34,6 +34,35 @@
 //! Every malformed file gives a [`DatasetError`] naming the file, and the 1-based line for
 //! text files; a dataset with no usable frame is an error too.
 //!
+//! **Pixel centres.** [`Dataset::intrinsics`] (and [`replica_poses`]) are always in the
+//! core's convention, [`PixelCentre::Integer`]: each reader restates its dataset's published
+//! principal point from the convention [`DatasetFormat::pixel_centre`] gives for it. Those
+//! conventions, and the evidence for them:
+//!
+//! - **replica**: [`PixelCentre::HalfInteger`] (pixel i centred at i + 0.5), so `cx`, `cy`
+//!   read 0.5 px lower than `cam_params.json` says (599.5 → 599.0 for office0). Measured on
+//!   the shipped renders of office0: the ground-truth mesh raycast through i + 0.5 matches
+//!   them to a median of ~0.1 mm, through i to ~1.4 mm, and fusing them with the file's
+//!   values as integer centres costs 1.8 mm instead of 0.7 mm of accuracy (tests
+//!   `mesh_renderer_matches_the_shipped_replica_renders` and
+//!   `shipped_replica_renders_fuse_to_the_ground_truth` in `tests/reconstruction.rs`).
+//! - **7scenes**: [`PixelCentre::Integer`] (as published). `camera-intrinsics.txt` holds the
+//!   dataset's nominal Kinect values (585, 320, 240), not a calibration; the pipeline that
+//!   ships these frames (andyzeng/tsdf-fusion) projects with `round(fx·x/z + cx)`, i.e. integer
+//!   centres. Half a pixel is well inside the error of a nominal principal point, and the
+//!   shipped data (real sensor, no ground-truth mesh, poses from KinectFusion) cannot resolve
+//!   it.
+//! - **icl**: [`PixelCentre::Integer`] (as published). ICL-NUIM renders a symmetric frustum
+//!   (POV-Ray), and the published principal point (319.5, 239.5) is the middle of a 640×480
+//!   image exactly in integer-centre coordinates ((640 − 1)/2); the same values, Open3D's
+//!   PrimeSense default, are used with integer pixel indices by the Redwood/Open3D tools
+//!   that ship this copy. The five shipped frames (simulated noise, millimetre motion, no
+//!   ground-truth mesh) cannot resolve it empirically.
+//! - **tum**: [`PixelCentre::Integer`] (as published). The freiburg intrinsics come from an
+//!   OpenCV/ROS calibration, and TUM's own `generate_pointcloud.py` back-projects pixel
+//!   `(u, v)` as `(u − cx)·Z/fx` with integer `u`. A `camera.json` is read in the same
+//!   convention. No TUM data is shipped for a test.
+//!
 //! **Confinement.** A dataset is read from inside its folder only. File names taken from a
 //! list file (TUM `associations.txt`, `depth.txt`) must be relative and free of `..`;
 //! every file a reader opens (metadata, lists, poses, depth images) and every colour path
@@ -45,7 +74,7 @@
 //! `/dev/zero`, block on a FIFO or exhaust memory. The one designed exception: a Replica
 //! scene folder opened directly may take `cam_params.json` from its parent.
 
-use occlude_core::{DepthData, DepthFrame, Intrinsics, Pose};
+use occlude_core::{DepthData, DepthFrame, Intrinsics, PixelCentre, Pose};
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -163,6 +192,16 @@ impl DatasetFormat {
     /// Accepted names.
     pub const NAMES: [&'static str; 4] = ["7scenes", "replica", "icl", "tum"];
 
+    /// The pixel-centre convention of the intrinsics this format's files publish (evidence
+    /// in the module docs). Readers convert from it, so [`Dataset::intrinsics`] is always
+    /// [`PixelCentre::Integer`], like every [`Intrinsics`].
+    pub fn pixel_centre(self) -> PixelCentre {
+        match self {
+            DatasetFormat::Replica => PixelCentre::HalfInteger,
+            DatasetFormat::SevenScenes | DatasetFormat::Icl | DatasetFormat::Tum => PixelCentre::Integer,
+        }
+    }
+
     /// Canonical name (as accepted by `FromStr`).
     pub fn name(self) -> &'static str {
         match self {
@@ -211,7 +250,8 @@ pub struct Dataset {
     pub format: DatasetFormat,
     /// Directory it was opened from.
     pub root: PathBuf,
-    /// Depth camera intrinsics (every depth PNG must be `width × height`).
+    /// Depth camera intrinsics (every depth PNG must be `width × height`), in the core's
+    /// [`PixelCentre::Integer`] convention whatever the dataset's own (see the module docs).
     pub intrinsics: Intrinsics,
     /// Metres per depth unit.
     pub depth_scale_m: f32,
@@ -331,13 +371,26 @@ pub fn write_depth_png(path: &Path, width: u32, height: u32, data: &[u16]) -> Re
 }
 
 /// All poses of a Replica (NICE-SLAM) trajectory, whether or not depth renders exist for
-/// them, with the camera intrinsics: for rendering synthetic views of the mesh.
+/// them, with the camera intrinsics (in the core's convention, as [`Dataset::intrinsics`]):
+/// for rendering synthetic views of the mesh.
 pub fn replica_poses(dir: &Path) -> Result<(Intrinsics, Vec<Pose>)> {
     require_dir(dir, "dataset directory")?;
     let root = Root::new(dir)?;
     let (intrinsics, _, scene) = replica_layout(&root)?;
     let poses = read_pose_per_line(&root, &scene.join("traj.txt"))?;
     Ok((intrinsics, poses))
+}
+
+/// Write a Replica-layout `cam_params.json` for intrinsics `k` (core convention) and a
+/// depth scale in units per metre, stating the principal point in the Replica convention
+/// so that the Replica reader (and Open3D, which shares it) reads back exactly `k`.
+pub fn write_replica_cam_params(path: &Path, k: &Intrinsics, scale: f32) -> Result<()> {
+    let r = k.to_pixel_centre_convention(DatasetFormat::Replica.pixel_centre());
+    let json = format!(
+        "{{\"camera\": {{\"w\": {}, \"h\": {}, \"fx\": {}, \"fy\": {}, \"cx\": {}, \"cy\": {}, \"scale\": {scale}}}}}\n",
+        r.width, r.height, r.fx, r.fy, r.cx, r.cy
+    );
+    std::fs::write(path, json).map_err(|e| io_error(path, e, "camera parameters file"))
 }
 
 // ---------------------------------------------------------------------------------------
@@ -515,9 +568,11 @@ fn read_matrix_file<const N: usize>(root: &Root, path: &Path, what: &'static str
     Ok((arr, first_line.max(1)))
 }
 
-fn intrinsics_checked(path: &Path, k: Intrinsics) -> Result<Intrinsics> {
-    k.validate().map_err(|e| DatasetError::Invalid { path: path.to_path_buf(), message: e.to_string() })?;
-    Ok(k)
+/// Validate intrinsics as published by a `format` file and restate them in the core's
+/// pixel-centre convention.
+fn intrinsics_checked(path: &Path, format: DatasetFormat, published: Intrinsics) -> Result<Intrinsics> {
+    published.validate().map_err(|e| DatasetError::Invalid { path: path.to_path_buf(), message: e.to_string() })?;
+    Ok(published.from_pixel_centre_convention(format.pixel_centre()))
 }
 
 /// The first candidate that is a file, checked to resolve inside the dataset folder.
@@ -566,6 +621,7 @@ fn open_7scenes(root: &Root) -> Result<Dataset> {
     let (k, _) = read_matrix_file::<9>(root, &k_path, "camera intrinsics file")?;
     let intrinsics = intrinsics_checked(
         &k_path,
+        DatasetFormat::SevenScenes,
         Intrinsics { width: 640, height: 480, fx: k[0] as f32, fy: k[4] as f32, cx: k[2] as f32, cy: k[5] as f32 },
     )?;
 
@@ -661,6 +717,7 @@ fn replica_layout(root: &Root) -> Result<(Intrinsics, f32, PathBuf)> {
         .ok_or_else(|| DatasetError::Invalid { path: cam_path.clone(), message: "missing \"camera\" object".into() })?;
     let intrinsics = intrinsics_checked(
         &cam_path,
+        DatasetFormat::Replica,
         Intrinsics {
             width: json_size(&cam_path, cam, "w")?,
             height: json_size(&cam_path, cam, "h")?,
@@ -752,6 +809,7 @@ fn open_icl(root: &Root) -> Result<Dataset> {
     // Column-major: [fx 0 0, 0 fy 0, cx cy 1].
     let intrinsics = intrinsics_checked(
         &cam_path,
+        DatasetFormat::Icl,
         Intrinsics {
             width: json_size(&cam_path, &json, "width")?,
             height: json_size(&cam_path, &json, "height")?,
@@ -903,6 +961,7 @@ fn open_tum(root: &Root) -> Result<Dataset> {
         let json = read_json(root, &cam_path, "camera intrinsics file")?;
         intrinsics_checked(
             &cam_path,
+            DatasetFormat::Tum,
             Intrinsics {
                 width: json_size(&cam_path, &json, "width")?,
                 height: json_size(&cam_path, &json, "height")?,
@@ -913,7 +972,7 @@ fn open_tum(root: &Root) -> Result<Dataset> {
             },
         )?
     } else {
-        TUM_DEFAULT_INTRINSICS
+        TUM_DEFAULT_INTRINSICS.from_pixel_centre_convention(DatasetFormat::Tum.pixel_centre())
     };
     let depth_list = read_tum_depth_list(root)?;
     let gt = read_tum_groundtruth(root, &dir.join("groundtruth.txt"))?;
@@ -1016,6 +1075,7 @@ mod tests {
         let Some(d) = data_dir() else { return };
         let ds = Dataset::open(DatasetFormat::SevenScenes, &d.join("7scenes-redkitchen")).expect("7scenes");
         assert_eq!(ds.len(), 300);
+        // Integer pixel centres, as published.
         assert_eq!((ds.intrinsics.fx, ds.intrinsics.cx, ds.intrinsics.cy), (585.0, 320.0, 240.0));
         assert_eq!(ds.frames[10].index, 10);
         assert!((ds.frames[30].timestamp_s - 1.0).abs() < 1e-12);
@@ -1040,6 +1100,8 @@ mod tests {
         let ds = Dataset::open(DatasetFormat::Replica, &dir).expect("replica");
         assert_eq!(ds.len(), 4);
         assert_eq!((ds.intrinsics.width, ds.intrinsics.height, ds.intrinsics.fx), (1200, 680, 600.0));
+        // cam_params.json says (599.5, 339.5) with pixel i centred at i + 0.5.
+        assert_eq!((ds.intrinsics.cx, ds.intrinsics.cy), (599.0, 339.0));
         assert!((ds.depth_scale_m - 1.0 / 6553.5).abs() < 1e-9);
         let (k, poses) = replica_poses(&dir).expect("poses");
         assert_eq!(poses.len(), 2000);
@@ -1059,6 +1121,7 @@ mod tests {
         let Some(d) = data_dir() else { return };
         let ds = Dataset::open(DatasetFormat::Icl, &d.join("icl-nuim-livingroom1")).expect("icl");
         assert_eq!(ds.len(), 5);
+        // Integer pixel centres, as published: the middle of 640×480 is (319.5, 239.5).
         assert_eq!(
             (ds.intrinsics.fx, ds.intrinsics.fy, ds.intrinsics.cx, ds.intrinsics.cy),
             (525.0, 525.0, 319.5, 239.5)
@@ -1120,6 +1183,23 @@ mod tests {
         write(&dir.join("associations.txt"), "1.09 rgb/a.png 1.100\n");
         let e = Dataset::open(DatasetFormat::Tum, &dir).expect_err("assoc").to_string();
         assert!(e.contains("associations.txt line 1"), "{e}");
+        let _ = std::fs::remove_dir_all(&dir);
+    }
+
+    #[test]
+    fn replica_cam_params_round_trip_through_the_convention() {
+        let dir = temp_dir("replica-cam");
+        write(&dir.join("scene/traj.txt"), "1 0 0 0 0 1 0 0 0 0 1 0 0 0 0 1\n");
+        let k = Intrinsics { width: 300, height: 170, fx: 150.0, fy: 151.0, cx: 149.5, cy: 84.5 };
+        let path = dir.join("cam_params.json");
+        write_replica_cam_params(&path, &k, 6553.5).expect("write");
+        let text = std::fs::read_to_string(&path).expect("read");
+        assert!(
+            text.contains("\"cx\": 150,") && text.contains("\"cy\": 85,"),
+            "Replica convention in the file: {text}"
+        );
+        let (back, _) = replica_poses(&dir).expect("poses");
+        assert_eq!(back, k);
         let _ = std::fs::remove_dir_all(&dir);
     }
 

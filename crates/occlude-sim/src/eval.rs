@@ -27,6 +27,8 @@ impl Coverage {
     }
     /// Mark samples visible in a clean (noise-free) depth image: they project inside the
     /// image, closer than `max_depth_m`, and within `tolerance_m` of the rendered depth.
+    /// `k` is in the core's convention (integer pixel centres: a sample lands in the pixel
+    /// its projection rounds to).
     pub fn observe(
         &mut self,
         k: &Intrinsics,

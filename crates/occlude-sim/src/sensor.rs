@@ -27,7 +27,11 @@ impl NoiseModel {
     }
 }
 
-/// A pinhole depth camera.
+/// A pinhole depth camera. Pixel `(u, v)` samples the ray through its centre at integer
+/// coordinates `(u, v)`: the core's [`occlude_core::PixelCentre::Integer`] convention, so
+/// renders fuse with the intrinsics they were made with. Writing them for a system with
+/// another convention (a Replica-layout folder, Open3D) restates the principal point
+/// (`datasets::write_replica_cam_params`).
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub struct DepthCamera {
     /// Intrinsics of the rendered image.
@@ -50,20 +54,23 @@ impl DepthCamera {
 
     /// Noise-free z-depth image (metres, 0 = no hit).
     pub fn render_clean(&self, scene: &dyn Scene, pose: &Pose) -> Vec<f32> {
-        let k = self.intrinsics;
-        let w = k.width as usize;
-        let mut out = vec![0.0f32; k.pixels()];
+        let w = self.intrinsics.width as usize;
+        let mut out = vec![0.0f32; self.intrinsics.pixels()];
         out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
             for (u, px) in row.iter_mut().enumerate() {
-                let ray_c = k.unproject(u as f32, v as f32);
-                let len = ray_c.length();
-                let dir = pose.rotation * (ray_c / len);
-                if let Some(t) = scene.raycast(pose.translation, dir, self.max_range_m) {
-                    *px = t / len;
-                }
+                *px = self.render_pixel(scene, pose, u as u32, v as u32);
             }
         });
         out
+    }
+
+    /// Noise-free z-depth of pixel (column `u`, row `v`) of [`DepthCamera::render_clean`]'s
+    /// image, metres (0 = no hit).
+    pub fn render_pixel(&self, scene: &dyn Scene, pose: &Pose, u: u32, v: u32) -> f32 {
+        let ray_c = self.intrinsics.unproject(u as f32, v as f32);
+        let len = ray_c.length();
+        let dir = pose.rotation * (ray_c / len);
+        scene.raycast(pose.translation, dir, self.max_range_m).map_or(0.0, |t| t / len)
     }
 
     /// Apply the noise model to a clean image (deterministic for a seed).
@@ -159,6 +166,7 @@ impl RaySensor {
                 let count = chunk.min(n - c * chunk);
                 let mut out = Vec::with_capacity(count);
                 for _ in 0..count {
+                    // Uniform over the image, which spans [-0.5, width - 0.5] with integer centres.
                     let u = rng.uniform() * k.width as f32 - 0.5;
                     let v = rng.uniform() * k.height as f32 - 0.5;
                     let ray_c = k.unproject(u, v);

@@ -1,5 +1,6 @@
 //! End-to-end CPU pipeline tests against ground truth: analytic scenes, incremental vs
 //! batch meshing, thread-count determinism, point clouds, multiple cameras, real data.
+#![allow(clippy::unwrap_used)]
 
 use glam::Vec3;
 use occlude_core::mesh::Mesher;
@@ -284,19 +285,25 @@ fn seven_scenes_frames_give_a_plausible_kitchen() {
     assert!(mesh.area_m2() > 5.0);
 }
 
-#[test]
-fn mesh_renderer_matches_the_shipped_replica_renders() {
-    let Some(data) = shared_data() else { return };
-    let root = data.join("replica-office0");
+/// The four shipped Replica renders (office0 frames 0–3) with the ground-truth mesh.
+fn shipped_replica() -> Option<(occlude_sim::datasets::Dataset, MeshScene)> {
+    let root = shared_data()?.join("replica-office0");
     let gt = MeshScene::new(occlude_sim::mesh_io::TriMesh::load(&root.join("office0_mesh.ply")).unwrap());
     let ds = occlude_sim::datasets::Dataset::open(occlude_sim::datasets::DatasetFormat::Replica, &root).unwrap();
     assert_eq!(ds.frames.len(), 4);
+    Some((ds, gt))
+}
+
+#[test]
+fn mesh_renderer_matches_the_shipped_replica_renders() {
+    let Some((ds, gt)) = shipped_replica() else { return };
+    // Our renderer, with the intrinsics exactly as the Replica reader gives them.
+    let cam = DepthCamera { intrinsics: ds.intrinsics, noise: NoiseModel::None, max_range_m: 20.0 };
     let k = ds.intrinsics;
     for i in 0..ds.frames.len() {
         let real = ds.load_frame(i).unwrap();
         let pose = real.world_from_camera;
         // Every 7th pixel keeps the test quick.
-        let (mut close, mut total) = (0usize, 0usize);
         let mut diffs = Vec::new();
         for v in (0..k.height).step_by(7) {
             for u in (0..k.width).step_by(7) {
@@ -304,29 +311,84 @@ fn mesh_renderer_matches_the_shipped_replica_renders() {
                 if d_real <= 0.0 {
                     continue;
                 }
-                let ray = k.unproject(u as f32, v as f32);
-                let len = ray.length();
-                let d_sim = gt.raycast(pose.translation, pose.rotation * (ray / len), 20.0).map_or(0.0, |t| t / len);
-                total += 1;
-                close += ((d_sim - d_real).abs() < 0.002) as usize;
-                diffs.push((d_sim - d_real).abs());
+                diffs.push((cam.render_pixel(&gt, &pose, u, v) - d_real).abs());
             }
         }
-        let share = close as f64 / total as f64;
         diffs.sort_by(f32::total_cmp);
         let q = |f: f64| diffs[((diffs.len() as f64 * f) as usize).min(diffs.len() - 1)];
         eprintln!(
-            "replica render {i}: {:.2} % within 2 mm; |diff| p50 {:.2} mm p90 {:.2} mm p99 {:.1} mm",
-            share * 100.0,
+            "replica render {i}: |diff| p50 {:.3} mm p90 {:.2} mm p99 {:.1} mm",
             q(0.5) * 1e3,
             q(0.9) * 1e3,
             q(0.99) * 1e3
         );
-        // The shipped renders come from the full-resolution mesh; ours from the decimated
-        // copy, whose ~2 mm deviation sets the floor. A pose or pixel-convention error
-        // would show up as centimetres.
-        assert!(q(0.5) < 0.002 && q(0.9) < 0.005, "render {i}: median {} m, p90 {} m", q(0.5), q(0.9));
+        // The shipped renders come from the full-resolution mesh, ours from the decimated
+        // copy; with matching pixel centres the median is ~0.1 mm. Half a pixel off (rays
+        // through i instead of i + 0.5) gives ~1.4 mm, so 0.3 mm catches that again.
+        assert!(q(0.5) <= 0.3e-3 && q(0.9) < 3e-3, "render {i}: median {} m, p90 {} m", q(0.5), q(0.9));
         let gross = diffs.iter().filter(|&&d| d > 0.02).count() as f64 / diffs.len() as f64;
         assert!(gross < 0.01, "render {i}: {:.1} % of pixels off by more than 2 cm", gross * 100.0);
     }
+}
+
+/// Mean distance from mesh vertices to the ground truth, metres.
+fn mean_accuracy(positions: &[Vec3], gt: &MeshScene) -> f64 {
+    positions.iter().map(|p| gt.distance(*p) as f64).sum::<f64>() / positions.len().max(1) as f64
+}
+
+#[test]
+fn shipped_replica_renders_fuse_to_the_ground_truth() {
+    let Some((ds, gt)) = shipped_replica() else { return };
+    let voxel = 0.01;
+    let fusion = FusionConfig { truncation_voxels: 4.0, ..FusionConfig::default() };
+    let mut recon = Reconstruction::new(MapConfig::with_voxel_size(voxel), fusion).unwrap();
+    for i in 0..ds.frames.len() {
+        recon.integrate(&ds.load_frame(i).unwrap()).unwrap();
+    }
+    recon.update_mesh();
+    let mesh = recon.mesh();
+    let ours = mean_accuracy(&mesh.positions, &gt);
+    eprintln!("shipped Replica renders, 1 cm: {} vertices, accuracy mean {:.3} mm", mesh.positions.len(), ours * 1e3);
+    // Four 1200×680 views of an office: hundreds of thousands of vertices, not a fragment.
+    assert!(mesh.positions.len() > 100_000, "{} vertices", mesh.positions.len());
+    // Measured 0.68 mm with the renders' pixel centres (i + 0.5), 1.8 mm with the file's
+    // principal point taken as integer centres, 0.76 mm a tenth of a pixel off.
+    assert!(ours <= 0.8e-3, "accuracy {ours} m");
+
+    // Open3D on the same files, when it is installed (bench/requirements.txt).
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../bench/open3d_baseline.py");
+    let python = std::env::var("OCCLUDE_PYTHON").unwrap_or_else(|_| "python3".into());
+    let has_open3d =
+        std::process::Command::new(&python).args(["-c", "import open3d"]).output().is_ok_and(|o| o.status.success());
+    if !has_open3d {
+        eprintln!("skipping the Open3D half: `{python} -c 'import open3d'` fails");
+        return;
+    }
+    let out = std::env::temp_dir().join(format!("occlude-o3d-replica-{}", std::process::id()));
+    std::fs::create_dir_all(&out).unwrap();
+    let status = std::process::Command::new(&python)
+        .arg(&script)
+        .arg("fuse-replica")
+        .arg("--input")
+        .arg(&ds.root)
+        .args(["--voxel-size", "0.01", "--trunc-m", "0.04", "--no-warmup"])
+        // Open3D meshes voxels with weight > threshold, we those with weight ≥ min; its
+        // weights count observations, so min − 0.5 keeps the same voxels.
+        .args(["--weight-threshold", &(fusion.min_weight_for_mesh - 0.5).to_string()])
+        .arg("--out-mesh")
+        .arg(out.join("o3d.ply"))
+        .arg("--out-json")
+        .arg(out.join("o3d.json"))
+        .status()
+        .unwrap();
+    assert!(status.success(), "open3d_baseline.py failed: {status}");
+    let theirs_mesh = occlude_sim::mesh_io::TriMesh::load(&out.join("o3d.ply")).unwrap();
+    let theirs = mean_accuracy(&theirs_mesh.positions, &gt);
+    let _ = std::fs::remove_dir_all(&out);
+    eprintln!(
+        "Open3D on the same renders: {} vertices, accuracy mean {:.3} mm",
+        theirs_mesh.positions.len(),
+        theirs * 1e3
+    );
+    assert!(ours <= theirs, "Occlude {ours} m vs Open3D {theirs} m");
 }
