@@ -18,13 +18,25 @@ fuse-replica
     and ``results/depthNNNNNN.png`` (uint16, metres = value / scale). Every
     frame whose depth PNG exists is fused (frame index = line of traj.txt).
 
+Pixel centres
+-------------
+Open3D's ``VoxelBlockGrid.integrate`` projects a voxel to ``u = fx*x/z + cx`` and
+reads pixel ``int(u)`` (truncation; kernel ``VoxelBlockGridImpl.h``), so pixel i is
+centred at i + 0.5. (Its legacy ``UniformTSDFVolume`` rounds instead: integer
+centres.) Each layout's intrinsics are restated in that convention before Open3D
+sees them: 7-Scenes publishes integer-centre values (cx + 0.5 for Open3D), the
+Replica renders use i + 0.5 already (as given). These are the conventions Occlude's
+dataset readers apply (``crates/occlude-sim/src/datasets.rs``); the report records
+the intrinsics Open3D was given.
+
 Grid settings (both subcommands)
 --------------------------------
 attributes ('tsdf', 'weight'), float32, 1 channel each; block_resolution 16;
 voxel size as given; ``trunc_voxel_multiplier = trunc_m / voxel_size`` (Open3D
 uses it both for the truncation distance and for the block-allocation
 radius). Mesh extraction uses ``extract_triangle_mesh(weight_threshold)``
-(Open3D default 3.0, configurable).
+(Open3D default 3.0, configurable), which keeps voxels with weight *above* the
+threshold: 0.5 keeps every voxel observed once.
 
 Timing
 ------
@@ -86,6 +98,22 @@ except (ImportError, OSError) as exc:  # pragma: no cover - environment-dependen
 BLOCK_RESOLUTION = 16
 BYTES_PER_VOXEL = 4 + 4  # tsdf float32 + weight float32
 KEY_BYTES_PER_BLOCK = 3 * 4  # int32 x3 block coordinate
+
+
+# Where each layout's published intrinsics put pixel i's centre ("integer": at i, OpenCV;
+# "half": at i + 0.5), and where Open3D's VoxelBlockGrid integration puts it.
+LAYOUT_PIXEL_CENTRE = {"7scenes": "integer", "replica": "half"}
+OPEN3D_PIXEL_CENTRE = "half"
+
+
+def for_open3d(K: np.ndarray, layout: str) -> np.ndarray:
+    """K (3x3) published by `layout`, with the principal point restated for Open3D."""
+    shift = {"integer": 0.0, "half": 0.5}
+    d = shift[OPEN3D_PIXEL_CENTRE] - shift[LAYOUT_PIXEL_CENTRE[layout]]
+    K = K.copy()
+    K[0, 2] += d
+    K[1, 2] += d
+    return K
 
 
 class InputError(Exception):
@@ -242,7 +270,9 @@ def _make_grid(voxel_size: float, block_count: int, device):
 
 
 def fuse(K: np.ndarray, frames, args, depth_scale: float) -> dict:
-    """Fuse `frames` [(index, depth_path, camera_to_world)] and build the report."""
+    """Fuse `frames` [(index, depth_path, camera_to_world)] and build the report.
+
+    `K` is in Open3D's pixel-centre convention (see `for_open3d`)."""
     if args.voxel_size <= 0 or args.trunc_m <= 0:
         raise InputError("--voxel-size and --trunc-m must be positive")
     if args.threads:
@@ -325,6 +355,8 @@ def fuse(K: np.ndarray, frames, args, depth_scale: float) -> dict:
             "depth_scale": depth_scale,
             "depth_max_m": args.depth_max,
             "weight_threshold": args.weight_threshold,
+            "intrinsics_open3d": {"fx": K[0, 0], "fy": K[1, 1], "cx": K[0, 2], "cy": K[1, 2]},
+            "pixel_centre_open3d": OPEN3D_PIXEL_CENTRE,
             "attributes": {"tsdf": "float32", "weight": "float32"},
             "device": "CPU:0",
             "warmup": not args.no_warmup,
@@ -410,20 +442,25 @@ def _write_report(report: dict, out_json: str) -> None:
 
 def cmd_fuse_7scenes(args) -> None:
     K, frames = frames_7scenes(Path(args.input), args.frames)
-    report = fuse(K, frames, args, depth_scale=1000.0)
-    report["dataset"] = {"layout": "7scenes", "input": str(Path(args.input).resolve())}
+    report = fuse(for_open3d(K, "7scenes"), frames, args, depth_scale=1000.0)
+    report["dataset"] = {
+        "layout": "7scenes",
+        "input": str(Path(args.input).resolve()),
+        "pixel_centre": LAYOUT_PIXEL_CENTRE["7scenes"],
+    }
     _write_report(report, args.out_json)
 
 
 def cmd_fuse_replica(args) -> None:
     K, cam, scene, frames = frames_replica(Path(args.input), args.frames)
     scale = args.depth_scale if args.depth_scale is not None else float(cam.get("scale", 6553.5))
-    report = fuse(K, frames, args, depth_scale=scale)
+    report = fuse(for_open3d(K, "replica"), frames, args, depth_scale=scale)
     report["dataset"] = {
         "layout": "replica",
         "input": str(Path(args.input).resolve()),
         "scene": str(scene.resolve()),
         "camera": cam,
+        "pixel_centre": LAYOUT_PIXEL_CENTRE["replica"],
         "frame_indices": [f[0] for f in frames],
     }
     _write_report(report, args.out_json)

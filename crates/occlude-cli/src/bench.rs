@@ -10,7 +10,7 @@ use glam::Vec3;
 use occlude_core::stats::{percentiles, Percentiles};
 use occlude_core::{DepthData, DepthFrame, FusionConfig, MapConfig, MemoryReport, Pose};
 use occlude_gpu::Backend;
-use occlude_sim::datasets::{replica_poses, write_depth_png, Dataset, DatasetFormat};
+use occlude_sim::datasets::{replica_poses, write_depth_png, write_replica_cam_params, Dataset, DatasetFormat};
 use occlude_sim::eval::{evaluate, Coverage, MeshScene, SurfaceMetrics};
 use occlude_sim::mesh_io::TriMesh;
 use occlude_sim::scene::ShapeScene;
@@ -23,8 +23,10 @@ use std::process::Command;
 use std::time::Instant;
 
 /// Scenario version: bump when a scenario's definition changes, so old JSON is not
-/// compared with new.
-const SUITE_VERSION: u32 = 1;
+/// compared with new. 2: Replica views rendered with the renders' pixel centres (the
+/// principal point moved half a pixel), Open3D given intrinsics in its own convention and a
+/// mesh weight threshold that keeps the same voxels as ours.
+const SUITE_VERSION: u32 = 2;
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, PartialOrd, Ord, ValueEnum)]
 pub enum Scenario {
@@ -216,6 +218,14 @@ fn fusion_cfg(max_depth_m: f32) -> FusionConfig {
     FusionConfig { max_depth_m, ..Default::default() }
 }
 
+/// Open3D's `extract_triangle_mesh(weight_threshold)` keeps voxels with weight *above* the
+/// threshold, ours those with weight ≥ `min_weight_for_mesh`. Its weights count
+/// observations, so min − 0.5 meshes the same voxels (a threshold equal to our minimum
+/// would ask Open3D for one observation more).
+fn open3d_weight_threshold(cfg: &FusionConfig) -> String {
+    (cfg.min_weight_for_mesh - 0.5).to_string()
+}
+
 /// Nearest-neighbour downscale of a depth frame (every `f`-th pixel).
 fn downscale(frame: &DepthFrame, f: u32) -> DepthFrame {
     let k = frame.intrinsics;
@@ -298,13 +308,9 @@ impl Ctx<'_> {
             pb.finish_and_clear();
             if self.args.open3d {
                 std::fs::write(dir.join("scene").join("traj.txt"), traj)?;
-                std::fs::write(
-                    dir.join("cam_params.json"),
-                    format!(
-                        "{{\"camera\": {{\"w\": {}, \"h\": {}, \"fx\": {}, \"fy\": {}, \"cx\": {}, \"cy\": {}, \"scale\": {scale}}}}}\n",
-                        k.width, k.height, k.fx, k.fy, k.cx, k.cy
-                    ),
-                )?;
+                // The renders use integer pixel centres (like all our intrinsics); the file
+                // states them in the Replica convention, which Open3D's integration shares.
+                write_replica_cam_params(&dir.join("cam_params.json"), &k, scale)?;
             }
             self.replica = Some((frames, coverage, gt, dir));
         }
@@ -358,7 +364,8 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             let n = if q { 10 } else { 50 };
             r.description = format!("7-Scenes RedKitchen frames 0–{}, 640×480, {:.0} cm voxels, truncation 4 voxels, mesh after every frame", n - 1, voxel * 100.0);
             let frames = ctx.seven_scenes(n)?.to_vec();
-            let mut recon = fuse(be, &frames, MapConfig::with_voxel_size(voxel), fusion_cfg(5.0), 1)?;
+            let cfg = fusion_cfg(5.0);
+            let mut recon = fuse(be, &frames, MapConfig::with_voxel_size(voxel), cfg, 1)?;
             let m = measured(&mut recon, None)?;
             if ctx.args.open3d {
                 let json = out.join(format!("open3d_{}.json", s.name()));
@@ -373,7 +380,7 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                     "--frames".into(),
                     n.to_string(),
                     "--weight-threshold".into(),
-                    "1.0".into(),
+                    open3d_weight_threshold(&cfg),
                     "--block-count".into(),
                     "20000".into(),
                     "--out-json".into(),
@@ -393,7 +400,8 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                 frames[0].intrinsics.height,
                 voxel * 100.0
             );
-            let mut recon = fuse(be, frames, MapConfig::with_voxel_size(voxel), fusion_cfg(10.0), 10)?;
+            let cfg = fusion_cfg(10.0);
+            let mut recon = fuse(be, frames, MapConfig::with_voxel_size(voxel), cfg, 10)?;
             let surface = evaluate(&recon.mesh()?, gt, coverage, voxel);
             let m = measured(&mut recon, Some(surface))?;
             if args.open3d {
@@ -408,7 +416,7 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                     "--trunc-m".into(),
                     (4.0 * voxel).to_string(),
                     "--weight-threshold".into(),
-                    "1.0".into(),
+                    open3d_weight_threshold(&cfg),
                     "--block-count".into(),
                     "20000".into(),
                     "--out-mesh".into(),

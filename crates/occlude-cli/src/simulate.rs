@@ -47,13 +47,8 @@ pub fn run(a: SimulateArgs) -> Result<()> {
     let results = scene_dir.join("results");
     std::fs::create_dir_all(&results).with_context(|| format!("creating {}", results.display()))?;
     let scale = 6553.5f32;
-    std::fs::write(
-        a.out.join("cam_params.json"),
-        format!(
-            "{{\"camera\": {{\"w\": {}, \"h\": {}, \"fx\": {}, \"fy\": {}, \"cx\": {}, \"cy\": {}, \"scale\": {}}}}}\n",
-            k.width, k.height, k.fx, k.fy, k.cx, k.cy, scale
-        ),
-    )?;
+    // In the Replica pixel-centre convention, so the Replica reader gets `k` back.
+    occlude_sim::datasets::write_replica_cam_params(&a.out.join("cam_params.json"), &k, scale)?;
     let camera = DepthCamera { intrinsics: k, noise: NoiseModel::None, max_range_m: 10.0 };
     let mut traj = std::fs::File::create(scene_dir.join("traj.txt"))?;
     let pb = progress(chosen.len() as u64, "rendering");
