@@ -6,8 +6,10 @@
  *   cargo build -p occlude-c --release
  *   cc -std=c99 -Wall -Wextra -Werror -Ibindings/c/include bindings/c/examples/engine.c \
  *      -Ltarget/release -locclude -Wl,-rpath,"$PWD/target/release" -lm -o target/engine
- *   ./target/engine [scratch-dir]      (default: /tmp)
+ *   ./target/engine [scratch-dir [gpu]]      (default: /tmp, CPU backend)
  *
+ * With "gpu" the engine asks for the GPU backend and says whether it got it (with
+ * OCCLUDE_REQUIRE_GPU=1 a fallback to the CPU is a failure).
  * Exits 0 when every check passes. */
 #include "occlude.h"
 
@@ -151,8 +153,19 @@ int main(int argc, char **argv) {
   CHECK(occlude_engine_config_default(&cfg));
   cfg.voxel_size_m = 0.04f;
   cfg.sector_bricks = 4; /* 1.28 m sectors */
+  int want_gpu = argc > 2 && strcmp(argv[2], "gpu") == 0;
+  if (want_gpu) cfg.backend = OCCLUDE_BACKEND_GPU;
   OccludeEngine *e = NULL;
   CHECK(occlude_engine_create(&cfg, &e));
+  OccludeBackend backend;
+  CHECK(occlude_engine_backend(e, &backend));
+  char reason[512] = "";
+  CHECK(occlude_engine_fallback_reason(e, reason, sizeof reason, NULL));
+  printf("backend: %s%s%s\n", backend == OCCLUDE_BACKEND_GPU ? "GPU" : "CPU", reason[0] ? ", fallback: " : "", reason);
+  if (want_gpu && backend != OCCLUDE_BACKEND_GPU) {
+    const char *req = getenv("OCCLUDE_REQUIRE_GPU");
+    if (req && strcmp(req, "1") == 0) fail("OCCLUDE_REQUIRE_GPU=1 but the engine fell back to the CPU");
+  }
 
   OccludeIntrinsics k = {W, H, 130.0f, 130.0f, (W - 1) / 2.0f, (H - 1) / 2.0f};
   static uint16_t depth_mm[STRIDE_SAMPLES * H]; /* padded rows */
