@@ -384,13 +384,9 @@ namespace Occlude
     public sealed unsafe class Engine : IDisposable
     {
         readonly EngineHandle h;
-        TickReport report;
+        static readonly uint TickReportSize = (uint)Marshal.SizeOf(typeof(TickReport));
 
-        Engine(EngineHandle handle)
-        {
-            h = handle;
-            report.StructSize = (uint)Marshal.SizeOf(typeof(TickReport));
-        }
+        Engine(EngineHandle handle) { h = handle; }
 
         /// <summary>An engine with the default configuration (CPU backend).</summary>
         public static Engine Create() { return Create(EngineConfig.Default()); }
@@ -522,6 +518,7 @@ namespace Occlude
         /// <summary>One frame of work under budgetMs (double.PositiveInfinity: all of it).</summary>
         public TickReport Tick(double budgetMs)
         {
+            var report = new TickReport { StructSize = TickReportSize }; // on the stack: no garbage, no sharing between threads
             OccludeException.Check(Native.occlude_engine_tick(h, budgetMs, ref report));
             return report;
         }
