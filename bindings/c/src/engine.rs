@@ -8,20 +8,18 @@
 //! draw list; `merged_mesh` → next merged mesh; `sector_mesh` → next sector mesh.
 
 use crate::engine_types::{
-    OccludeBackend, OccludeDrawItem, OccludeEngineConfig, OccludeEngineEvent, OccludeEngineMemory, OccludeEngineTotals,
-    OccludeFault, OccludeSaveReport, OccludeTickReport,
+    OccludeDrawItem, OccludeEngineConfig, OccludeEngineEvent, OccludeSaveReport, OccludeTickReport,
 };
 use crate::ffi::{
-    depth_samples, put, put_required, read_intrinsics, read_path, read_pose, read_sized, slice, write_sized,
-    OccludeIntrinsics, OccludeMeshView, OccludeSectorKey, OccludeTiming, OccludeVec3,
+    depth_samples, put, read_intrinsics, read_path, read_pose, read_sized, slice, write_sized, OccludeIntrinsics,
+    OccludeMeshView, OccludeSectorKey, OccludeVec3,
 };
 use crate::reconstruction::OccludeMeshEventKind;
 use crate::status::{copy_string_out, guard, invalid, panic_message, set_last_error, Fail, OccludeStatus};
 use glam::Vec3;
 use occlude_core::{export, DepthData, DepthFrame, Intrinsics, Mesh, PointCloud, SectorKey};
 use occlude_engine::{
-    CameraView, CpuBackend, DeviceConfig, Engine, EngineConfig, EngineError, FusionBackend, GpuBackend, InjectedFault,
-    MeshEventKind,
+    CameraView, CpuBackend, DeviceConfig, Engine, EngineConfig, EngineError, FusionBackend, GpuBackend, MeshEventKind,
 };
 use std::ffi::{c_char, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
@@ -42,16 +40,16 @@ impl std::fmt::Debug for OccludeEngine {
 
 /// Everything behind the lock: the engine and the arrays handed out to the caller
 /// (with the meshes they point into, kept alive until the next call of the same kind).
-struct EngineState {
-    engine: Engine,
+pub(crate) struct EngineState {
+    pub(crate) engine: Engine,
     poisoned: bool,
     /// Fallback reason of a GPU engine loaded from a file (the engine keeps the others).
-    load_fallback: Option<String>,
+    pub(crate) load_fallback: Option<String>,
     /// The configuration as asked for (backend, adapter), with its strings kept alive
     /// for `occlude_engine_config`.
-    requested: OccludeEngineConfig,
-    store_path: Option<CString>,
-    adapter: Option<CString>,
+    pub(crate) requested: OccludeEngineConfig,
+    pub(crate) store_path: Option<CString>,
+    pub(crate) adapter: Option<CString>,
     tick_errors: String,
     events: Vec<OccludeEngineEvent>,
     event_meshes: Vec<Arc<Mesh>>,
@@ -96,7 +94,7 @@ impl EngineState {
 ///
 /// # Safety
 /// `handle` must be null or a live pointer from `occlude_engine_create` / `_load`.
-unsafe fn with_engine(
+pub(crate) unsafe fn with_engine(
     handle: *mut OccludeEngine,
     f: impl FnOnce(&mut EngineState) -> Result<(), Fail>,
 ) -> OccludeStatus {
@@ -755,169 +753,6 @@ pub unsafe extern "C" fn occlude_engine_save(
     }
 }
 
-/// Bytes by kind and sectors per tier. Set `out->struct_size` first.
-///
-/// # Safety
-/// `out` valid for its `struct_size`.
-#[no_mangle]
-pub unsafe extern "C" fn occlude_engine_memory(
-    handle: *mut OccludeEngine,
-    out: *mut OccludeEngineMemory,
-) -> OccludeStatus {
-    // SAFETY: caller's contract.
-    unsafe { with_engine(handle, |st| write_sized(out, st.engine.memory().into(), "out")) }
-}
-
-/// Totals over the engine's life. Set `out->struct_size` first.
-///
-/// # Safety
-/// `out` valid for its `struct_size`.
-#[no_mangle]
-pub unsafe extern "C" fn occlude_engine_totals(
-    handle: *mut OccludeEngine,
-    out: *mut OccludeEngineTotals,
-) -> OccludeStatus {
-    // SAFETY: caller's contract.
-    unsafe { with_engine(handle, |st| write_sized(out, st.engine.totals().into(), "out")) }
-}
-
-/// Percentiles of all tick durations so far, ms.
-///
-/// # Safety
-/// `out` writable.
-#[no_mangle]
-pub unsafe extern "C" fn occlude_engine_tick_timing(
-    handle: *mut OccludeEngine,
-    out: *mut OccludeTiming,
-) -> OccludeStatus {
-    // SAFETY: caller's contract.
-    unsafe { with_engine(handle, |st| put_required(out, st.engine.tick_percentiles().into(), "out")) }
-}
-
-/// Ticks run so far and inputs waiting for the next tick (either pointer may be NULL).
-///
-/// # Safety
-/// Out pointers null or writable.
-#[no_mangle]
-pub unsafe extern "C" fn occlude_engine_counters(
-    handle: *mut OccludeEngine,
-    ticks_out: *mut u64,
-    queued_out: *mut usize,
-) -> OccludeStatus {
-    // SAFETY: caller's contract.
-    unsafe {
-        with_engine(handle, |st| {
-            put(ticks_out, st.engine.ticks());
-            put(queued_out, st.engine.queued());
-            Ok(())
-        })
-    }
-}
-
-/// Order-independent digest of the whole map (all tiers): equal digests mean
-/// bit-identical maps (e.g. before a save and after the load).
-///
-/// # Safety
-/// `out` writable.
-#[no_mangle]
-pub unsafe extern "C" fn occlude_engine_content_digest(handle: *mut OccludeEngine, out: *mut u64) -> OccludeStatus {
-    // SAFETY: caller's contract.
-    unsafe {
-        with_engine(handle, |st| {
-            let d = st.engine.content_digest()?;
-            put_required(out, d, "out")
-        })
-    }
-}
-
-/// The effective configuration (what the engine runs with; `backend`, `adapter` and
-/// `forbid_cpu_adapter` as asked for, see `occlude_engine_backend` for what runs). Its
-/// `store_path` / `adapter` strings are owned by the engine, valid until it is
-/// destroyed. Set `config->struct_size` first.
-///
-/// # Safety
-/// `config` valid for its `struct_size`.
-#[no_mangle]
-pub unsafe extern "C" fn occlude_engine_config(
-    handle: *mut OccludeEngine,
-    config: *mut OccludeEngineConfig,
-) -> OccludeStatus {
-    // SAFETY: caller's contract.
-    unsafe {
-        with_engine(handle, |st| {
-            let mut c = OccludeEngineConfig::of(st.engine.config());
-            c.backend = st.requested.backend;
-            c.forbid_cpu_adapter = st.requested.forbid_cpu_adapter;
-            c.store_path = st.store_path.as_ref().map_or(std::ptr::null(), |s| s.as_ptr());
-            c.adapter = st.adapter.as_ref().map_or(std::ptr::null(), |s| s.as_ptr());
-            write_sized(config, c, "config")
-        })
-    }
-}
-
-/// The backend that runs now (after a GPU fallback or a fail-over: `CPU`).
-///
-/// # Safety
-/// `out` writable.
-#[no_mangle]
-pub unsafe extern "C" fn occlude_engine_backend(handle: *mut OccludeEngine, out: *mut OccludeBackend) -> OccludeStatus {
-    // SAFETY: caller's contract.
-    unsafe {
-        with_engine(handle, |st| {
-            let b = if st.engine.backend().name() == "cpu" { OccludeBackend::Cpu } else { OccludeBackend::Gpu };
-            put_required(out, b, "out")
-        })
-    }
-}
-
-/// Why an engine asked to run on the GPU runs on the CPU (no adapter, or a fail-over
-/// after a device fault); an empty string when it does not. Copied as
-/// `occlude_last_error` copies.
-///
-/// # Safety
-/// `buffer` null or valid for `capacity` bytes; `length_out` null or writable.
-#[no_mangle]
-pub unsafe extern "C" fn occlude_engine_fallback_reason(
-    handle: *mut OccludeEngine,
-    buffer: *mut c_char,
-    capacity: usize,
-    length_out: *mut usize,
-) -> OccludeStatus {
-    // SAFETY: caller's contract.
-    unsafe {
-        with_engine(handle, |st| {
-            let reason = st.engine.fallback_reason().or(st.load_fallback.as_deref()).unwrap_or("").to_string();
-            copy_string_out(&reason, buffer, capacity, length_out)
-        })
-    }
-}
-
-/// Testing hook for fail-over handling: make the backend simulate a device fault (an
-/// `OccludeFault`); the next tick that touches the device fails over to the CPU (with
-/// `fail_over_to_cpu`). `*injected_out` is 0 where the backend has no such hook (CPU).
-///
-/// # Safety
-/// `injected_out` null or writable.
-#[no_mangle]
-pub unsafe extern "C" fn occlude_engine_inject_fault(
-    handle: *mut OccludeEngine,
-    fault: u32,
-    injected_out: *mut u32,
-) -> OccludeStatus {
-    // SAFETY: caller's contract.
-    unsafe {
-        with_engine(handle, |st| {
-            let f = match fault {
-                x if x == OccludeFault::DeviceLost as u32 => InjectedFault::DeviceLost,
-                x if x == OccludeFault::OutOfMemory as u32 => InjectedFault::OutOfMemory,
-                x => return Err(invalid(format!("fault must be an OccludeFault value, got {x}"))),
-            };
-            put(injected_out, u32::from(st.engine.inject_fault(f)));
-            Ok(())
-        })
-    }
-}
-
 // The handle may be shared between threads (the mutex serializes every call).
 const _: fn() = || {
     fn shareable<T: Send + Sync>() {}
@@ -937,7 +772,7 @@ mod tests {
             assert_eq!(with_engine(h, |_| panic!("inside")), OccludeStatus::Panic);
             assert!(crate::status::last_error_message().contains("inside"));
             let mut ticks = 0;
-            assert_eq!(occlude_engine_counters(h, &mut ticks, std::ptr::null_mut()), OccludeStatus::Panic);
+            assert_eq!(crate::occlude_engine_counters(h, &mut ticks, std::ptr::null_mut()), OccludeStatus::Panic);
             assert_eq!(occlude_engine_destroy(h), OccludeStatus::Ok);
         }
     }

@@ -20,12 +20,14 @@
 //! OpenCV's (x right, y down, z forward); depth is z-depth. See `README.md` for Unity.
 
 mod engine;
+mod engine_info;
 mod engine_types;
 mod ffi;
 mod reconstruction;
 mod status;
 
 pub use engine::*;
+pub use engine_info::*;
 pub use engine_types::*;
 pub use ffi::{OccludeIntrinsics, OccludeMeshView, OccludeSectorKey, OccludeTiming, OccludeVec3};
 pub use reconstruction::*;
