@@ -126,9 +126,11 @@ fn parse_intrinsics(py: Python<'_>, k: &Bound<'_, PyAny>) -> PyResult<ParsedIntr
             }
             [v[[0, 0]], v[[1, 1]], v[[0, 2]], v[[1, 2]]]
         }
-        s => return Err(InvalidIntrinsics::new_err(format!(
+        s => {
+            return Err(InvalidIntrinsics::new_err(format!(
             "intrinsics must be (fx, fy, cx, cy), (width, height, fx, fy, cx, cy) or a 3x3 K matrix, got shape {s:?}"
-        ))),
+        )))
+        }
     };
     Ok(ParsedIntrinsics { k, size: None })
 }

@@ -2,7 +2,7 @@
 //! side by side with Open3D 0.20 (`bench/open3d_baseline.py`) on the same frames, plus
 //! scaling sweeps and an HTML report with SVG plots.
 
-use crate::plot::{line_plot, Series};
+use crate::plot::{line_plot, Frame, Series};
 use crate::report::{open_backend, progress, BackendArg};
 use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
@@ -143,7 +143,17 @@ pub struct Suite {
     pub backend: String,
     pub git_commit: String,
     pub quick: bool,
+    /// 1-minute load average at the start and the end of the run: above the thread count
+    /// the machine was shared, so read ratios from the same run, not absolute times.
+    pub load_average: [f64; 2],
     pub results: Vec<ScenarioResult>,
+}
+
+fn load_average() -> f64 {
+    std::fs::read_to_string("/proc/loadavg")
+        .ok()
+        .and_then(|s| s.split_whitespace().next().and_then(|v| v.parse().ok()))
+        .unwrap_or(f64::NAN)
 }
 
 fn shell(cmd: &str, args: &[&str]) -> String {
@@ -580,6 +590,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
     let scenarios: Vec<Scenario> =
         if a.scenarios.is_empty() { Scenario::value_variants().to_vec() } else { a.scenarios.clone() };
     let t0 = Instant::now();
+    let load_at_start = load_average();
     let mut ctx = Ctx { args: &a, seven: None, replica: None };
     let mut results = Vec::new();
     for s in scenarios {
@@ -596,6 +607,7 @@ pub fn run(a: BenchArgs) -> Result<()> {
         backend: format!("{:?}", a.backend).to_lowercase(),
         git_commit: shell("git", &["rev-parse", "--short", "HEAD"]),
         quick: a.quick,
+        load_average: [load_at_start, load_average()],
         results,
     };
     let json = a.out.join("suite.json");
@@ -663,6 +675,16 @@ fn write_report(suite: &Suite, dir: &Path) -> Result<()> {
         esc(&suite.git_commit),
         if suite.quick { " · <b>quick run</b>" } else { "" }
     ));
+    let [l0, l1] = suite.load_average;
+    let busy = l0.max(l1) > suite.threads as f64;
+    html.push_str(&format!(
+        "<p>1-minute load average {l0:.1} at the start, {l1:.1} at the end{}</p>",
+        if busy {
+            ": <b>a shared machine</b> — absolute times are inflated; read the ratios, which come from the same run"
+        } else {
+            ": a quiet machine"
+        }
+    ));
     html.push_str("<h2>Scenarios</h2><table><tr><th>scenario</th><th>fusion p50 ms</th><th>fusion p99 ms</th><th>meshing p50 ms</th><th>voxel B/m²</th><th>accuracy mm</th><th>completeness</th><th>Open3D fusion p50 ms</th><th>Open3D B/m²</th><th>Open3D accuracy mm</th><th>Open3D completeness</th></tr>");
     let cell = |v: Option<f64>, d: usize| v.filter(|x| x.is_finite()).map_or("–".to_string(), |x| format!("{x:.d$}"));
     for r in &suite.results {
@@ -686,7 +708,8 @@ fn write_report(suite: &Suite, dir: &Path) -> Result<()> {
         ));
     }
     html.push_str("</table>");
-    // Side-by-side bars as a plot: Occlude vs Open3D fusion time per scenario.
+    let foot = format!("{} · {} · {} threads · commit {}", suite.date, suite.machine, suite.threads, suite.git_commit);
+    // Side-by-side bars: Occlude vs Open3D fusion time per scenario, and their ratio.
     let with_o3d: Vec<&ScenarioResult> = suite.results.iter().filter(|r| r.open3d.is_some()).collect();
     if !with_o3d.is_empty() {
         let ours: Vec<(f64, f64)> = with_o3d
@@ -701,14 +724,47 @@ fn write_report(suite: &Suite, dir: &Path) -> Result<()> {
             .enumerate()
             .map(|(i, r)| (i as f64, r.open3d.as_ref().map_or(0.0, |o| o.fusion_p50_ms)))
             .collect();
+        let speedup: Vec<(f64, f64)> = with_o3d
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (i as f64, r.open3d.as_ref().map_or(0.0, |o| o.fusion_speedup)))
+            .collect();
+        let memory: Vec<(f64, f64)> = with_o3d
+            .iter()
+            .enumerate()
+            .map(|(i, r)| (i as f64, r.open3d.as_ref().map_or(0.0, |o| o.memory_ratio)))
+            .collect();
         let names: Vec<String> = with_o3d.iter().map(|r| r.scenario.clone()).collect();
+        let frame = Frame {
+            title: "Depth fusion per frame, median",
+            x_label: "scenario (same frames for both)",
+            y_label: "time per frame (ms)",
+            footer: &foot,
+        };
         crate::plot::bar_plot(
             &dir.join("open3d_fusion.svg"),
-            "Fusion per frame, p50 (ms)",
+            &frame,
             &names,
             &[("Occlude", ours), ("Open3D 0.20", theirs)],
         )?;
-        html.push_str("<h2>Occlude vs Open3D, same frames</h2><img src=\"open3d_fusion.svg\">");
+        let frame = Frame {
+            title: "Occlude against Open3D 0.20 (ratios above 1 favour Occlude)",
+            x_label: "scenario",
+            y_label: "ratio (×)",
+            footer: &foot,
+        };
+        crate::plot::bar_plot(
+            &dir.join("open3d_ratio.svg"),
+            &frame,
+            &names,
+            &[
+                ("fusion speed-up (Open3D time ÷ ours)", speedup),
+                ("memory saving (Open3D bytes per m² ÷ ours)", memory),
+            ],
+        )?;
+        html.push_str(
+            "<h2>Occlude vs Open3D, same frames</h2><img src=\"open3d_ratio.svg\"><img src=\"open3d_fusion.svg\">",
+        );
     }
     html.push_str("<h2>Scaling</h2>");
     for r in &suite.results {
@@ -716,16 +772,38 @@ fn write_report(suite: &Suite, dir: &Path) -> Result<()> {
             continue;
         }
         let file = format!("{}.svg", r.scenario);
-        let series: Vec<Series> = r.series.iter().map(|(k, v)| (k.as_str(), v.clone())).collect();
+        let labelled: Vec<(String, String, &Vec<(f64, f64)>)> = r
+            .series
+            .iter()
+            .map(|(k, v)| {
+                let (label, unit) = quantity(k);
+                (label, unit.to_string(), v)
+            })
+            .collect();
         let log_x = r.scenario == "rays";
-        // Put series with very different magnitudes on their own plots.
-        let groups: Vec<Vec<Series>> = group_by_unit(&series);
-        for (gi, g) in groups.iter().enumerate() {
+        // Series with different units get plots of their own.
+        let mut groups: BTreeMap<&str, Vec<Series>> = BTreeMap::new();
+        for (label, unit, v) in &labelled {
+            groups.entry(unit.as_str()).or_default().push((label.as_str(), (*v).clone()));
+        }
+        for (gi, (unit, g)) in groups.iter().enumerate() {
             let name = if groups.len() == 1 { file.clone() } else { format!("{}-{gi}.svg", r.scenario) };
-            line_plot(&dir.join(&name), &r.scenario, x_label(&r.scenario), g, log_x)?;
+            let y_label = match *unit {
+                "ms" => "time (ms)".to_string(),
+                "MiB" => "memory (MiB)".to_string(),
+                u if g.len() == 1 => format!("{} ({u})", g[0].0),
+                u => u.to_string(),
+            };
+            let frame = Frame {
+                title: scenario_title(&r.scenario),
+                x_label: x_label(&r.scenario),
+                y_label: &y_label,
+                footer: &foot,
+            };
+            line_plot(&dir.join(&name), &frame, g, log_x)?;
             html.push_str(&format!(
                 "<h3>{}</h3><p>{}</p><img src=\"{}\">",
-                esc(&r.scenario),
+                esc(scenario_title(&r.scenario)),
                 esc(&r.description),
                 name
             ));
@@ -739,7 +817,7 @@ fn write_report(suite: &Suite, dir: &Path) -> Result<()> {
 
 fn x_label(scenario: &str) -> &'static str {
     match scenario {
-        "rays" => "rays per second",
+        "rays" => "rays offered per second (log scale)",
         "sweep-voxel-size" => "voxel size (mm)",
         "sweep-resolution" => "image width (px)",
         "sweep-cameras" => "cameras",
@@ -749,23 +827,32 @@ fn x_label(scenario: &str) -> &'static str {
     }
 }
 
-/// Group series by their unit suffix so ms, MiB and counts do not share an axis.
-fn group_by_unit<'a>(series: &[Series<'a>]) -> Vec<Vec<Series<'a>>> {
-    let unit = |n: &str| -> &'static str {
-        if n.contains("_ms") {
-            "ms"
-        } else if n.contains("mib") {
-            "MiB"
-        } else {
-            "other"
-        }
+/// A series name as a quantity people read, and its unit.
+fn quantity(series: &str) -> (String, &'static str) {
+    let (label, unit) = match series {
+        "fusion_ms" | "fusion_ms_p50" => ("fusion per frame, median", "ms"),
+        "meshing_ms" | "meshing_ms_p50" => ("meshing per frame, median", "ms"),
+        "fusion_ms_per_step_p50" => ("fusion per step, median", "ms"),
+        "meshing_ms_per_step_p50" => ("meshing per step, median", "ms"),
+        "integrate_ms_per_cloud_p50" => ("integration per cloud, median", "ms"),
+        "rays_integrated_per_second" => ("rays integrated per second", "rays/s"),
+        "voxel_bytes_per_m2" => ("voxel memory per m² of surface", "bytes/m²"),
+        "voxel_mib" => ("voxel memory", "MiB"),
+        "mesh_mib" => ("mesh memory", "MiB"),
+        "sectors" => ("sectors", "count"),
+        other => return (other.replace('_', " "), "value"),
     };
-    let mut groups: BTreeMap<&str, Vec<Series>> = BTreeMap::new();
-    for s in series {
-        let u = unit(s.0);
-        // Each "other" series (counts, throughputs, bytes/m²) gets its own plot.
-        let key: &str = if u == "other" { s.0 } else { u };
-        groups.entry(key).or_default().push(s.clone());
+    (label.to_string(), unit)
+}
+
+fn scenario_title(scenario: &str) -> &str {
+    match scenario {
+        "rays" => "Ray-sensor input (point clouds at 30 Hz, 2 cm)",
+        "sweep-voxel-size" => "Voxel size (7-Scenes)",
+        "sweep-resolution" => "Depth image resolution",
+        "sweep-cameras" => "Number of cameras",
+        "sweep-sector-size" => "Sector size",
+        "sweep-map-size" => "Map growth over a long walk",
+        other => other,
     }
-    groups.into_values().collect()
 }
