@@ -82,6 +82,7 @@ function applySector(m) {
   const mesh = new THREE.Mesh(g, material(m.lod));
   scene.add(mesh);
   sectors.set(k, { mesh, version: m.version, lod: m.lod, triangles: m.indices.length / 3 });
+  if (m.lod > 0 && !coarseSeen) { coarseSeen = true; modeLabel(); }
 }
 
 function removeSector(m) {
@@ -174,10 +175,18 @@ function connect() {
 }
 connect();
 
+// Until a coarse sector arrives, LoD colouring would paint everything in level 0's
+// colour, so the button says why instead of looking broken.
+let coarseSeen = false;
+function modeLabel() {
+  const b = document.getElementById('mode');
+  if (colourMode === 0) b.textContent = 'colour: normal';
+  else b.textContent = coarseSeen ? 'colour: LoD' : 'colour: LoD (every sector is level 0: the server meshes without LoD)';
+}
 function setMode(mode) {
   colourMode = mode;
   for (const s of sectors.values()) s.mesh.material.uniforms.mode.value = mode;
-  document.getElementById('mode').textContent = `colour: ${mode === 0 ? 'normal' : 'LoD'}`;
+  modeLabel();
 }
 function toggleFrusta() {
   showFrusta = !showFrusta;
