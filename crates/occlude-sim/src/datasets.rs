@@ -51,13 +51,17 @@
 //!   ships these frames (andyzeng/tsdf-fusion) projects with `round(fx·x/z + cx)`, i.e. integer
 //!   centres. Half a pixel is well inside the error of a nominal principal point, and the
 //!   shipped data (real sensor, no ground-truth mesh, poses from KinectFusion) cannot resolve
-//!   it.
-//! - **icl**: [`PixelCentre::Integer`] (as published). ICL-NUIM renders a symmetric frustum
-//!   (POV-Ray), and the published principal point (319.5, 239.5) is the middle of a 640×480
-//!   image exactly in integer-centre coordinates ((640 − 1)/2); the same values, Open3D's
-//!   PrimeSense default, are used with integer pixel indices by the Redwood/Open3D tools
-//!   that ship this copy. The five shipped frames (simulated noise, millimetre motion, no
-//!   ground-truth mesh) cannot resolve it empirically.
+//!   it: fusing every 3rd frame and comparing held-out frames with the mesh seen through the
+//!   same intrinsics, the residual falls steadily (≈0.4 % per pixel) as cx, cy move from
+//!   +0.5 to −3 px, with no step at either convention.
+//! - **icl**: [`PixelCentre::Integer`] (as published). The published principal point
+//!   (319.5, 239.5) is the exact middle of a 640×480 image in integer-centre coordinates
+//!   ((640 − 1)/2), as a synthetic render's symmetric frustum has it; read as half-integer
+//!   it would sit half a pixel off the middle. The same values are Open3D's PrimeSense
+//!   default, used by its legacy TSDF integration (the one this copy was shipped for), which
+//!   rounds projections: integer centres. The five shipped frames (simulated noise, 2.5 cm of motion between
+//!   frames, no ground-truth mesh) cannot resolve it: the same held-out check moves by less
+//!   than its noise between −1 and +1 px.
 //! - **tum**: [`PixelCentre::Integer`] (as published). The freiburg intrinsics come from an
 //!   OpenCV/ROS calibration, and TUM's own `generate_pointcloud.py` back-projects pixel
 //!   `(u, v)` as `(u − cx)·Z/fx` with integer `u`. A `camera.json` is read in the same
