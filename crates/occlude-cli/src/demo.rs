@@ -36,26 +36,26 @@ pub struct DemoArgs {
     #[arg(long, value_enum, default_value_t = DemoScene::Room)]
     pub scene: DemoScene,
     /// Run through the real-time engine with this budget per tick, ms (the building
-    /// always does; default there 8).
-    #[arg(long)]
+    /// always does; default there 8). Range: 0.1 to 1000.
+    #[arg(long, value_parser = crate::args::f64_in(0.1, 1000.0))]
     pub budget_ms: Option<f64>,
-    /// RAM budget of the engine, MiB (with the engine; default 1024).
-    #[arg(long, default_value_t = 1024)]
+    /// RAM budget of the engine, MiB (with the engine; default 1024). Range: 16 to 1048576.
+    #[arg(long, value_parser = crate::args::int_in(16usize, 1 << 20), default_value_t = 1024)]
     pub ram_budget_mb: usize,
     /// Folder for the mesh (PLY and GLB) and the JSON report.
     #[arg(long, default_value = "occlude-demo")]
     pub out: PathBuf,
-    /// Voxel edge length in metres.
-    #[arg(long, default_value_t = 0.02)]
+    /// Voxel edge length in metres. Range: 0.001 to 1.
+    #[arg(long, value_parser = crate::args::f32_in(0.001, 1.0), default_value_t = 0.02)]
     pub voxel_size: f32,
-    /// Length of the walk-through in seconds (30 stereo frames per second).
-    #[arg(long, default_value_t = 6.0)]
+    /// Length of the walk-through in seconds (30 stereo frames per second). Range: 0.1 to 600.
+    #[arg(long, value_parser = crate::args::f32_in(0.1, 600.0), default_value_t = 6.0)]
     pub seconds: f32,
     /// Depth noise of the simulated cameras.
     #[arg(long, value_enum, default_value_t = Noise::Kinect)]
     pub noise: Noise,
-    /// Render at 1/K of 640×480 (faster on small machines).
-    #[arg(long, default_value_t = 1)]
+    /// Render at 1/K of 640×480 (faster on small machines). Range: 1 to 16.
+    #[arg(long, value_parser = crate::args::int_in(1u32, 16), default_value_t = 1)]
     pub downscale: u32,
     /// Also write the report to this file.
     #[arg(long)]

@@ -1,6 +1,7 @@
 //! `occlude`: run the reconstruction pipeline on the built-in demo scene or on a
 //! dataset, render synthetic datasets, and evaluate meshes against ground truth.
 
+mod args;
 mod bench;
 mod demo;
 mod ghosts;

@@ -17,32 +17,32 @@ pub struct ReconstructArgs {
     /// Dataset folder (replica: the folder holding cam_params.json and the scene folder).
     #[arg(long)]
     pub input: PathBuf,
-    /// Voxel edge length in metres.
-    #[arg(long, default_value_t = 0.02)]
+    /// Voxel edge length in metres. Range: 0.001 to 1.
+    #[arg(long, value_parser = crate::args::f32_in(0.001, 1.0), default_value_t = 0.02)]
     pub voxel_size: f32,
     /// Output mesh; format from the extension (.ply, .obj, .glb).
     #[arg(long)]
     pub out: PathBuf,
-    /// Use only the first N frames (after --stride).
-    #[arg(long)]
+    /// Use only the first N frames (after --stride). Range: 1 to 10000000.
+    #[arg(long, value_parser = crate::args::int_in(1usize, 10_000_000))]
     pub frames: Option<usize>,
-    /// Use every K-th frame.
-    #[arg(long, default_value_t = 1)]
+    /// Use every K-th frame. Range: 1 to 1000000.
+    #[arg(long, value_parser = crate::args::int_in(1usize, 1_000_000), default_value_t = 1)]
     pub stride: usize,
     /// Write a JSON report here.
     #[arg(long)]
     pub report: Option<PathBuf>,
-    /// Truncation distance in voxels.
-    #[arg(long, default_value_t = 4.0)]
+    /// Truncation distance in voxels. Range: 1 to 32.
+    #[arg(long, value_parser = crate::args::f32_in(1.0, 32.0), default_value_t = 4.0)]
     pub truncation_voxels: f32,
-    /// Depths beyond this many metres are ignored.
-    #[arg(long, default_value_t = 5.0)]
+    /// Depths beyond this many metres are ignored. Range: 0.2 to 100.
+    #[arg(long, value_parser = crate::args::f32_in(0.2, 100.0), default_value_t = 5.0)]
     pub max_depth: f32,
     /// Weight observations by 1/z² instead of equally.
     #[arg(long)]
     pub depth_weighting: bool,
-    /// Re-mesh dirty sectors after every N frames (0: only at the end).
-    #[arg(long, default_value_t = 1)]
+    /// Re-mesh dirty sectors after every N frames (0: only at the end). Range: 0 to 1000000.
+    #[arg(long, value_parser = crate::args::int_in(0usize, 1_000_000), default_value_t = 1)]
     pub mesh_every: usize,
     /// Ground-truth mesh for accuracy and completeness. For replica, `*_mesh.ply` in
     /// the input folder is used when present.
@@ -51,6 +51,33 @@ pub struct ReconstructArgs {
     /// Compute backend.
     #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
     pub backend: BackendArg,
+    /// Skip frames that cannot be read or fused (a damaged depth PNG, a bad pose) instead
+    /// of stopping; they are listed on stderr and in the report (`skipped_frames`).
+    #[arg(long)]
+    pub skip_bad_frames: bool,
+}
+
+/// A frame left out of the fusion, and why.
+#[derive(Debug, serde::Serialize)]
+struct Skipped {
+    frame: usize,
+    reason: String,
+}
+
+/// Refuse an output path before any work: a mesh format we cannot write or a folder
+/// that does not exist would otherwise fail only after the whole fusion.
+fn check_output(what: &str, path: &Path) -> Result<()> {
+    let dir = match path.parent() {
+        Some(d) if !d.as_os_str().is_empty() => d,
+        _ => Path::new("."),
+    };
+    if !dir.is_dir() {
+        bail!("{what} {}: folder {} does not exist", path.display(), dir.display());
+    }
+    if path.is_dir() {
+        bail!("{what} {} is a folder", path.display());
+    }
+    Ok(())
 }
 
 fn find_gt(format: DatasetFormat, input: &Path) -> Option<PathBuf> {
@@ -67,6 +94,11 @@ fn find_gt(format: DatasetFormat, input: &Path) -> Option<PathBuf> {
 pub fn run(a: ReconstructArgs) -> Result<()> {
     if a.stride == 0 {
         bail!("--stride must be at least 1");
+    }
+    export::Format::from_path(&a.out).with_context(|| format!("--out {}", a.out.display()))?;
+    check_output("--out", &a.out)?;
+    if let Some(r) = &a.report {
+        check_output("--report", r)?;
     }
     let ds = Dataset::open(a.format, &a.input)
         .with_context(|| format!("opening {} dataset {}", a.format, a.input.display()))?;
@@ -102,14 +134,36 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
     let ghost_dist = occlude_sim::dynamic::GHOST_DIST_VOXELS * a.voxel_size;
     let mut ghosts: Vec<(usize, f64)> = Vec::new();
     let mut metres = Vec::new();
+    let (mut fused, mut no_depth) = (0usize, 0usize);
+    let mut skipped: Vec<Skipped> = Vec::new();
+    // Warnings go to stderr whether or not it is a terminal (the bar is hidden otherwise).
+    let warn = |pb: &indicatif::ProgressBar, msg: String| pb.suspend(|| eprintln!("warning: {msg}"));
     for (n, &i) in indices.iter().enumerate() {
-        let frame = ds.load_frame(i)?;
-        match recon.integrate(&frame) {
-            Ok(_) => {}
-            Err(occlude_gpu::GpuError::Core(occlude_core::Error::NoValidDepth { .. })) => {
-                pb.println(format!("  frame {i}: no valid depth, skipped"));
+        let frame = match ds.load_frame(i) {
+            Ok(f) => f,
+            Err(e) if a.skip_bad_frames => {
+                warn(&pb, format!("frame {i}: {e}; skipped"));
+                skipped.push(Skipped { frame: i, reason: e.to_string() });
+                pb.inc(1);
+                continue;
             }
-            Err(e) => return Err(e).with_context(|| format!("frame {i}")),
+            Err(e) => {
+                return Err(e).with_context(|| format!("frame {i} (pass --skip-bad-frames to leave such frames out)"))
+            }
+        };
+        match recon.integrate(&frame) {
+            Ok(_) => fused += 1,
+            Err(occlude_gpu::GpuError::Core(occlude_core::Error::NoValidDepth { .. })) => {
+                no_depth += 1;
+                warn(&pb, format!("frame {i}: no valid depth, skipped"));
+            }
+            Err(e) if a.skip_bad_frames => {
+                warn(&pb, format!("frame {i}: {e}; skipped"));
+                skipped.push(Skipped { frame: i, reason: e.to_string() });
+            }
+            Err(e) => {
+                return Err(e).with_context(|| format!("frame {i} (pass --skip-bad-frames to leave such frames out)"))
+            }
         }
         if let Some(c) = coverage.as_mut() {
             metres.clear();
@@ -125,6 +179,27 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
         pb.inc(1);
     }
     pb.finish_and_clear();
+    if fused == 0 {
+        bail!(
+            "no frame was fused: of {} frames, {no_depth} had no valid depth (within --max-depth {} m) and {} could \
+             not be used",
+            indices.len(),
+            a.max_depth,
+            skipped.len()
+        );
+    }
+    if !skipped.is_empty() || no_depth > 0 {
+        eprintln!(
+            "warning: fused {fused} of {} frames; {no_depth} without valid depth, {} skipped as bad{}",
+            indices.len(),
+            skipped.len(),
+            if skipped.is_empty() {
+                String::new()
+            } else {
+                format!(" (frames {})", skipped.iter().map(|s| s.frame.to_string()).collect::<Vec<_>>().join(", "))
+            }
+        );
+    }
     recon.update_mesh()?;
     let mesh = recon.mesh()?;
     let metrics = gt.as_ref().zip(coverage.as_ref()).map(|(s, c)| evaluate(&mesh, s, c, a.voxel_size));
@@ -135,7 +210,12 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
     report.mesh_file = Some(a.out.display().to_string());
     report.print_table();
     if let Some(r) = &a.report {
-        report.write_json(r)?;
+        let mut v = serde_json::to_value(&report)?;
+        v["frames_fused"] = fused.into();
+        v["frames_without_depth"] = no_depth.into();
+        v["skipped_frames"] = serde_json::to_value(&skipped)?;
+        std::fs::write(r, serde_json::to_string_pretty(&v)?)
+            .with_context(|| format!("writing report {}", r.display()))?;
     }
     Ok(())
 }

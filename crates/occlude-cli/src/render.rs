@@ -91,20 +91,20 @@ pub struct RenderArgs {
     #[arg(long)]
     pub report: Option<PathBuf>,
     /// Room: render width in pixels (the focal length scales with it: 585 px at 640).
-    /// Datasets render at their own resolution.
-    #[arg(long, default_value_t = 640, conflicts_with = "format")]
+    /// Datasets render at their own resolution. Range: 16 to 4096.
+    #[arg(long, value_parser = crate::args::int_in(16u32, 4096), default_value_t = 640, conflicts_with = "format")]
     pub width: u32,
-    /// Room: render height in pixels.
-    #[arg(long, default_value_t = 480, conflicts_with = "format")]
+    /// Room: render height in pixels. Range: 16 to 4096.
+    #[arg(long, value_parser = crate::args::int_in(16u32, 4096), default_value_t = 480, conflicts_with = "format")]
     pub height: u32,
-    /// Room: seconds of scanning at 30 Hz before rendering.
-    #[arg(long, default_value_t = 2.0, conflicts_with = "format")]
+    /// Room: seconds of scanning at 30 Hz before rendering. Range: 0.1 to 600.
+    #[arg(long, value_parser = crate::args::f32_in(0.1, 600.0), default_value_t = 2.0, conflicts_with = "format")]
     pub seconds: f32,
-    /// Voxel size of the reconstruction, metres.
-    #[arg(long, default_value_t = 0.02)]
+    /// Voxel size of the reconstruction, metres. Range: 0.001 to 1.
+    #[arg(long, value_parser = crate::args::f32_in(0.001, 1.0), default_value_t = 0.02)]
     pub voxel_size: f32,
-    /// Room: scan at 1/K of 640×480.
-    #[arg(long, default_value_t = 2, conflicts_with = "format")]
+    /// Room: scan at 1/K of 640×480. Range: 1 to 16.
+    #[arg(long, value_parser = crate::args::int_in(1u32, 16), default_value_t = 2, conflicts_with = "format")]
     pub scan_downscale: u32,
     /// Room: noise-free depth for the scan and the live frames (default: Kinect noise, 1 %
     /// dropouts).
@@ -114,14 +114,14 @@ pub struct RenderArgs {
     #[arg(long, value_enum, default_value_t = Trajectory::Heads, conflicts_with = "format")]
     pub trajectory: Trajectory,
     /// Room orbit: number of views (default 8). Datasets: use only the first N frames
-    /// (after --stride).
-    #[arg(long)]
+    /// (after --stride). Range: 1 to 10000000.
+    #[arg(long, value_parser = crate::args::int_in(1usize, 10_000_000))]
     pub frames: Option<usize>,
-    /// Datasets: fuse every K-th frame.
-    #[arg(long, default_value_t = 1)]
+    /// Datasets: fuse every K-th frame. Range: 1 to 1000000.
+    #[arg(long, value_parser = crate::args::int_in(1usize, 1_000_000), default_value_t = 1)]
     pub stride: usize,
-    /// Datasets: render a view at every N-th fused frame (the first one included).
-    #[arg(long, default_value_t = 10)]
+    /// Datasets: render a view at every N-th fused frame (the first one included). Range: 1 to 1000000.
+    #[arg(long, value_parser = crate::args::int_in(1usize, 1_000_000), default_value_t = 10)]
     pub render_every: usize,
     /// Occlusion: `hybrid` takes each view's live depth frame (room: the eye's own depth
     /// camera, noisy like the scan; dataset: its depth frame) where it disagrees with the
@@ -131,15 +131,15 @@ pub struct RenderArgs {
     #[arg(long, value_enum)]
     pub occlusion: Option<OcclusionMode>,
     /// Hybrid occlusion: live depth decides where it differs from the mesh by more than
-    /// this, metres.
-    #[arg(long, default_value_t = occlude_render::view::DEFAULT_HYBRID_TOLERANCE_M)]
+    /// this, metres. Range: 0.001 to 1.
+    #[arg(long, value_parser = crate::args::f32_in(0.001, 1.0), default_value_t = occlude_render::view::DEFAULT_HYBRID_TOLERANCE_M)]
     pub hybrid_tolerance: f32,
     /// Datasets: ground-truth mesh (.ply/.obj); for replica `*_mesh.ply` in the input
     /// folder is used when present.
     #[arg(long, requires = "format")]
     pub gt_mesh: Option<PathBuf>,
-    /// Datasets: depths beyond this many metres are not fused.
-    #[arg(long, default_value_t = 5.0)]
+    /// Datasets: depths beyond this many metres are not fused. Range: 0.2 to 100.
+    #[arg(long, value_parser = crate::args::f32_in(0.2, 100.0), default_value_t = 5.0)]
     pub max_depth: f32,
     /// Skip the PNG files (timing runs).
     #[arg(long)]

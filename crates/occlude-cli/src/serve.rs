@@ -29,20 +29,20 @@ pub struct ServeArgs {
     /// Scene to scan.
     #[arg(long, value_enum, default_value_t = SceneArg::Room)]
     pub scene: SceneArg,
-    /// Length of the walk-through in seconds (30 stereo frames per second).
-    #[arg(long, default_value_t = 12.0)]
+    /// Length of the walk-through in seconds (30 stereo frames per second). Range: 0.1 to 3600.
+    #[arg(long, value_parser = crate::args::f32_in(0.1, 3600.0), default_value_t = 12.0)]
     pub seconds: f32,
     /// Start the walk again when it ends.
     #[arg(long = "loop")]
     pub looping: bool,
-    /// Voxel edge length in metres.
-    #[arg(long, default_value_t = 0.03)]
+    /// Voxel edge length in metres. Range: 0.001 to 1.
+    #[arg(long, value_parser = crate::args::f32_in(0.001, 1.0), default_value_t = 0.03)]
     pub voxel_size: f32,
-    /// Render the simulated cameras at 1/K of 640×480.
-    #[arg(long, default_value_t = 2)]
+    /// Render the simulated cameras at 1/K of 640×480. Range: 1 to 16.
+    #[arg(long, value_parser = crate::args::int_in(1u32, 16), default_value_t = 2)]
     pub downscale: u32,
-    /// Engine tick budget in milliseconds.
-    #[arg(long, default_value_t = 8.0)]
+    /// Engine tick budget in milliseconds. Range: 0.1 to 1000.
+    #[arg(long, value_parser = crate::args::f64_in(0.1, 1000.0), default_value_t = 8.0)]
     pub budget_ms: f64,
     /// Run the walk as fast as the machine renders instead of at 30 Hz.
     #[arg(long)]
@@ -51,8 +51,8 @@ pub struct ServeArgs {
     /// tree's web/dist; build it with `npm ci && npm run build` in web/).
     #[arg(long)]
     pub web_dir: Option<PathBuf>,
-    /// Stop after serving this many seconds (default: until interrupted).
-    #[arg(long)]
+    /// Stop after serving this many seconds (default: until interrupted). Range: 0 to 1e9.
+    #[arg(long, value_parser = crate::args::f64_in(0.0, 1e9))]
     pub exit_after: Option<f64>,
 }
 
@@ -99,28 +99,83 @@ pub fn run(a: ServeArgs) -> Result<()> {
     println!("occlude serve: http://{addr}/{query}  (WebSocket at ws://{addr}/ws)");
     let stop = Arc::new(AtomicBool::new(false));
     let engine = live::spawn_room(hub.clone(), live_config, stop.clone());
-    let t0 = std::time::Instant::now();
-    let mut reported = false;
-    loop {
-        std::thread::sleep(std::time::Duration::from_millis(100));
-        if engine.is_finished() && !reported {
-            reported = true;
-            let s = hub.stats();
-            println!(
-                "occlude serve: walk-through done, {} sectors, {} triangles (still serving)",
-                s.sectors, s.triangles
-            );
-        }
-        if a.exit_after.is_some_and(|s| t0.elapsed().as_secs_f64() >= s) {
-            break;
-        }
-    }
+    let exit_after = a.exit_after.map(std::time::Duration::from_secs_f64);
+    let watched = watch(engine, exit_after, || {
+        let s = hub.stats();
+        println!("occlude serve: walk-through done, {} sectors, {} triangles (still serving)", s.sectors, s.triangles);
+    });
     stop.store(true, std::sync::atomic::Ordering::Relaxed);
     hub.close();
     server.stop();
-    match engine.join() {
-        Ok(r) => r.context("engine")?,
-        Err(_) => anyhow::bail!("the engine thread panicked"),
+    watched
+}
+
+/// Serve until `exit_after` (or forever), but stop at once with the engine's error if the
+/// engine thread fails or panics: a server must not go on serving an empty or stale map
+/// and report the failure only at exit. `done` runs once when the walk ends normally.
+fn watch(
+    engine: std::thread::JoinHandle<Result<(), occlude_engine::EngineError>>,
+    exit_after: Option<std::time::Duration>,
+    done: impl FnOnce(),
+) -> Result<()> {
+    let t0 = std::time::Instant::now();
+    let mut engine = Some(engine);
+    let mut done = Some(done);
+    loop {
+        if engine.as_ref().is_some_and(|h| h.is_finished()) {
+            if let Some(h) = engine.take() {
+                match h.join() {
+                    Ok(Ok(())) => {
+                        if let Some(d) = done.take() {
+                            d();
+                        }
+                    }
+                    Ok(Err(e)) => return Err(e).context("the engine failed; stopping the server"),
+                    Err(_) => anyhow::bail!("the engine thread panicked; stopping the server"),
+                }
+            }
+        }
+        if exit_after.is_some_and(|d| t0.elapsed() >= d) {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(50));
     }
-    Ok(())
+    // At exit: report a failure the engine had meanwhile, or wait for it to stop.
+    match engine.map(|h| h.join()) {
+        None | Some(Ok(Ok(()))) => Ok(()),
+        Some(Ok(Err(e))) => Err(e).context("engine"),
+        Some(Err(_)) => anyhow::bail!("the engine thread panicked"),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use std::time::Duration;
+
+    fn spawn(
+        r: Result<(), occlude_engine::EngineError>,
+    ) -> std::thread::JoinHandle<Result<(), occlude_engine::EngineError>> {
+        std::thread::spawn(move || r)
+    }
+
+    /// Issue 17 item 7: an engine failure used to show only at exit (after serving an
+    /// empty map for as long as --exit-after said). It must end the server at once.
+    #[test]
+    fn engine_errors_and_panics_stop_the_server_at_once() {
+        let err = occlude_engine::EngineError::InvalidConfig("voxel size".into());
+        let r = watch(spawn(Err(err)), Some(Duration::from_secs(3600)), || panic!("not done"));
+        let msg = format!("{:#}", r.unwrap_err());
+        assert!(msg.contains("engine failed") && msg.contains("voxel size"), "{msg}");
+        let r = watch(std::thread::spawn(|| panic!("boom")), Some(Duration::from_secs(3600)), || {});
+        assert!(format!("{:#}", r.unwrap_err()).contains("panicked"));
+        // (Before the fix each call served the whole hour: the test hung.)
+    }
+
+    #[test]
+    fn a_finished_walk_keeps_serving_until_exit_after() {
+        let mut called = 0;
+        watch(spawn(Ok(())), Some(Duration::from_millis(200)), || called += 1).unwrap();
+        assert_eq!(called, 1);
+    }
 }

@@ -21,14 +21,14 @@ pub struct SimulateArgs {
     /// Replica-layout folder whose cam_params.json and traj.txt give camera and poses.
     #[arg(long)]
     pub poses_from: PathBuf,
-    /// Number of views to render.
-    #[arg(long, default_value_t = 100)]
+    /// Number of views to render. Range: 1 to 10000000.
+    #[arg(long, value_parser = crate::args::int_in(1usize, 10_000_000), default_value_t = 100)]
     pub frames: usize,
-    /// Take every K-th pose of traj.txt.
-    #[arg(long, default_value_t = 20)]
+    /// Take every K-th pose of traj.txt. Range: 1 to 1000000.
+    #[arg(long, value_parser = crate::args::int_in(1usize, 1_000_000), default_value_t = 20)]
     pub stride: usize,
-    /// Render at 1/K resolution.
-    #[arg(long, default_value_t = 1)]
+    /// Render at 1/K resolution. Range: 1 to 16.
+    #[arg(long, value_parser = crate::args::int_in(1u32, 16), default_value_t = 1)]
     pub downscale: u32,
     /// Output folder (Replica layout).
     #[arg(long)]
@@ -40,7 +40,18 @@ pub fn run(a: SimulateArgs) -> Result<()> {
         bail!("--stride must be at least 1");
     }
     let (k, poses) = replica_poses(&a.poses_from)?;
+    let full = k;
     let k = k.downscaled(a.downscale.max(1));
+    if k.width < 8 || k.height < 8 {
+        bail!(
+            "--downscale {} leaves a {}×{} image of the {}×{} camera: use a smaller factor",
+            a.downscale,
+            k.width,
+            k.height,
+            full.width,
+            full.height
+        );
+    }
     let scene = MeshScene::new(TriMesh::load(&a.gt_mesh).with_context(|| format!("loading {}", a.gt_mesh.display()))?);
     let chosen: Vec<_> = poses.iter().step_by(a.stride).take(a.frames).collect();
     let scene_dir = a.out.join("scene");
@@ -79,11 +90,11 @@ pub struct EvalArgs {
     /// only ground-truth surface these views saw counts).
     #[arg(long)]
     pub views: PathBuf,
-    /// Distance threshold for completeness, precision and F-score, metres.
-    #[arg(long, default_value_t = 0.02)]
+    /// Distance threshold for completeness, precision and F-score, metres. Range: 0.001 to 1.
+    #[arg(long, value_parser = crate::args::f32_in(0.001, 1.0), default_value_t = 0.02)]
     pub threshold: f32,
-    /// Depths beyond this many metres count as unobserved.
-    #[arg(long, default_value_t = 5.0)]
+    /// Depths beyond this many metres count as unobserved. Range: 0.2 to 100.
+    #[arg(long, value_parser = crate::args::f32_in(0.2, 100.0), default_value_t = 5.0)]
     pub max_depth: f32,
     /// Write the metrics as JSON here.
     #[arg(long)]

@@ -143,3 +143,159 @@ fn reconstruct_with_a_ground_truth_mesh_reports_ghost_area_per_update() {
     assert_eq!(per[1][0], 4);
     assert!((per[1][1].as_f64().unwrap() - ghost).abs() < 1e-9, "the last update is the final mesh");
 }
+
+/// Issue 17 item 6: every numeric option of every subcommand refuses 0, negative, NaN,
+/// inf and huge values at parse time with a clean usage error (exit 2) that names the
+/// option, never a panic or an abort (`serve --downscale 1000`, `render --seconds=inf`,
+/// `render --width 100000 --height 100000` and others used to crash).
+#[test]
+fn numeric_options_refuse_extreme_values_cleanly() {
+    // (subcommand, option, values that must be refused)
+    let all = ["0", "-1", "NaN", "inf", "-inf", "1e30", "1e9", "100000", "abc"];
+    let all_but_zero = ["-1", "NaN", "inf", "1e30", "1e10", "abc"];
+    // Every value here is out of range for the options it is used with: a value in range
+    // would run the command for real.
+    let table: &[(&str, &str, &[&str])] = &[
+        ("demo", "--budget-ms", &all),
+        ("demo", "--ram-budget-mb", &["0", "-1", "NaN", "inf", "1e30", "1e9", "2000000", "abc"]),
+        ("demo", "--voxel-size", &all),
+        ("demo", "--seconds", &all),
+        ("demo", "--downscale", &all),
+        ("reconstruct", "--voxel-size", &all),
+        ("reconstruct", "--frames", &all[..6]),
+        ("reconstruct", "--stride", &all[..6]),
+        ("reconstruct", "--truncation-voxels", &all),
+        ("reconstruct", "--max-depth", &all),
+        ("reconstruct", "--mesh-every", &all_but_zero),
+        ("simulate", "--frames", &all[..6]),
+        ("simulate", "--stride", &all[..6]),
+        ("simulate", "--downscale", &all),
+        ("eval", "--threshold", &all),
+        ("eval", "--max-depth", &all),
+        ("serve", "--seconds", &all),
+        ("serve", "--voxel-size", &all),
+        ("serve", "--downscale", &all),
+        ("serve", "--budget-ms", &all),
+        ("serve", "--exit-after", &all_but_zero),
+        ("render", "--width", &all),
+        ("render", "--height", &all),
+        ("render", "--seconds", &all),
+        ("render", "--voxel-size", &all),
+        ("render", "--scan-downscale", &all),
+        ("render", "--frames", &all[..6]),
+        ("render", "--stride", &all[..6]),
+        ("render", "--render-every", &all[..6]),
+        ("render", "--hybrid-tolerance", &all),
+        ("render", "--max-depth", &all),
+    ];
+    let mut cases = 0;
+    for (cmd, opt, values) in table {
+        for v in values.iter() {
+            let out = occlude().args([cmd.to_string(), format!("{opt}={v}")]).output().unwrap();
+            let err = String::from_utf8_lossy(&out.stderr);
+            assert_eq!(out.status.code(), Some(2), "{cmd} {opt}={v}: exit {:?}\n{err}", out.status);
+            assert!(err.contains(opt) && !err.contains("panicked"), "{cmd} {opt}={v}:\n{err}");
+            assert!(
+                err.contains("expected") || err.contains("not a") || err.contains("out of range"),
+                "{cmd} {opt}={v}: the message should say what is expected:\n{err}"
+            );
+            cases += 1;
+        }
+    }
+    assert!(cases > 200, "{cases}");
+}
+
+/// Issue 17 item 6: the values an option documents as accepted are accepted (the help
+/// text states every range).
+#[test]
+fn help_states_the_ranges() {
+    for cmd in ["demo", "reconstruct", "simulate", "eval", "serve", "render"] {
+        let out = occlude().args([cmd, "--help"]).output().unwrap();
+        let help = String::from_utf8_lossy(&out.stdout);
+        assert!(out.status.success() && help.contains("Range:"), "{cmd}:\n{help}");
+    }
+}
+
+/// A 7-Scenes folder with the first `n` frames of the shared kitchen (None: data missing).
+fn kitchen_copy(name: &str, n: usize) -> Option<PathBuf> {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/7scenes-redkitchen");
+    if !data.is_dir() {
+        eprintln!("skipping: ../shared/data missing");
+        return None;
+    }
+    let dir = tmp(name);
+    std::fs::create_dir_all(&dir).unwrap();
+    std::fs::copy(data.join("camera-intrinsics.txt"), dir.join("camera-intrinsics.txt")).unwrap();
+    for i in 0..n {
+        for ext in ["depth.png", "pose.txt"] {
+            let f = format!("frame-{i:06}.{ext}");
+            std::fs::copy(data.join(&f), dir.join(&f)).unwrap();
+        }
+    }
+    Some(dir)
+}
+
+/// Issue 17 item 8: --out is checked before any work (it used to fail after the fusion),
+/// a corrupt frame names --skip-bad-frames, which then skips and reports it.
+#[test]
+fn reconstruct_checks_out_first_and_skips_bad_frames_on_request() {
+    // A bad extension and a missing folder are reported before the dataset is even read.
+    for (out, what) in [("x.stl", "unknown mesh format"), ("/nonexistent/occlude/x.ply", "does not exist")] {
+        let st = occlude()
+            .args(["reconstruct", "--format", "7scenes", "--input", "/nonexistent/data", "--out", out])
+            .output()
+            .unwrap();
+        let err = String::from_utf8_lossy(&st.stderr);
+        assert_eq!(st.status.code(), Some(1), "{err}");
+        assert!(err.contains(what) && !err.contains("/nonexistent/data"), "{out}: {err}");
+    }
+    let Some(dir) = kitchen_copy("skip", 4) else { return };
+    std::fs::write(dir.join("frame-000002.depth.png"), b"\x89PNG\r\n\x1a\nthis is not a png").unwrap();
+    let out = dir.join("m.ply");
+    let run = |extra: &[&str]| {
+        occlude()
+            .args(["reconstruct", "--format", "7scenes", "--voxel-size", "0.04", "--input"])
+            .arg(&dir)
+            .arg("--out")
+            .arg(&out)
+            .arg("--report")
+            .arg(dir.join("r.json"))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let st = run(&[]);
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert_eq!(st.status.code(), Some(1), "{err}");
+    assert!(err.contains("frame 2") && err.contains("--skip-bad-frames"), "{err}");
+    assert!(!out.exists());
+    let st = run(&["--skip-bad-frames"]);
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(st.status.success(), "{err}");
+    assert!(err.contains("warning: frame 2") && err.contains("1 skipped as bad (frames 2)"), "{err}");
+    let r: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(dir.join("r.json")).unwrap()).unwrap();
+    assert_eq!(r["frames_fused"], 3);
+    assert_eq!(r["skipped_frames"][0]["frame"], 2);
+    assert!(r["skipped_frames"][0]["reason"].as_str().unwrap().contains("frame-000002.depth.png"));
+    assert!(out.metadata().unwrap().len() > 100);
+}
+
+/// Issue 17 item 8: frames without valid depth are reported on stderr even when it is
+/// not a terminal (they went through the progress bar and vanished), and a run that
+/// fuses nothing fails instead of exiting 0 with an empty mesh.
+#[test]
+fn reconstruct_with_no_usable_depth_fails_loudly() {
+    let Some(dir) = kitchen_copy("nodepth", 3) else { return };
+    let st = occlude()
+        .args(["reconstruct", "--format", "7scenes", "--max-depth", "0.2", "--input"])
+        .arg(&dir)
+        .arg("--out")
+        .arg(dir.join("m.ply"))
+        .output()
+        .unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert_eq!(st.status.code(), Some(1), "{err}");
+    assert_eq!(err.matches("no valid depth, skipped").count(), 3, "{err}");
+    assert!(err.contains("no frame was fused"), "{err}");
+    assert!(!dir.join("m.ply").exists());
+}
