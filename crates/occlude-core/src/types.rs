@@ -53,6 +53,11 @@ pub struct Intrinsics {
     pub cy: f32,
 }
 
+/// Smallest focal length [`Intrinsics::validate`] accepts, in image sizes (about 175°).
+pub const MIN_FOCAL_PER_SIZE: f32 = 0.02;
+/// Largest focal length [`Intrinsics::validate`] accepts, in image sizes (about 0.06°).
+pub const MAX_FOCAL_PER_SIZE: f32 = 1000.0;
+
 impl Intrinsics {
     /// Check focal lengths and size are usable.
     pub fn validate(&self) -> Result<()> {
@@ -68,6 +73,29 @@ impl Intrinsics {
                 "image size must be non-zero ({}x{})",
                 self.width, self.height
             )));
+        }
+        // Plausible pinhole cameras only: a field of view between about 0.1° and 175°
+        // (focal length 0.02 to 1000 image sizes), and a principal point no further than
+        // one image size outside the image (crops can move it off the image, not by 1e9).
+        let (w, h) = (self.width as f32, self.height as f32);
+        for (name, f, size, dim) in [("fx", self.fx, w, "width"), ("fy", self.fy, h, "height")] {
+            if !(MIN_FOCAL_PER_SIZE * size..=MAX_FOCAL_PER_SIZE * size).contains(&f) {
+                return Err(Error::InvalidIntrinsics(format!(
+                    "{name} = {f} px is implausible for a {size}-px {dim}: expected {} to {} px \
+                     ({MIN_FOCAL_PER_SIZE} to {MAX_FOCAL_PER_SIZE} × {dim})",
+                    MIN_FOCAL_PER_SIZE * size,
+                    MAX_FOCAL_PER_SIZE * size
+                )));
+            }
+        }
+        for (name, c, size, dim) in [("cx", self.cx, w, "width"), ("cy", self.cy, h, "height")] {
+            if !(-size..=2.0 * size).contains(&c) {
+                return Err(Error::InvalidIntrinsics(format!(
+                    "{name} = {c} px lies far outside the {size}-px {dim}: expected {} to {} px",
+                    -size,
+                    2.0 * size
+                )));
+            }
         }
         Ok(())
     }
@@ -405,6 +433,33 @@ impl PointCloud {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// Issue 17 item 9: focal lengths of 1e-30 or 1e30 px and a principal point at 1e9 px
+    /// were accepted.
+    #[test]
+    fn intrinsics_reject_implausible_focal_lengths_and_principal_points() {
+        let k = Intrinsics { width: 640, height: 480, fx: 585.0, fy: 585.0, cx: 319.5, cy: 239.5 };
+        assert!(k.validate().is_ok());
+        assert!(k.downscaled(16).validate().is_ok());
+        // Wide and long lenses, and an off-centre crop, are fine.
+        for ok in [
+            Intrinsics { fx: 20.0, fy: 20.0, ..k },
+            Intrinsics { fx: 6.0e5, fy: 4.0e5, ..k },
+            Intrinsics { cx: -600.0, cy: 900.0, ..k },
+        ] {
+            assert!(ok.validate().is_ok(), "{ok:?}");
+        }
+        for (bad, says) in [
+            (Intrinsics { fx: 1e-30, ..k }, "fx = "),
+            (Intrinsics { fy: 1e30, ..k }, "fy = "),
+            (Intrinsics { fx: 1e4, fy: 1.0, ..k }, "fy = "),
+            (Intrinsics { cx: 1e9, ..k }, "cx = "),
+            (Intrinsics { cy: -1e9, ..k }, "cy = "),
+        ] {
+            let e = bad.validate().unwrap_err().to_string();
+            assert!(e.contains(says) && e.contains("expected"), "{bad:?}: {e}");
+        }
+    }
 
     #[test]
     fn pose_rejects_bad_rotations() {

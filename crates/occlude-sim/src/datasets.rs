@@ -622,7 +622,21 @@ fn json_size(path: &Path, obj: &serde_json::Value, key: &str) -> Result<u32> {
 fn open_7scenes(root: &Root) -> Result<Dataset> {
     let dir = root.dir.as_path();
     let k_path = dir.join("camera-intrinsics.txt");
-    let (k, _) = read_matrix_file::<9>(root, &k_path, "camera intrinsics file")?;
+    let (k, k_line) = read_matrix_file::<9>(root, &k_path, "camera intrinsics file")?;
+    // A pinhole K: skew and the bottom row are not free. The reader has no use for a
+    // skew, so a non-zero one would be silently ignored; refuse it instead.
+    let (skew, bottom) = (k[1], [k[6], k[7], k[8]]);
+    if skew.abs() > 1e-9 || k[3].abs() > 1e-9 || bottom != [0.0, 0.0, 1.0] {
+        return Err(parse_err(
+            &k_path,
+            k_line,
+            format!(
+                "expected a pinhole matrix [fx 0 cx; 0 fy cy; 0 0 1] (zero skew, bottom row 0 0 1), got \
+                 [{} {} {}; {} {} {}; {} {} {}]",
+                k[0], k[1], k[2], k[3], k[4], k[5], k[6], k[7], k[8]
+            ),
+        ));
+    }
     let intrinsics = intrinsics_checked(
         &k_path,
         DatasetFormat::SevenScenes,
@@ -642,6 +656,18 @@ fn open_7scenes(root: &Root) -> Result<Dataset> {
         }
     }
     indices.sort();
+    // `frame-1` and `frame-000001` are the same frame number: fusing both would fuse one
+    // view twice (or two different views as one index).
+    if let Some(w) = indices.windows(2).find(|w| w[0].0 == w[1].0) {
+        return Err(DatasetError::Invalid {
+            path: dir.to_path_buf(),
+            message: format!(
+                "frame-{}.depth.png and frame-{}.depth.png are both frame {}: keep one (7-Scenes names frames \
+                 frame-NNNNNN)",
+                w[0].1, w[1].1, w[0].0
+            ),
+        });
+    }
     let mut frames = Vec::with_capacity(indices.len());
     for (index, num) in indices {
         let pose_path = dir.join(format!("frame-{num}.pose.txt"));
@@ -1297,6 +1323,28 @@ mod tests {
         let ds = Dataset::open(DatasetFormat::SevenScenes, &dir).expect("opens");
         let e = ds.load_frame(0).expect_err("4x4 png vs 640x480").to_string();
         assert!(e.contains("4x4") && e.contains("640x480"), "{e}");
+        // Issue 17 item 9: a skew or a bottom row other than 0 0 1 was silently ignored.
+        for k in ["585 2 320\n0 585 240\n0 0 1\n", "585 0 320\n0 585 240\n0 0 2\n", "585 0 320\n0 585 240\n1 0 1\n"] {
+            write(&dir.join("camera-intrinsics.txt"), k);
+            let e = Dataset::open(DatasetFormat::SevenScenes, &dir).expect_err("not a pinhole K").to_string();
+            assert!(e.contains("camera-intrinsics.txt line 1") && e.contains("zero skew, bottom row 0 0 1"), "{e}");
+        }
+        // Issue 17 item 9: focal lengths and principal points far outside any camera.
+        for k in ["1e-30 0 320\n0 585 240\n0 0 1\n", "585 0 320\n0 1e30 240\n0 0 1\n", "585 0 1e9\n0 585 240\n0 0 1\n"]
+        {
+            write(&dir.join("camera-intrinsics.txt"), k);
+            let e = Dataset::open(DatasetFormat::SevenScenes, &dir).expect_err("implausible K").to_string();
+            assert!(e.contains("camera-intrinsics.txt") && e.contains("expected"), "{e}");
+        }
+        write(&dir.join("camera-intrinsics.txt"), "585 0 320\n0 585 240\n0 0 1\n");
+        // Issue 17 item 9: `frame-1` and `frame-000001` were both loaded as frame 1.
+        write_png16(&dir.join("frame-000001.depth.png"), 4, 4, 1, png::ColorType::Grayscale, png::BitDepth::Sixteen);
+        write(&dir.join("frame-000001.pose.txt"), IDENTITY_ROWS);
+        assert_eq!(Dataset::open(DatasetFormat::SevenScenes, &dir).expect("opens").frames.len(), 2);
+        write_png16(&dir.join("frame-1.depth.png"), 4, 4, 1, png::ColorType::Grayscale, png::BitDepth::Sixteen);
+        write(&dir.join("frame-1.pose.txt"), IDENTITY_ROWS);
+        let e = Dataset::open(DatasetFormat::SevenScenes, &dir).expect_err("duplicate frame").to_string();
+        assert!(e.contains("are both frame 1") && e.contains("frame-000001.depth.png"), "{e}");
         let _ = std::fs::remove_dir_all(&dir);
 
         let dir = temp_dir("icl");
