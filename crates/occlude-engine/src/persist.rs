@@ -286,26 +286,54 @@ impl<'a> MapReader<'a> {
             return Ok(None);
         }
         self.records_left -= 1;
+        let r = self.record();
+        r.map(Some).map_err(|e| self.damaged(e))
+    }
+
+    fn record(&mut self) -> Result<SectorRecord> {
         let h = self.read(RECORD_HEAD)?;
         let rev = u64::from_le_bytes([h[0], h[1], h[2], h[3], h[4], h[5], h[6], h[7]]);
         let len = u32::from_le_bytes([h[8], h[9], h[10], h[11]]) as u64;
         if len > self.max_blob {
             return Err(self.fail(format!("record of {len} bytes, a sector encodes to at most {}", self.max_blob)));
         }
-        Ok(Some((rev, self.read(len)?)))
+        Ok((rev, self.read(len)?))
     }
 
-    /// After the last record: no bytes left over, CRC matches.
-    fn finish(&self) -> Result<()> {
-        if self.at != self.body_end {
-            return Err(self.fail(format!(
-                "header says {} sectors, but {} bytes follow them",
-                self.header.sectors,
-                self.body_end - self.at
-            )));
+    /// A malformed record is most likely damage: hash the rest of the body (in small
+    /// chunks, nothing kept) and say "checksum mismatch" when the CRC fails, as a reader
+    /// that checked the CRC first would; otherwise return `err` itself.
+    fn damaged(&mut self, err: EngineError) -> EngineError {
+        if !matches!(err, EngineError::Format { .. }) {
+            return err;
         }
-        if self.crc.clone().finalize() != self.stored_crc {
+        match self.hash_rest() {
+            Ok(true) => err,
+            Ok(false) => self.fail("checksum mismatch (file damaged)".into()),
+            Err(e) => e,
+        }
+    }
+
+    /// Hash what is left of the body; true when the CRC matches.
+    fn hash_rest(&mut self) -> Result<bool> {
+        let mut buf = vec![0u8; 1 << 16];
+        while self.at < self.body_end {
+            let n = ((self.body_end - self.at) as usize).min(buf.len());
+            self.r.read_exact(&mut buf[..n]).map_err(|e| EngineError::io(self.path, e))?;
+            self.crc.update(&buf[..n]);
+            self.at += n as u64;
+        }
+        Ok(self.crc.clone().finalize() == self.stored_crc)
+    }
+
+    /// After the last record: CRC matches, no bytes left over.
+    fn finish(&mut self) -> Result<()> {
+        let left = self.body_end - self.at;
+        if !self.hash_rest()? {
             return Err(self.fail("checksum mismatch (file damaged)".into()));
+        }
+        if left > 0 {
+            return Err(self.fail(format!("header says {} sectors, but {left} bytes follow them", self.header.sectors)));
         }
         Ok(())
     }

@@ -161,15 +161,20 @@ fn save_child() {
         e.submit(f.clone()).unwrap();
         e.tick(f64::INFINITY);
     }
-    let mut ok = 0;
-    for _ in 0..40 {
+    // Save until 10 saves went through; a refused one (the other process holds the lock)
+    // is retried. Once the other child is done this one always gets through.
+    let (mut ok, mut refused) = (0, 0u64);
+    while ok < 10 {
         match e.save(std::path::Path::new(path)) {
             Ok(_) => ok += 1,
-            Err(EngineError::Io { source, .. }) if source.kind() == std::io::ErrorKind::WouldBlock => {}
+            Err(EngineError::Io { source, .. }) if source.kind() == std::io::ErrorKind::WouldBlock => {
+                refused += 1;
+                std::thread::yield_now();
+            }
             Err(err) => panic!("unexpected save error: {err}"),
         }
     }
-    println!("saves-ok={ok} digest={}", e.content_digest().unwrap());
+    println!("saves-ok={ok} refused={refused} digest={}", e.content_digest().unwrap());
 }
 
 /// Issue 17 item 1, across processes: two processes saving to one path in a loop leave a
@@ -199,8 +204,8 @@ fn two_processes_saving_one_path() {
             .lines()
             .find_map(|l| l.find("saves-ok=").map(|i| &l[i..]))
             .unwrap_or_else(|| panic!("no report: {text}"));
-        let (ok, d) = line.trim_start_matches("saves-ok=").split_once(" digest=").unwrap();
-        assert!(ok.parse::<u32>().unwrap() > 0, "every save of one child was refused: {line}");
+        let (counts, d) = line.trim_start_matches("saves-ok=").split_once(" digest=").unwrap();
+        assert!(counts.starts_with("10 "), "{line}");
         digests.push(d.parse::<u64>().unwrap());
     }
     let d = Engine::load_cpu(&path, common::config()).unwrap().content_digest().unwrap();
@@ -290,8 +295,24 @@ fn load_bounds_each_record() {
     let mut bytes = std::fs::read(&good).unwrap();
     let hlen = u32::from_le_bytes(bytes[12..16].try_into().unwrap()) as usize;
     let at = 16 + hlen + 8;
+    // A flipped byte inside a blob: the loader reads on and reports the checksum.
+    let mut flipped = bytes.clone();
+    flipped[at + 4 + 40] ^= 0x5a;
+    let bad = dir.path().join("flipped.occl");
+    std::fs::write(&bad, &flipped).unwrap();
+    let r = expect_format_error_fast(&bad, "flipped blob byte");
+    assert!(r.contains("checksum mismatch"), "{r}");
+    assert!(occlude_engine::persist::read_map_file(&bad).unwrap_err().to_string().contains("checksum"));
     bytes[at..at + 4].copy_from_slice(&u32::MAX.to_le_bytes());
     let bad = dir.path().join("bad.occl");
+    std::fs::write(&bad, &bytes).unwrap();
+    // Damage is reported as damage, whatever field it hit.
+    let r = expect_format_error_fast(&bad, "damaged record length");
+    assert!(r.contains("checksum mismatch"), "{r}");
+    // A forged record with a valid CRC is refused by its length bound.
+    let n = bytes.len();
+    let crc = crc32fast::hash(&bytes[..n - 12]);
+    bytes[n - 12..n - 8].copy_from_slice(&crc.to_le_bytes());
     std::fs::write(&bad, &bytes).unwrap();
     let r = expect_format_error_fast(&bad, "oversized record");
     assert!(r.contains("at most"), "{r}");
