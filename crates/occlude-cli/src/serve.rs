@@ -100,11 +100,10 @@ pub fn run(a: ServeArgs) -> Result<()> {
     let stop = Arc::new(AtomicBool::new(false));
     let engine = live::spawn_room(hub.clone(), live_config, stop.clone());
     let exit_after = a.exit_after.map(std::time::Duration::from_secs_f64);
-    let watched = watch(engine, exit_after, || {
+    let watched = watch(engine, exit_after, &stop, || {
         let s = hub.stats();
         println!("occlude serve: walk-through done, {} sectors, {} triangles (still serving)", s.sectors, s.triangles);
     });
-    stop.store(true, std::sync::atomic::Ordering::Relaxed);
     hub.close();
     server.stop();
     watched
@@ -112,10 +111,12 @@ pub fn run(a: ServeArgs) -> Result<()> {
 
 /// Serve until `exit_after` (or forever), but stop at once with the engine's error if the
 /// engine thread fails or panics: a server must not go on serving an empty or stale map
-/// and report the failure only at exit. `done` runs once when the walk ends normally.
+/// and report the failure only at exit. `done` runs once when the walk ends normally. At
+/// exit, `stop` is raised and the engine thread joined.
 fn watch(
     engine: std::thread::JoinHandle<Result<(), occlude_engine::EngineError>>,
     exit_after: Option<std::time::Duration>,
+    stop: &AtomicBool,
     done: impl FnOnce(),
 ) -> Result<()> {
     let t0 = std::time::Instant::now();
@@ -140,7 +141,8 @@ fn watch(
         }
         std::thread::sleep(std::time::Duration::from_millis(50));
     }
-    // At exit: report a failure the engine had meanwhile, or wait for it to stop.
+    // At exit: stop the engine, then report a failure it had meanwhile.
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
     match engine.map(|h| h.join()) {
         None | Some(Ok(Ok(()))) => Ok(()),
         Some(Ok(Err(e))) => Err(e).context("engine"),
@@ -164,10 +166,11 @@ mod tests {
     #[test]
     fn engine_errors_and_panics_stop_the_server_at_once() {
         let err = occlude_engine::EngineError::InvalidConfig("voxel size".into());
-        let r = watch(spawn(Err(err)), Some(Duration::from_secs(3600)), || panic!("not done"));
+        let stop = AtomicBool::new(false);
+        let r = watch(spawn(Err(err)), Some(Duration::from_secs(3600)), &stop, || panic!("not done"));
         let msg = format!("{:#}", r.unwrap_err());
         assert!(msg.contains("engine failed") && msg.contains("voxel size"), "{msg}");
-        let r = watch(std::thread::spawn(|| panic!("boom")), Some(Duration::from_secs(3600)), || {});
+        let r = watch(std::thread::spawn(|| panic!("boom")), Some(Duration::from_secs(3600)), &stop, || {});
         assert!(format!("{:#}", r.unwrap_err()).contains("panicked"));
         // (Before the fix each call served the whole hour: the test hung.)
     }
@@ -175,7 +178,24 @@ mod tests {
     #[test]
     fn a_finished_walk_keeps_serving_until_exit_after() {
         let mut called = 0;
-        watch(spawn(Ok(())), Some(Duration::from_millis(200)), || called += 1).unwrap();
+        let stop = AtomicBool::new(false);
+        watch(spawn(Ok(())), Some(Duration::from_millis(200)), &stop, || called += 1).unwrap();
         assert_eq!(called, 1);
+    }
+
+    #[test]
+    fn exit_after_stops_a_running_engine() {
+        // A looping walk runs until told to stop: exit must raise `stop`, not wait for it.
+        let stop = Arc::new(AtomicBool::new(false));
+        let s2 = stop.clone();
+        let engine = std::thread::spawn(move || {
+            while !s2.load(std::sync::atomic::Ordering::Relaxed) {
+                std::thread::sleep(Duration::from_millis(1));
+            }
+            Ok(())
+        });
+        let mut called = 0;
+        watch(engine, Some(Duration::from_millis(100)), &stop, || called += 1).unwrap();
+        assert_eq!(called, 0, "the walk never finished on its own");
     }
 }

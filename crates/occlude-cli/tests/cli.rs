@@ -299,3 +299,20 @@ fn reconstruct_with_no_usable_depth_fails_loudly() {
     assert!(err.contains("no frame was fused"), "{err}");
     assert!(!dir.join("m.ply").exists());
 }
+
+/// Issue 17 item 4: a non-loopback `serve` without --token generates a 128-bit token and
+/// prints the URL with it; a short --token is refused.
+#[test]
+fn serve_generates_a_token_for_non_loopback_binds_and_refuses_weak_ones() {
+    let common = ["serve", "--bind", "0.0.0.0:0", "--seconds", "0.1", "--fast", "--exit-after", "0.5"];
+    let st = occlude().args(common).output().unwrap();
+    let out = String::from_utf8_lossy(&st.stdout);
+    assert!(st.status.success(), "{out}\n{}", String::from_utf8_lossy(&st.stderr));
+    let token = out.split("?token=").nth(1).map(|r| r.split_whitespace().next().unwrap_or("")).unwrap_or("");
+    assert!(token.len() == 32 && token.bytes().all(|b| b.is_ascii_hexdigit()), "{out}");
+    assert!(out.contains("generated one"), "{out}");
+    let st = occlude().args(common).args(["--token", "secret"]).output().unwrap();
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert_eq!(st.status.code(), Some(1), "{err}");
+    assert!(err.contains("32 to 256 characters"), "{err}");
+}
