@@ -42,6 +42,7 @@ pyo3::create_exception!(
 );
 
 mod engine;
+mod queries;
 
 /// Map a core error to its Python exception; the message is the Rust `Display` text and
 /// structured fields become attributes (`what`/`got`/`expected`, `pixels`, `path`).
@@ -711,6 +712,41 @@ impl Reconstruction {
         mesh_arrays(py, mesh)
     }
 
+    /// Hit tests: the first surface each ray meets (free space to inside), on the
+    /// trilinear zero crossing of the TSDF. `origins` Nx3 (or one 3-vector for all rays),
+    /// `directions` Nx3 (any length, not zero); rays reach `max_distance` metres through
+    /// voxels with at least `min_weight` (default: `min_weight_for_mesh`). Returns a dict
+    /// of arrays: `hit` (N bool), `positions` and `normals` (Nx3 float32, normals into
+    /// free space), `distances` (N float32, metres along the unit direction), `sectors`
+    /// (Nx3 int32); misses are NaN (sector 0). Raises `InvalidQuery` (with `index`) for a
+    /// NaN/infinite/zero ray or a bad parameter; an empty map gives no hits.
+    #[pyo3(signature = (origins, directions, *, max_distance=10.0, min_weight=None))]
+    fn raycast<'py>(
+        &self,
+        py: Python<'py>,
+        origins: &Bound<'py, PyAny>,
+        directions: &Bound<'py, PyAny>,
+        max_distance: f32,
+        min_weight: Option<f32>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        queries::raycast(py, &self.inner, origins, directions, max_distance, min_weight)
+    }
+
+    /// Signed distance to the surface (metres, positive in free space) and its unit
+    /// gradient at Nx3 `points` inside the truncation band. Returns a dict: `known`
+    /// (N bool), `distances` (N float32), `gradients` (Nx3 float32); NaN where unknown
+    /// (unobserved, under `min_weight`, or beyond the band). Raises `InvalidQuery` for a
+    /// non-finite point.
+    #[pyo3(signature = (points, *, min_weight=None))]
+    fn distance<'py>(
+        &self,
+        py: Python<'py>,
+        points: &Bound<'py, PyAny>,
+        min_weight: Option<f32>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        queries::distance(py, &self.inner, points, min_weight)
+    }
+
     /// The merged mesh as a `trimesh.Trimesh` (needs `pip install trimesh`).
     fn to_trimesh<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
         let mesh = self.mesh(py)?;
@@ -846,6 +882,7 @@ fn occlude_py(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("PoseWarning", py.get_type::<PoseWarning>())?;
     m.add("IntrinsicsWarning", py.get_type::<IntrinsicsWarning>())?;
     engine::register(m)?;
+    queries::register(m)?;
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     Ok(())
 }

@@ -64,6 +64,18 @@ class Config(TypedDict):
     carve_weight: float
     pose_check: PoseCheck
 
+class RaycastResult(TypedDict):
+    hit: npt.NDArray[np.bool_]  # N
+    positions: npt.NDArray[np.float32]  # Nx3, metres; NaN where no hit
+    normals: npt.NDArray[np.float32]  # Nx3, unit, into free space; NaN where no hit
+    distances: npt.NDArray[np.float32]  # N, metres along the unit direction; NaN where no hit
+    sectors: npt.NDArray[np.int32]  # Nx3 sector keys of the hits; 0 where no hit
+
+class DistanceResult(TypedDict):
+    known: npt.NDArray[np.bool_]  # N
+    distances: npt.NDArray[np.float32]  # N, metres, positive in free space; NaN where unknown
+    gradients: npt.NDArray[np.float32]  # Nx3, unit, away from the surface; NaN where unknown
+
 class OccludeError(Exception): ...
 class InvalidPose(OccludeError): ...
 class InvalidIntrinsics(OccludeError): ...
@@ -78,6 +90,9 @@ class NoValidDepth(OccludeError):
 
 class InvalidConfig(OccludeError): ...
 class InvalidPointCloud(OccludeError): ...
+
+class InvalidQuery(OccludeError):
+    index: int  # the bad ray or point (only for those)
 
 class IoError(OccludeError):
     path: str
@@ -122,6 +137,15 @@ class Reconstruction:
         self, points: npt.ArrayLike, origin: npt.ArrayLike, *, timestamp: float = 0.0
     ) -> IntegrateStats: ...
     def update_mesh(self) -> MeshUpdate: ...
+    def raycast(
+        self,
+        origins: npt.ArrayLike,  # Nx3, or one 3-vector shared by all rays
+        directions: npt.ArrayLike,  # Nx3, any non-zero length
+        *,
+        max_distance: float = 10.0,  # metres
+        min_weight: Optional[float] = None,  # default: min_weight_for_mesh
+    ) -> RaycastResult: ...
+    def distance(self, points: npt.ArrayLike, *, min_weight: Optional[float] = None) -> DistanceResult: ...
     def mesh(self) -> Mesh: ...
     def to_trimesh(self) -> "trimesh.Trimesh": ...  # type: ignore[name-defined]  # noqa: F821
     def to_open3d(self) -> "open3d.geometry.TriangleMesh": ...  # type: ignore[name-defined]  # noqa: F821
