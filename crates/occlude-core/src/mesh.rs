@@ -12,6 +12,7 @@ use crate::voxel;
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
+use std::cell::RefCell;
 use std::time::Instant;
 
 /// An indexed triangle mesh.
@@ -120,21 +121,56 @@ pub struct Mesher {
 }
 
 const G: usize = 11; // gathered block edge: voxels −1 ..= 9 around a brick
-const NONE: f32 = f32::NAN;
+/// A gathered word that is unallocated or under the weight threshold (a valid word has a
+/// non-zero weight, so is never 0).
+const NONE: u32 = 0;
 
-/// Per-thread scratch for meshing one sector.
+/// TSDF of a gathered word, NaN where it is [`NONE`].
+#[inline(always)]
+fn value(w: u32) -> f32 {
+    if w == NONE {
+        f32::NAN
+    } else {
+        voxel::tsdf(w)
+    }
+}
+
+/// Per-thread scratch for meshing one sector (or one run of its bricks).
 #[derive(Debug)]
 struct Scratch {
-    block: Vec<f32>,
+    block: Vec<u32>,
     flags: Vec<u8>,
     verts: FxHashMap<u32, u32>,
+    bricks: Vec<BrickKey>,
 }
 
 impl Default for Scratch {
     fn default() -> Self {
-        Scratch { block: vec![NONE; G * G * G], flags: vec![0; 9 * 9 * 9], verts: FxHashMap::default() }
+        Scratch {
+            block: vec![NONE; G * G * G],
+            flags: vec![0; 9 * 9 * 9],
+            verts: FxHashMap::default(),
+            bricks: Vec::new(),
+        }
     }
 }
+
+thread_local! {
+    // Reused across calls so that meshing a sector does not allocate its scratch.
+    static SCRATCH: RefCell<Scratch> = RefCell::new(Scratch::default());
+}
+
+/// Run `f` with this thread's scratch, or a fresh one if it is in use (a nested call
+/// made while rayon ran other work on this thread).
+fn with_scratch<T>(f: impl FnOnce(&mut Scratch) -> T) -> T {
+    SCRATCH.with(|cell| match cell.try_borrow_mut() {
+        Ok(mut s) => f(&mut s),
+        Err(_) => f(&mut Scratch::default()),
+    })
+}
+
+/// Bricks per task when one sector's bricks are meshed in parallel.
+const BRICKS_PER_TASK: usize = 32;
 
 #[inline]
 fn gi(x: i32, y: i32, z: i32) -> usize {
@@ -171,13 +207,11 @@ impl Mesher {
     fn remesh(&mut self, map: &TsdfMap, dirty: Vec<SectorKey>, t0: Instant) -> MeshUpdate {
         let min_w = self.min_weight;
         let map_ref: &TsdfMap = map;
-        let results: Vec<(SectorKey, Mesh, u64)> = dirty
-            .par_iter()
-            .map_init(Scratch::default, |s, &key| {
-                let version = map_ref.sector(key).map_or(0, |sec| sec.version);
-                (key, mesh_sector_with(map_ref, key, min_w, s), version)
-            })
-            .collect();
+        let meshes = mesh_sectors(map_ref, &dirty, min_w);
+        let results = dirty.iter().zip(meshes).map(|(&key, mesh)| {
+            let version = map_ref.sector(key).map_or(0, |sec| sec.version);
+            (key, mesh, version)
+        });
         let mut up = MeshUpdate::default();
         for (key, mesh, version) in results {
             if mesh.indices.is_empty() {
@@ -228,10 +262,7 @@ impl Mesher {
     /// updates); the map's dirty bits are left alone.
     pub fn mesh_all(map: &TsdfMap, min_weight_for_mesh: f32) -> Mesh {
         let keys = map.sector_keys();
-        let parts: Vec<Mesh> = keys
-            .par_iter()
-            .map_init(Scratch::default, |s, &k| mesh_sector_with(map, k, min_weight_for_mesh, s))
-            .collect();
+        let parts = mesh_sectors(map, &keys, min_weight_for_mesh);
         let mut out = Mesh::default();
         for p in &parts {
             out.append(p);
@@ -242,22 +273,97 @@ impl Mesher {
 
 /// Mesh one sector (pure function of the map).
 pub fn mesh_sector(map: &TsdfMap, key: SectorKey, min_weight_for_mesh: f32) -> Mesh {
-    mesh_sector_with(map, key, min_weight_for_mesh, &mut Scratch::default())
+    with_scratch(|s| {
+        let mut bricks = std::mem::take(&mut s.bricks);
+        sorted_bricks(map, key, &mut bricks);
+        let mut mesh = Mesh::default();
+        mesh_bricks(map, key, &bricks, min_weight_for_mesh, s, &mut mesh, None, true);
+        s.bricks = bricks;
+        mesh
+    })
 }
 
-fn mesh_sector_with(map: &TsdfMap, key: SectorKey, min_w: f32, s: &mut Scratch) -> Mesh {
-    let mut mesh = Mesh::default();
-    let Some(sector) = map.sector(key) else { return mesh };
+/// Mesh several sectors, one result per key in order, each equal to [`mesh_sector`].
+/// Sectors are meshed in parallel; when there are fewer sectors than threads, each
+/// sector's bricks are split into runs meshed in parallel and then joined.
+pub fn mesh_sectors(map: &TsdfMap, keys: &[SectorKey], min_weight_for_mesh: f32) -> Vec<Mesh> {
+    if keys.len() >= rayon::current_num_threads() {
+        return keys.par_iter().map(|&k| mesh_sector(map, k, min_weight_for_mesh)).collect();
+    }
+    keys.iter().map(|&k| mesh_sector_split(map, k, min_weight_for_mesh)).collect()
+}
+
+/// [`mesh_sector`] with the sector's bricks meshed in parallel runs. Runs are
+/// contiguous in brick order and joined in that order, keeping a vertex the first time
+/// its edge is seen, so indices and vertex order match the sequential mesher exactly; a
+/// vertex found by two runs is computed from the same voxels by both, so bit-identical.
+fn mesh_sector_split(map: &TsdfMap, key: SectorKey, min_w: f32) -> Mesh {
+    let mut bricks = Vec::new();
+    sorted_bricks(map, key, &mut bricks);
+    if bricks.len() <= BRICKS_PER_TASK {
+        return mesh_sector(map, key, min_w);
+    }
+    let parts: Vec<(Mesh, Vec<u32>)> = bricks
+        .par_chunks(BRICKS_PER_TASK)
+        .map(|run| {
+            with_scratch(|s| {
+                let (mut mesh, mut vkeys) = (Mesh::default(), Vec::new());
+                mesh_bricks(map, key, run, min_w, s, &mut mesh, Some(&mut vkeys), true);
+                (mesh, vkeys)
+            })
+        })
+        .collect();
+    let mut out = Mesh::default();
+    let mut ids: FxHashMap<u32, u32> = FxHashMap::default();
+    let mut remap = Vec::new();
+    for (part, vkeys) in &parts {
+        remap.clear();
+        for (i, &vk) in vkeys.iter().enumerate() {
+            let next = out.positions.len() as u32;
+            let id = *ids.entry(vk).or_insert(next);
+            if id == next {
+                out.positions.push(part.positions[i]);
+                out.normals.push(part.normals[i]);
+            }
+            remap.push(id);
+        }
+        out.indices.extend(part.indices.iter().map(|&i| remap[i as usize]));
+    }
+    out
+}
+
+/// The sector's brick keys, sorted (the order vertices are numbered in).
+fn sorted_bricks(map: &TsdfMap, key: SectorKey, out: &mut Vec<BrickKey>) {
+    out.clear();
+    if let Some(sector) = map.sector(key) {
+        out.extend(sector.bricks.iter().map(|&sl| map.pool.keys[sl as usize]));
+    }
+    out.sort_unstable();
+}
+
+/// Marching cubes over `bricks` (all in sector `key`, sorted), appending to `mesh`;
+/// with `vkeys`, also the edge key of each new vertex. `preskip` (off only in tests)
+/// rejects bricks by [`may_have_triangles`] before gathering them.
+#[allow(clippy::too_many_arguments)]
+fn mesh_bricks(
+    map: &TsdfMap,
+    key: SectorKey,
+    bricks: &[BrickKey],
+    min_w: f32,
+    s: &mut Scratch,
+    mesh: &mut Mesh,
+    mut vkeys: Option<&mut Vec<u32>>,
+    preskip: bool,
+) {
     let n = map.config().sector_bricks;
     let vs = map.voxel_size_m();
     let sector_origin = key.origin_brick(n).0 * BRICK_SIDE;
-    let mut bricks: Vec<BrickKey> = sector.bricks.iter().map(|&sl| map.pool.keys[sl as usize]).collect();
-    bricks.sort_unstable();
     s.verts.clear();
     let table = tri_table();
     let side = (n * BRICK_SIDE + 1) as u32;
-    for bk in bricks {
-        if !gather(map, bk, min_w, &mut s.block, &mut s.flags) {
+    let min_raw = min_raw_weight(min_w);
+    for &bk in bricks {
+        if (preskip && !may_have_triangles(map, bk, min_raw)) || !gather(map, bk, min_raw, &mut s.block, &mut s.flags) {
             continue;
         }
         let b = &s.block;
@@ -283,7 +389,7 @@ fn mesh_sector_with(map: &TsdfMap, key: SectorKey, min_w: f32, s: &mut Scratch) 
                     let mut vals = [0.0f32; 8];
                     for (c, val) in vals.iter_mut().enumerate() {
                         let o = corner_offset(c as u8);
-                        *val = b[gi(x + o[0], y + o[1], z + o[2])];
+                        *val = value(b[gi(x + o[0], y + o[1], z + o[2])]);
                     }
                     let row = &table[case];
                     let mut ids = [0u32; 3];
@@ -299,6 +405,9 @@ fn mesh_sector_with(map: &TsdfMap, key: SectorKey, min_w: f32, s: &mut Scratch) 
                         let next_id = mesh.positions.len() as u32;
                         let id = *s.verts.entry(vkey).or_insert(next_id);
                         if id == next_id {
+                            if let Some(v) = vkeys.as_deref_mut() {
+                                v.push(vkey);
+                            }
                             let (va, vb) = (vals[ca as usize], vals[cb as usize]);
                             let t = (va / (va - vb)).clamp(1e-3, 1.0 - 1e-3);
                             let mut p = global.as_vec3();
@@ -318,19 +427,18 @@ fn mesh_sector_with(map: &TsdfMap, key: SectorKey, min_w: f32, s: &mut Scratch) 
             }
         }
     }
-    mesh
 }
 
 /// Central-difference gradient at a gathered voxel, one-sided where a neighbour is missing.
-fn gradient(b: &[f32], p: IVec3) -> Vec3 {
+fn gradient(b: &[u32], p: IVec3) -> Vec3 {
     let mut g = Vec3::ZERO;
-    let c = b[gi(p.x, p.y, p.z)];
+    let c = value(b[gi(p.x, p.y, p.z)]);
     for axis in 0..3 {
         let mut d = IVec3::ZERO;
         d[axis] = 1;
         let (q1, q0) = (p + d, p - d);
-        let v1 = b[gi(q1.x, q1.y, q1.z)];
-        let v0 = b[gi(q0.x, q0.y, q0.z)];
+        let v1 = value(b[gi(q1.x, q1.y, q1.z)]);
+        let v0 = value(b[gi(q0.x, q0.y, q0.z)]);
         g[axis] = match (v1.is_nan(), v0.is_nan()) {
             (false, false) => 0.5 * (v1 - v0),
             (false, true) => v1 - c,
@@ -341,14 +449,66 @@ fn gradient(b: &[f32], p: IVec3) -> Vec3 {
     g
 }
 
-/// Fill the 11³ block around a brick (voxels −1..=9) with TSDF values, NaN where a voxel
-/// is unallocated or under the weight threshold, and the 9³ corner flags (inside, valid)
+/// Integer weight threshold on the packed word: at least one observation's worth.
+fn min_raw_weight(min_w: f32) -> u32 {
+    ((min_w * voxel::WEIGHT_SCALE).ceil() as u32).max(1)
+}
+
+const NEG: u8 = 1;
+const NONNEG: u8 = 2;
+
+/// Which signs (bit [`NEG`]: TSDF < 0, bit [`NONNEG`]: TSDF ≥ 0) the valid voxels of a
+/// brick's box `lo..=hi` (local coordinates) have, integer tests on the packed words.
+#[inline]
+fn signs(vox: &[u32], min_raw: u32, hi: [usize; 3]) -> u8 {
+    let (mut neg, mut nonneg) = (0u32, 0u32);
+    for z in 0..=hi[2] {
+        for y in 0..=hi[1] {
+            for &v in &vox[8 * (y + 8 * z)..][..=hi[0]] {
+                let valid = ((v >> 16) >= min_raw) as u32;
+                let inside = (v >> 15) & 1; // the i16 TSDF's sign bit
+                neg |= valid & inside;
+                nonneg |= valid & (inside ^ 1);
+            }
+        }
+    }
+    (neg as u8 * NEG) | (nonneg as u8 * NONNEG)
+}
+
+/// Cheap test before [`gather`]: false only when the brick's cubes cannot produce a
+/// triangle. A brick's cubes have their corners in its voxels 0..=8 along each axis, i.e.
+/// the brick itself plus the first voxel plane, line or corner of its +x, +y, +z, +xy,
+/// +xz, +yz and +xyz neighbours. A triangle needs a cube with eight valid corners of
+/// both signs, so the brick is skipped when (a) it has no valid voxel (every cube has
+/// its minimum corner in it), or (b) those 9³ voxels hold valid voxels of one sign only
+/// (the condition under which [`gather`] returns false), found here without filling the
+/// 11³ block or looking up the −x/−y/−z neighbours.
+fn may_have_triangles(map: &TsdfMap, key: BrickKey, min_raw: u32) -> bool {
+    let Some(own) = map.brick(key) else { return false };
+    let mut seen = signs(own, min_raw, [7, 7, 7]);
+    if seen == 0 {
+        return false;
+    }
+    for d in 1..8 {
+        if seen == NEG | NONNEG {
+            return true;
+        }
+        let off = IVec3::new(d & 1, (d >> 1) & 1, (d >> 2) & 1);
+        if let Some(vox) = map.brick(BrickKey(key.0 + off)) {
+            let hi = |a: i32| if a == 1 { 0 } else { 7 };
+            seen |= signs(vox, min_raw, [hi(off.x), hi(off.y), hi(off.z)]);
+        }
+    }
+    seen == NEG | NONNEG
+}
+
+/// Fill the 11³ block around a brick (voxels −1..=9) with packed words, [`NONE`] where a
+/// voxel is unallocated or under the weight threshold (converted to TSDF values only
+/// where a vertex needs them), and the 9³ corner flags (inside, valid)
 /// for the cubes. Returns false when the brick plus its +1 apron has no sign change, so
 /// it cannot produce triangles.
-fn gather(map: &TsdfMap, key: BrickKey, min_w: f32, block: &mut [f32], flags: &mut [u8]) -> bool {
+fn gather(map: &TsdfMap, key: BrickKey, min_raw: u32, block: &mut [u32], flags: &mut [u8]) -> bool {
     block.fill(NONE);
-    // Integer weight test on the packed word: at least one observation's worth.
-    let min_raw = ((min_w * voxel::WEIGHT_SCALE).ceil() as u32).max(1);
     let range = |d: i32| -> (i32, i32) {
         match d {
             -1 => (7, 7),
@@ -370,27 +530,29 @@ fn gather(map: &TsdfMap, key: BrickKey, min_w: f32, block: &mut [f32], flags: &m
                         let src = &vox[(8 * (y + 8 * z) + x0) as usize..=(8 * (y + 8 * z) + x1) as usize];
                         let d0 = gi(x0 + 8 * bx, y + 8 * by, z + 8 * bz);
                         for (dst, &v) in block[d0..d0 + src.len()].iter_mut().zip(src) {
-                            *dst = if (v >> 16) >= min_raw { voxel::tsdf(v) } else { NONE };
+                            *dst = if (v >> 16) >= min_raw { v } else { NONE };
                         }
                     }
                 }
             }
         }
     }
-    let (mut mn, mut mx) = (f32::INFINITY, f32::NEG_INFINITY);
+    // Integer tests on the words: inside is the i16 TSDF's sign bit.
+    let (mut neg, mut nonneg) = (0u8, 0u8);
     for z in 0..9 {
         for y in 0..9 {
             let row = &block[gi(0, y, z)..gi(0, y, z) + 9];
             let out = &mut flags[9 * (y as usize + 9 * z as usize)..][..9];
-            for (fl, &v) in out.iter_mut().zip(row) {
-                // f32::min/max ignore NaN, so invalid voxels drop out of the range.
-                mn = mn.min(v);
-                mx = mx.max(v);
-                *fl = if v.is_nan() { 0 } else { FLAG_VALID | (v < 0.0) as u8 };
+            for (fl, &w) in out.iter_mut().zip(row) {
+                let valid = (w != NONE) as u8;
+                let inside = ((w >> 15) & 1) as u8;
+                neg |= valid & inside;
+                nonneg |= valid & (inside ^ 1);
+                *fl = valid * (FLAG_VALID | inside);
             }
         }
     }
-    mn < 0.0 && mx >= 0.0
+    neg & nonneg != 0
 }
 
 const FLAG_INSIDE: u8 = 1;
@@ -465,5 +627,153 @@ mod tests {
         assert!(!up.updated.is_empty());
         assert_eq!(mesher.merged(), Mesher::mesh_all(&map, 0.5));
         assert!(mesher.update(&mut map).updated.is_empty(), "nothing dirty after update");
+    }
+
+    /// Deterministic xorshift for random maps.
+    struct Rng(u64);
+    impl Rng {
+        fn next(&mut self) -> u64 {
+            self.0 ^= self.0 << 13;
+            self.0 ^= self.0 >> 7;
+            self.0 ^= self.0 << 17;
+            self.0
+        }
+        fn below(&mut self, n: u64) -> u64 {
+            self.next() % n
+        }
+    }
+
+    /// A map of scattered bricks with random words: mostly one sign per brick (so the
+    /// apron decides), some mixed, some empty or under the weight threshold.
+    fn random_map(seed: u64, sector_bricks: i32) -> TsdfMap {
+        let mut rng = Rng(seed);
+        let mut map = TsdfMap::new(MapConfig { voxel_size_m: 0.02, sector_bricks }).unwrap();
+        let span = 2 * sector_bricks as u64 + 2;
+        for _ in 0..(span * span * span / 3) {
+            let c = IVec3::new(rng.below(span) as i32, rng.below(span) as i32, rng.below(span) as i32) - 1;
+            let key = BrickKey(c);
+            let (slot, _) = map.allocate(key);
+            let kind = rng.below(6);
+            let vox = map.pool.brick_mut(slot);
+            for v in vox.iter_mut() {
+                let r = rng.next();
+                let t = match kind {
+                    0 => 0.5,
+                    1 => -0.5,
+                    _ => (r % 2001) as f32 / 1000.0 - 1.0,
+                };
+                // A rare voxel of the other sign, a few light or unobserved ones.
+                let t = if (r >> 20) & 63 == 0 { -t } else { t };
+                let w = match (r >> 32) % 13 {
+                    0 => 0.0,
+                    1 => 0.4,
+                    _ => 1.0 + ((r >> 40) % 8) as f32,
+                };
+                *v = if w == 0.0 { 0 } else { voxel::pack(t, w) };
+            }
+            if kind == 5 {
+                vox.fill(0);
+            }
+        }
+        map
+    }
+
+    fn reference_sector(map: &TsdfMap, key: SectorKey, min_w: f32) -> Mesh {
+        let mut s = Scratch::default();
+        let mut bricks = Vec::new();
+        sorted_bricks(map, key, &mut bricks);
+        let mut mesh = Mesh::default();
+        mesh_bricks(map, key, &bricks, min_w, &mut s, &mut mesh, None, false);
+        mesh
+    }
+
+    /// Every brick the pre-skip rejects has cubes that, meshed alone, give no triangle; the meshes with and without pre-skip, sequential
+    /// or split into parallel runs, are identical.
+    fn check_preskip_and_split(map: &TsdfMap, min_w: f32) -> usize {
+        let min_raw = min_raw_weight(min_w);
+        let mut s = Scratch::default();
+        let mut skipped = 0;
+        for bk in map.brick_keys() {
+            if !may_have_triangles(map, bk, min_raw) {
+                skipped += 1;
+                // Either the brick has no valid voxel, or its 9³ cube corners lack a sign.
+                let own_valid = map.brick(bk).is_some_and(|v| signs(v, min_raw, [7, 7, 7]) != 0);
+                if own_valid {
+                    assert!(!gather(map, bk, min_raw, &mut s.block, &mut s.flags), "{bk:?} skipped, has a sign change");
+                }
+                let mut alone = Mesh::default();
+                mesh_bricks(map, map.sector_of(bk), &[bk], min_w, &mut s, &mut alone, None, false);
+                assert!(alone.indices.is_empty(), "{bk:?} skipped but has triangles");
+            }
+        }
+        let keys = map.sector_keys();
+        let mut triangles = 0;
+        for &k in &keys {
+            let want = reference_sector(map, k, min_w);
+            triangles += want.triangle_count();
+            assert_eq!(mesh_sector(map, k, min_w), want, "pre-skip changed sector {k:?}");
+            assert_eq!(mesh_sector_split(map, k, min_w), want, "split changed sector {k:?}");
+        }
+        let all: Vec<Mesh> = keys.iter().map(|&k| reference_sector(map, k, min_w)).collect();
+        assert_eq!(mesh_sectors(map, &keys, min_w), all);
+        assert_eq!(mesh_sectors(map, &keys[..1.min(keys.len())], min_w), all[..1.min(keys.len())]);
+        assert!(triangles > 0, "the map should mesh to something");
+        skipped
+    }
+
+    #[test]
+    fn preskip_and_split_match_the_full_mesher_on_random_maps() {
+        for seed in 1..=6u64 {
+            let map = random_map(seed * 0x9e37_79b9, 4);
+            let skipped = check_preskip_and_split(&map, 1.0);
+            assert!(skipped > 0, "seed {seed}: the random map should have skippable bricks");
+            check_preskip_and_split(&map, 0.3);
+        }
+    }
+
+    #[test]
+    fn preskip_and_split_match_the_full_mesher_on_a_fused_sphere() {
+        let mut map = TsdfMap::new(MapConfig { voxel_size_m: 0.01, sector_bricks: 8 }).unwrap();
+        let c = Vec3::splat(0.64);
+        fill_sdf(&mut map, c - 0.35, c + 0.35, 0.04, |p| (p - c).length() - 0.3);
+        assert!(check_preskip_and_split(&map, 0.5) > 0);
+    }
+
+    /// The real-data check: a few 7-Scenes RedKitchen frames fused at 2 cm (the data is
+    /// in `../shared/data`; skipped only where it is absent).
+    #[test]
+    fn preskip_and_split_match_the_full_mesher_on_redkitchen() {
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/7scenes-redkitchen");
+        if !dir.join("frame-000000.depth.png").exists() {
+            eprintln!("skipped: {} missing", dir.display());
+            return;
+        }
+        let k = crate::Intrinsics { width: 640, height: 480, fx: 585.0, fy: 585.0, cx: 320.0, cy: 240.0 };
+        let mut map = TsdfMap::new(MapConfig::with_voxel_size(0.02)).unwrap();
+        let mut integ = crate::Integrator::new(crate::FusionConfig::default()).unwrap();
+        for i in [0, 20, 40] {
+            let file = std::fs::File::open(dir.join(format!("frame-{i:06}.depth.png"))).unwrap();
+            let mut dec = png::Decoder::new(std::io::BufReader::new(file));
+            dec.set_transformations(png::Transformations::IDENTITY);
+            let mut reader = dec.read_info().unwrap();
+            let mut buf = vec![0u8; reader.output_buffer_size()];
+            let info = reader.next_frame(&mut buf).unwrap();
+            let data: Vec<u16> = buf[..info.buffer_size()]
+                .chunks_exact(2)
+                .map(|b| u16::from_be_bytes([b[0], b[1]]))
+                .map(|d| if d == 65535 { 0 } else { d })
+                .collect();
+            let text = std::fs::read_to_string(dir.join(format!("frame-{i:06}.pose.txt"))).unwrap();
+            let m: Vec<f64> = text.split_whitespace().map(|t| t.parse().unwrap()).collect();
+            let frame = crate::DepthFrame {
+                intrinsics: k,
+                depth: crate::DepthData::U16 { data, scale_m: 0.001 },
+                world_from_camera: crate::Pose::from_row_major(&m[..16].try_into().unwrap()).unwrap(),
+                timestamp_s: 0.0,
+                camera_id: 0,
+            };
+            integ.integrate_depth(&mut map, &frame).unwrap();
+        }
+        assert!(check_preskip_and_split(&map, 1.0) > 0);
     }
 }
