@@ -169,6 +169,9 @@ fn with_scratch<T>(f: impl FnOnce(&mut Scratch) -> T) -> T {
     })
 }
 
+/// Flag on a run's vertex key: the vertex may also be found by another run.
+const SHARED: u32 = 1 << 31;
+
 /// Bricks per task when one sector's bricks are meshed in parallel.
 const BRICKS_PER_TASK: usize = 32;
 
@@ -285,42 +288,67 @@ pub fn mesh_sector(map: &TsdfMap, key: SectorKey, min_weight_for_mesh: f32) -> M
 
 /// Mesh several sectors, one result per key in order, each equal to [`mesh_sector`].
 /// Sectors are meshed in parallel; when there are fewer sectors than threads, each
-/// sector's bricks are split into runs meshed in parallel and then joined.
+/// sector's bricks are split into runs, all runs are meshed in parallel, then each
+/// sector's runs are joined. Runs are contiguous in brick order and joined in that order, keeping a
+/// vertex the first time its edge is seen, so indices and vertex order match the
+/// sequential mesher exactly; a vertex found by two runs is computed from the same
+/// voxels by both, so it is bit-identical too.
 pub fn mesh_sectors(map: &TsdfMap, keys: &[SectorKey], min_weight_for_mesh: f32) -> Vec<Mesh> {
     if keys.len() >= rayon::current_num_threads() {
+        // Enough sectors to keep every thread busy: joining runs would only add work.
         return keys.par_iter().map(|&k| mesh_sector(map, k, min_weight_for_mesh)).collect();
     }
-    keys.iter().map(|&k| mesh_sector_split(map, k, min_weight_for_mesh)).collect()
+    mesh_sectors_split(map, keys, min_weight_for_mesh)
 }
 
-/// [`mesh_sector`] with the sector's bricks meshed in parallel runs. Runs are
-/// contiguous in brick order and joined in that order, keeping a vertex the first time
-/// its edge is seen, so indices and vertex order match the sequential mesher exactly; a
-/// vertex found by two runs is computed from the same voxels by both, so bit-identical.
-fn mesh_sector_split(map: &TsdfMap, key: SectorKey, min_w: f32) -> Mesh {
-    let mut bricks = Vec::new();
-    sorted_bricks(map, key, &mut bricks);
-    if bricks.len() <= BRICKS_PER_TASK {
-        return mesh_sector(map, key, min_w);
-    }
-    let parts: Vec<(Mesh, Vec<u32>)> = bricks
-        .par_chunks(BRICKS_PER_TASK)
-        .map(|run| {
+/// The split path of [`mesh_sectors`], for any number of sectors.
+fn mesh_sectors_split(map: &TsdfMap, keys: &[SectorKey], min_weight_for_mesh: f32) -> Vec<Mesh> {
+    let bricks: Vec<Vec<BrickKey>> = keys
+        .par_iter()
+        .map(|&k| {
+            let mut v = Vec::new();
+            sorted_bricks(map, k, &mut v);
+            v
+        })
+        .collect();
+    // (sector index, run) tasks in sector then brick order.
+    let tasks: Vec<(usize, &[BrickKey])> =
+        bricks.iter().enumerate().flat_map(|(i, b)| b.chunks(BRICKS_PER_TASK).map(move |run| (i, run))).collect();
+    let parts: Vec<(Mesh, Vec<u32>)> = tasks
+        .par_iter()
+        .map(|&(i, run)| {
             with_scratch(|s| {
                 let (mut mesh, mut vkeys) = (Mesh::default(), Vec::new());
-                mesh_bricks(map, key, run, min_w, s, &mut mesh, Some(&mut vkeys), true);
+                mesh_bricks(map, keys[i], run, min_weight_for_mesh, s, &mut mesh, Some(&mut vkeys), true);
                 (mesh, vkeys)
             })
         })
         .collect();
+    // Hand each sector its runs, in order.
+    let mut parts = parts.into_iter();
+    let groups: Vec<Vec<(Mesh, Vec<u32>)>> =
+        bricks.iter().map(|b| parts.by_ref().take(b.len().div_ceil(BRICKS_PER_TASK)).collect()).collect();
+    groups.into_par_iter().map(join_runs).collect()
+}
+
+/// Join a sector's runs (see [`mesh_sectors`]).
+fn join_runs(mut parts: Vec<(Mesh, Vec<u32>)>) -> Mesh {
+    if parts.len() == 1 {
+        return parts.pop().map(|(m, _)| m).unwrap_or_default();
+    }
     let mut out = Mesh::default();
+    let vertices: usize = parts.iter().map(|(m, _)| m.positions.len()).sum();
+    out.positions.reserve(vertices);
+    out.normals.reserve(vertices);
+    out.indices.reserve(parts.iter().map(|(m, _)| m.indices.len()).sum());
     let mut ids: FxHashMap<u32, u32> = FxHashMap::default();
+    ids.reserve(vertices);
     let mut remap = Vec::new();
     for (part, vkeys) in &parts {
         remap.clear();
         for (i, &vk) in vkeys.iter().enumerate() {
             let next = out.positions.len() as u32;
-            let id = *ids.entry(vk).or_insert(next);
+            let id = if vk & SHARED != 0 { *ids.entry(vk).or_insert(next) } else { next };
             if id == next {
                 out.positions.push(part.positions[i]);
                 out.normals.push(part.normals[i]);
@@ -406,7 +434,10 @@ fn mesh_bricks(
                         let id = *s.verts.entry(vkey).or_insert(next_id);
                         if id == next_id {
                             if let Some(v) = vkeys.as_deref_mut() {
-                                v.push(vkey);
+                                // Only a vertex owned by a voxel on the brick's faces
+                                // can be found by another brick, so by another run.
+                                let face = owner.min_element() == 0 || owner.max_element() == 8;
+                                v.push(vkey | if face { SHARED } else { 0 });
                             }
                             let (va, vb) = (vals[ca as usize], vals[cb as usize]);
                             let t = (va / (va - vb)).clamp(1e-3, 1.0 - 1e-3);
@@ -712,10 +743,11 @@ mod tests {
             let want = reference_sector(map, k, min_w);
             triangles += want.triangle_count();
             assert_eq!(mesh_sector(map, k, min_w), want, "pre-skip changed sector {k:?}");
-            assert_eq!(mesh_sector_split(map, k, min_w), want, "split changed sector {k:?}");
+            assert_eq!(mesh_sectors_split(map, &[k], min_w), [want], "split changed sector {k:?}");
         }
         let all: Vec<Mesh> = keys.iter().map(|&k| reference_sector(map, k, min_w)).collect();
         assert_eq!(mesh_sectors(map, &keys, min_w), all);
+        assert_eq!(mesh_sectors_split(map, &keys, min_w), all);
         assert_eq!(mesh_sectors(map, &keys[..1.min(keys.len())], min_w), all[..1.min(keys.len())]);
         assert!(triangles > 0, "the map should mesh to something");
         skipped

@@ -72,6 +72,11 @@ fn time<T>(f: impl FnOnce() -> T) -> (f64, T) {
 
 type Path3 = fn(&TsdfMap, &[SectorKey], f32) -> Vec<Mesh>;
 
+/// The one sector of `dirty` with the most bricks (the case of a frame that dirtied few).
+fn largest(map: &TsdfMap, dirty: &[SectorKey]) -> Vec<SectorKey> {
+    dirty.iter().copied().max_by_key(|&k| map.sector(k).map_or(0, |s| s.bricks.len())).into_iter().collect()
+}
+
 fn old_path(map: &TsdfMap, keys: &[SectorKey], w: f32) -> Vec<Mesh> {
     keys.par_iter().map(|&k| old_mesh::mesh_sector(map, k, w)).collect()
 }
@@ -98,7 +103,7 @@ fn main() {
     let mut integ = Integrator::new(fcfg).expect("integrator");
     let paths: [(&str, Path3); 3] =
         [("old per-sector", old_path), ("new per-sector", new_per_sector), ("new mesh_sectors", new_batch)];
-    let mut per_frame: Vec<Vec<f64>> = vec![Vec::new(); paths.len()];
+    let mut per_frame: Vec<Vec<f64>> = vec![Vec::new(); 2 * paths.len()];
     let (mut alloc, mut integ_ms, mut dirty_n) = (Vec::new(), Vec::new(), Vec::new());
     for f in &frames {
         let st = integ.integrate_depth(&mut map, f).expect("fuse");
@@ -106,19 +111,21 @@ fn main() {
         integ_ms.push(st.integrate_ms);
         let dirty = map.take_dirty(Consumer::Mesh);
         dirty_n.push(dirty.len() as f64);
-        let mut times = vec![Vec::new(); paths.len()];
-        let reference = old_path(&map, &dirty, min_w);
-        for r in 0..reps {
-            for j in 0..paths.len() {
-                // Alternate the order so neither path always runs on a warm cache.
-                let j = if r % 2 == 0 { j } else { paths.len() - 1 - j };
-                let (ms, out) = time(|| (paths[j].1)(&map, &dirty, min_w));
-                assert!(out == reference, "{} differs from the old mesher", paths[j].0);
-                times[j].push(ms);
+        for (set, dirty) in [(0, dirty.clone()), (1, largest(&map, &dirty))] {
+            let mut times = vec![Vec::new(); paths.len()];
+            let reference = old_path(&map, &dirty, min_w);
+            for r in 0..reps {
+                for j in 0..paths.len() {
+                    // Alternate the order so neither path always runs on a warm cache.
+                    let j = if r % 2 == 0 { j } else { paths.len() - 1 - j };
+                    let (ms, out) = time(|| (paths[j].1)(&map, &dirty, min_w));
+                    assert!(out == reference, "{} differs from the old mesher", paths[j].0);
+                    times[j].push(ms);
+                }
             }
-        }
-        for (j, t) in times.iter_mut().enumerate() {
-            per_frame[j].push(median(t));
+            for (j, t) in times.iter_mut().enumerate() {
+                per_frame[set * paths.len() + j].push(median(t));
+            }
         }
     }
     println!(
@@ -135,10 +142,13 @@ fn main() {
         median(&mut alloc),
         median(&mut integ_ms)
     );
-    let base = median(&mut per_frame[0].clone());
-    for (j, (name, _)) in paths.iter().enumerate() {
-        let mean = per_frame[j].iter().sum::<f64>() / n as f64;
-        let m = median(&mut per_frame[j]);
-        println!("mesh {name:18}: median {m:.3} ms/frame, mean {mean:.3}, ratio to old {:.2}", m / base);
+    for (set, what) in [(0, "all dirty sectors"), (1, "largest dirty sector")] {
+        let base = median(&mut per_frame[set * paths.len()].clone());
+        for (j, (name, _)) in paths.iter().enumerate() {
+            let v = &mut per_frame[set * paths.len() + j];
+            let mean = v.iter().sum::<f64>() / n as f64;
+            let m = median(v);
+            println!("mesh {what}, {name:18}: median {m:.3} ms/frame, mean {mean:.3}, ratio to old {:.2}", m / base);
+        }
     }
 }
