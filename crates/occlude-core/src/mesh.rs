@@ -286,25 +286,25 @@ pub fn mesh_sector(map: &TsdfMap, key: SectorKey, min_weight_for_mesh: f32) -> M
     })
 }
 
-/// Mesh several sectors, one result per key in order, each equal to [`mesh_sector`].
-/// Sectors are meshed in parallel; when there are fewer sectors than threads, each
-/// sector's bricks are split into runs, all runs are meshed in parallel, then each
-/// sector's runs are joined. Runs are contiguous in brick order and joined in that order, keeping a
-/// vertex the first time its edge is seen, so indices and vertex order match the
-/// sequential mesher exactly; a vertex found by two runs is computed from the same
-/// voxels by both, so it is bit-identical too.
+/// Mesh several sectors in parallel, one result per key in order, each equal to
+/// [`mesh_sector`].
 pub fn mesh_sectors(map: &TsdfMap, keys: &[SectorKey], min_weight_for_mesh: f32) -> Vec<Mesh> {
-    if keys.len() >= rayon::current_num_threads() {
-        // Enough sectors to keep every thread busy: joining runs would only add work.
-        return keys.par_iter().map(|&k| mesh_sector(map, k, min_weight_for_mesh)).collect();
-    }
-    mesh_sectors_split(map, keys, min_weight_for_mesh)
+    keys.par_iter().map(|&k| mesh_sector(map, k, min_weight_for_mesh)).collect()
 }
 
-/// The split path of [`mesh_sectors`], for any number of sectors.
-fn mesh_sectors_split(map: &TsdfMap, keys: &[SectorKey], min_weight_for_mesh: f32) -> Vec<Mesh> {
+/// [`mesh_sectors`] with each sector's bricks split into runs of 32, all runs meshed in
+/// parallel, then each sector's runs joined: for a caller with fewer sectors than idle
+/// threads. Runs are contiguous in brick order and joined in that order, keeping a
+/// vertex the first time its edge is seen, so indices and vertex order match
+/// [`mesh_sector`] exactly; a vertex found by two runs is computed from the same voxels
+/// by both, so it is bit-identical too. Not the default: on a machine whose cores are
+/// shared with other work the join waits on descheduled workers (measured slower there
+/// with `examples/cpu_bench`).
+pub fn mesh_sectors_in_runs(map: &TsdfMap, keys: &[SectorKey], min_weight_for_mesh: f32) -> Vec<Mesh> {
+    // One parallel region only: each one entered from outside the pool waits for
+    // sleeping workers to wake, which costs more than sorting or joining a few sectors.
     let bricks: Vec<Vec<BrickKey>> = keys
-        .par_iter()
+        .iter()
         .map(|&k| {
             let mut v = Vec::new();
             sorted_bricks(map, k, &mut v);
@@ -328,10 +328,10 @@ fn mesh_sectors_split(map: &TsdfMap, keys: &[SectorKey], min_weight_for_mesh: f3
     let mut parts = parts.into_iter();
     let groups: Vec<Vec<(Mesh, Vec<u32>)>> =
         bricks.iter().map(|b| parts.by_ref().take(b.len().div_ceil(BRICKS_PER_TASK)).collect()).collect();
-    groups.into_par_iter().map(join_runs).collect()
+    groups.into_iter().map(join_runs).collect()
 }
 
-/// Join a sector's runs (see [`mesh_sectors`]).
+/// Join a sector's runs (see [`mesh_sectors_in_runs`]).
 fn join_runs(mut parts: Vec<(Mesh, Vec<u32>)>) -> Mesh {
     if parts.len() == 1 {
         return parts.pop().map(|(m, _)| m).unwrap_or_default();
@@ -743,11 +743,11 @@ mod tests {
             let want = reference_sector(map, k, min_w);
             triangles += want.triangle_count();
             assert_eq!(mesh_sector(map, k, min_w), want, "pre-skip changed sector {k:?}");
-            assert_eq!(mesh_sectors_split(map, &[k], min_w), [want], "split changed sector {k:?}");
+            assert_eq!(mesh_sectors_in_runs(map, &[k], min_w), [want], "split changed sector {k:?}");
         }
         let all: Vec<Mesh> = keys.iter().map(|&k| reference_sector(map, k, min_w)).collect();
         assert_eq!(mesh_sectors(map, &keys, min_w), all);
-        assert_eq!(mesh_sectors_split(map, &keys, min_w), all);
+        assert_eq!(mesh_sectors_in_runs(map, &keys, min_w), all);
         assert_eq!(mesh_sectors(map, &keys[..1.min(keys.len())], min_w), all[..1.min(keys.len())]);
         assert!(triangles > 0, "the map should mesh to something");
         skipped

@@ -11,7 +11,7 @@
 
 mod old_mesh;
 
-use occlude_core::mesh::{mesh_sector, mesh_sectors};
+use occlude_core::mesh::{mesh_sector, mesh_sectors_in_runs};
 use occlude_core::types::{DepthData, DepthFrame, Intrinsics, Pose};
 use occlude_core::{Consumer, FusionConfig, Integrator, MapConfig, Mesh, SectorKey, TsdfMap};
 use rayon::prelude::*;
@@ -83,8 +83,8 @@ fn old_path(map: &TsdfMap, keys: &[SectorKey], w: f32) -> Vec<Mesh> {
 fn new_per_sector(map: &TsdfMap, keys: &[SectorKey], w: f32) -> Vec<Mesh> {
     keys.par_iter().map(|&k| mesh_sector(map, k, w)).collect()
 }
-fn new_batch(map: &TsdfMap, keys: &[SectorKey], w: f32) -> Vec<Mesh> {
-    mesh_sectors(map, keys, w)
+fn new_runs(map: &TsdfMap, keys: &[SectorKey], w: f32) -> Vec<Mesh> {
+    mesh_sectors_in_runs(map, keys, w)
 }
 
 fn main() {
@@ -102,7 +102,7 @@ fn main() {
     let mut map = TsdfMap::new(MapConfig::with_voxel_size(vs)).expect("map");
     let mut integ = Integrator::new(fcfg).expect("integrator");
     let paths: [(&str, Path3); 3] =
-        [("old per-sector", old_path), ("new per-sector", new_per_sector), ("new mesh_sectors", new_batch)];
+        [("old per-sector", old_path), ("new per-sector", new_per_sector), ("new in runs", new_runs)];
     let mut per_frame: Vec<Vec<f64>> = vec![Vec::new(); 2 * paths.len()];
     let (mut alloc, mut integ_ms, mut dirty_n) = (Vec::new(), Vec::new(), Vec::new());
     for f in &frames {
