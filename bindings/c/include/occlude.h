@@ -860,6 +860,25 @@ OCCLUDE_API
 enum OccludeStatus occlude_create(const struct OccludeConfig *config,
                                   struct OccludeReconstruction **out);
 
+// Save the map (voxels, map and fusion configuration) atomically to a map file: the
+// format `occlude_engine_save` writes and `occlude_engine_load` reads. `path` is
+// NUL-terminated UTF-8. A second save to the same path running at the same time fails
+// with `OCCLUDE_STATUS_IO` instead of racing.
+//
+// # Safety
+// `handle` from `occlude_create`/`occlude_load`; `path` null or a valid NUL-terminated string.
+OCCLUDE_API enum OccludeStatus occlude_save(struct OccludeReconstruction *handle, const char *path);
+
+// Load a map file written by `occlude_save` or `occlude_engine_save` into a new handle
+// (map and fusion configuration from the file). The whole file is verified first
+// (`OCCLUDE_STATUS_FORMAT` for a damaged or foreign file, `OCCLUDE_STATUS_IO` when it
+// cannot be read); on failure `*out` is null. Every sector is dirty: the next
+// `occlude_update_mesh` meshes the whole map.
+//
+// # Safety
+// `path` null or a valid NUL-terminated string; `out` writable.
+OCCLUDE_API enum OccludeStatus occlude_load(const char *path, struct OccludeReconstruction **out);
+
 // Destroy a handle (null is accepted and ignored). The handle must not be used afterwards.
 //
 // # Safety

@@ -253,7 +253,15 @@ pub unsafe extern "C" fn occlude_create(
         };
         let (map, fusion) = cfg.split();
         let recon = occlude_core::Reconstruction::new(map, fusion)?;
-        let handle = Box::new(OccludeReconstruction {
+        // SAFETY: as above.
+        unsafe { *out = Box::into_raw(OccludeReconstruction::boxed(recon)) };
+        Ok(())
+    })
+}
+
+impl OccludeReconstruction {
+    fn boxed(recon: occlude_core::Reconstruction) -> Box<Self> {
+        Box::new(OccludeReconstruction {
             recon,
             announced: BTreeSet::new(),
             events: Vec::new(),
@@ -262,9 +270,56 @@ pub unsafe extern "C" fn occlude_create(
             scratch_u16: Vec::new(),
             scratch_f32: Vec::new(),
             poisoned: false,
-        });
+        })
+    }
+}
+
+/// Save the map (voxels, map and fusion configuration) atomically to a map file: the
+/// format `occlude_engine_save` writes and `occlude_engine_load` reads. `path` is
+/// NUL-terminated UTF-8. A second save to the same path running at the same time fails
+/// with `OCCLUDE_STATUS_IO` instead of racing.
+///
+/// # Safety
+/// `handle` from `occlude_create`/`occlude_load`; `path` null or a valid NUL-terminated string.
+#[no_mangle]
+pub unsafe extern "C" fn occlude_save(handle: *mut OccludeReconstruction, path: *const c_char) -> OccludeStatus {
+    // SAFETY: caller's contract.
+    unsafe {
+        with_handle(handle, |h| {
+            if path.is_null() {
+                return Err(invalid("path is null"));
+            }
+            let path = CStr::from_ptr(path).to_str().map_err(|_| invalid("path is not valid UTF-8"))?;
+            h.recon.save(std::path::Path::new(path))?;
+            Ok(())
+        })
+    }
+}
+
+/// Load a map file written by `occlude_save` or `occlude_engine_save` into a new handle
+/// (map and fusion configuration from the file). The whole file is verified first
+/// (`OCCLUDE_STATUS_FORMAT` for a damaged or foreign file, `OCCLUDE_STATUS_IO` when it
+/// cannot be read); on failure `*out` is null. Every sector is dirty: the next
+/// `occlude_update_mesh` meshes the whole map.
+///
+/// # Safety
+/// `path` null or a valid NUL-terminated string; `out` writable.
+#[no_mangle]
+pub unsafe extern "C" fn occlude_load(path: *const c_char, out: *mut *mut OccludeReconstruction) -> OccludeStatus {
+    guard(|| {
+        if out.is_null() {
+            return Err(invalid("out is null"));
+        }
+        // SAFETY: `out` is non-null and writable.
+        unsafe { *out = std::ptr::null_mut() };
+        if path.is_null() {
+            return Err(invalid("path is null"));
+        }
+        // SAFETY: caller's contract.
+        let path = unsafe { CStr::from_ptr(path) }.to_str().map_err(|_| invalid("path is not valid UTF-8"))?;
+        let recon = occlude_core::Reconstruction::load(std::path::Path::new(path))?;
         // SAFETY: as above.
-        unsafe { *out = Box::into_raw(handle) };
+        unsafe { *out = Box::into_raw(OccludeReconstruction::boxed(recon)) };
         Ok(())
     })
 }

@@ -111,6 +111,17 @@ impl From<Error> for Fail {
     }
 }
 
+impl From<occlude_core::persist::PersistError> for Fail {
+    fn from(e: occlude_core::persist::PersistError) -> Self {
+        use occlude_core::persist::PersistError as P;
+        match e {
+            P::Core(c) => c.into(),
+            P::Io { .. } => Fail(OccludeStatus::Io, e.to_string()),
+            P::Format { .. } => Fail(OccludeStatus::Format, e.to_string()),
+        }
+    }
+}
+
 impl From<EngineError> for Fail {
     fn from(e: EngineError) -> Self {
         let status = match e {

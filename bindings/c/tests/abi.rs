@@ -206,3 +206,51 @@ fn strided_depth_fuses_like_packed() {
         occlude_destroy(b);
     }
 }
+
+#[test]
+fn reconstruction_saves_and_loads_map_files() {
+    let dir = std::env::temp_dir().join(format!("occlude-c-map-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = std::ffi::CString::new(dir.join("wall.occl").to_str().unwrap()).unwrap();
+    let bad = std::ffi::CString::new(dir.join("bad.occl").to_str().unwrap()).unwrap();
+    let missing = std::ffi::CString::new(dir.join("missing.occl").to_str().unwrap()).unwrap();
+    let h = create();
+    let depth = vec![1.0f32; (W * H) as usize];
+    let counts = |h| {
+        let (mut n, mut nv, mut ni) = (0, 0, 0);
+        // SAFETY: valid handle and out pointers.
+        unsafe {
+            assert_eq!(occlude_update_mesh(h, &mut n), OccludeStatus::Ok);
+            assert_eq!(occlude_merged_mesh_size(h, &mut nv, &mut ni), OccludeStatus::Ok);
+        }
+        (nv, ni)
+    };
+    // SAFETY: buffers sized as declared; C strings NUL-terminated; handles from create/load.
+    unsafe {
+        let st =
+            occlude_integrate_depth_f32(h, depth.as_ptr(), 4 * depth.len(), 0, &K, POSE.as_ptr(), 0.0, 0, null_mut());
+        assert_eq!(st, OccludeStatus::Ok);
+        let before = counts(h);
+        assert!(before.1 > 0);
+        assert_eq!(occlude_save(h, path.as_ptr()), OccludeStatus::Ok);
+        let mut back = null_mut();
+        assert_eq!(occlude_load(path.as_ptr(), &mut back), OccludeStatus::Ok);
+        assert!(!back.is_null());
+        assert_eq!(counts(back), before, "the loaded map meshes to the same mesh");
+        occlude_destroy(back);
+
+        let mut bytes = std::fs::read(dir.join("wall.occl")).unwrap();
+        let mid = bytes.len() / 2;
+        bytes[mid] ^= 0x10;
+        std::fs::write(dir.join("bad.occl"), &bytes).unwrap();
+        let mut out = 1 as *mut OccludeReconstruction;
+        assert_eq!(occlude_load(bad.as_ptr(), &mut out), OccludeStatus::Format);
+        assert!(out.is_null());
+        assert!(last_error().contains("bad.occl"), "{}", last_error());
+        assert_eq!(occlude_load(missing.as_ptr(), &mut out), OccludeStatus::Io);
+        assert_eq!(occlude_load(null(), &mut out), OccludeStatus::InvalidArgument);
+        assert_eq!(occlude_save(h, null()), OccludeStatus::InvalidArgument);
+        occlude_destroy(h);
+    }
+    std::fs::remove_dir_all(&dir).unwrap();
+}

@@ -685,8 +685,8 @@ impl PyEngine {
             (MapConfig::default(), FusionConfig::default())
         } else {
             let header_path = path.clone();
-            let header = guarded(py, move || occlude_engine::persist::read_map_file(&header_path).map(|(h, _)| h))?
-                .map_err(|e| engine_err(e, None))?;
+            let header = guarded(py, move || occlude_engine::persist::read_map_header(&header_path))?
+                .map_err(|e| engine_err(e.into(), None))?;
             (header.map, header.fusion)
         };
         let config = kw.config(map, fusion)?;

@@ -83,6 +83,26 @@ struct ParsedIntrinsics {
     size: Option<(usize, usize)>,
 }
 
+/// Map a persistence error: I/O and format problems to `IoError` / `FormatError` (with the
+/// path), configuration problems as core errors.
+fn persist_to_py(e: occlude_core::persist::PersistError) -> PyErr {
+    use occlude_core::persist::PersistError as P;
+    let msg = e.to_string();
+    match e {
+        P::Io { path, .. } => Python::attach(|py| {
+            let err = IoError::new_err(msg);
+            let _ = err.value(py).setattr("path", path.display().to_string());
+            err
+        }),
+        P::Format { what, .. } => Python::attach(|py| {
+            let err = FormatError::new_err(msg);
+            let _ = err.value(py).setattr("what", what);
+            err
+        }),
+        P::Core(c) => to_py(c),
+    }
+}
+
 /// Parse `(fx, fy, cx, cy)`, `(width, height, fx, fy, cx, cy)` (Open3D's constructor
 /// order), a 3x3 K (no skew), or an object with `width`, `height` and `intrinsic_matrix`
 /// (Open3D's `PinholeCameraIntrinsic`).
@@ -771,6 +791,28 @@ impl Reconstruction {
     /// Keys of the sectors that have a mesh, sorted.
     fn sector_keys(&self) -> Vec<(i32, i32, i32)> {
         self.inner.mesher.sector_keys().into_iter().map(|k| (k.0.x, k.0.y, k.0.z)).collect()
+    }
+
+    /// Save the map (voxels and configuration) atomically to a map file, the same format
+    /// `Engine.save` writes and `Engine.load` reads. Returns `{"sectors", "bytes"}`.
+    fn save<'py>(&self, py: Python<'py>, path: std::path::PathBuf) -> PyResult<Bound<'py, PyDict>> {
+        let inner = &self.inner;
+        let rep = py.detach(|| inner.save(&path)).map_err(persist_to_py)?;
+        let d = PyDict::new(py);
+        d.set_item("sectors", rep.sectors)?;
+        d.set_item("bytes", rep.bytes)?;
+        Ok(d)
+    }
+
+    /// Load a map file written by `Reconstruction.save` or `Engine.save`; map and fusion
+    /// settings come from the file. The whole file is verified before anything is built;
+    /// call `update_mesh()` to mesh it.
+    #[staticmethod]
+    #[pyo3(signature = (path, *, pose_check="warn"))]
+    fn load(py: Python<'_>, path: std::path::PathBuf, pose_check: &str) -> PyResult<Self> {
+        let pose_guard = PoseGuard::new(PoseCheckMode::parse(pose_check)?);
+        let inner = py.detach(|| occlude_core::Reconstruction::load(&path)).map_err(persist_to_py)?;
+        Ok(Reconstruction { inner, u16_buf: Vec::new(), f32_buf: Vec::new(), points_buf: Vec::new(), pose_guard })
     }
 
     /// Write the merged mesh; format from the extension (`.ply`, `.obj`, `.glb`).

@@ -229,3 +229,35 @@ def test_to_open3d_says_how_to_install_when_missing():
     else:
         m = r.to_open3d()
         assert len(m.triangles) == r.triangle_count
+
+
+# --- map files shared by Reconstruction and Engine -------------------------------------
+
+
+def test_reconstruction_saves_and_loads_the_engines_map_format(tmp_path):
+    depth, pose = wall_frame()
+    r = occlude.Reconstruction(voxel_size=0.02, sector_bricks=4)
+    r.integrate_depth(depth, K, pose)
+    r.update_mesh()
+    rep = r.save(tmp_path / "r.occl")
+    assert rep["sectors"] == r.memory()["sectors"] and rep["bytes"] == (tmp_path / "r.occl").stat().st_size
+    back = occlude.Reconstruction.load(tmp_path / "r.occl")
+    assert back.content_digest() == r.content_digest()
+    assert back.config() == r.config() and back.frames == 1
+    back.update_mesh()
+    assert back.triangle_count == r.triangle_count
+    # The engine reads it, and a Reconstruction reads what the engine saved.
+    with occlude.Engine.load(tmp_path / "r.occl") as e:
+        assert e.voxel_size == pytest.approx(0.02)
+        e.save(tmp_path / "e.occl")
+    again = occlude.Reconstruction.load(tmp_path / "e.occl")
+    assert again.content_digest() == r.content_digest()
+
+    bytes_ = bytearray((tmp_path / "r.occl").read_bytes())
+    bytes_[len(bytes_) // 2] ^= 0x20
+    (tmp_path / "bad.occl").write_bytes(bytes(bytes_))
+    with pytest.raises(occlude.FormatError, match="checksum|corrupt"):
+        occlude.Reconstruction.load(tmp_path / "bad.occl")
+    with pytest.raises(occlude.IoError) as e:
+        occlude.Reconstruction.load(tmp_path / "missing.occl")
+    assert e.value.path.endswith("missing.occl")

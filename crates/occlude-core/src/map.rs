@@ -145,6 +145,31 @@ impl TsdfMap {
         self.sectors.entry(sk).or_default().bricks.push(s);
         (s, true)
     }
+    /// One sector's voxels (bricks sorted by key), or `None` when it holds no brick: what
+    /// residency tiers and map files store.
+    pub fn sector_voxels(&self, key: SectorKey) -> Option<crate::persist::SectorVoxels> {
+        let sec = self.sectors.get(&key).filter(|s| !s.bricks.is_empty())?;
+        let mut slots: Vec<(BrickKey, u32)> = sec.bricks.iter().map(|&s| (self.pool.keys[s as usize], s)).collect();
+        slots.sort_unstable();
+        let mut voxels = Vec::with_capacity(slots.len() * crate::keys::BRICK_VOXELS);
+        for &(_, s) in &slots {
+            voxels.extend_from_slice(self.pool.brick(s));
+        }
+        Some(crate::persist::SectorVoxels { key, bricks: slots.into_iter().map(|(k, _)| k).collect(), voxels })
+    }
+    /// Write a sector's voxels (allocating its bricks; bricks already there are
+    /// overwritten) and mark it and its neighbours changed. The shape is checked first, so
+    /// a malformed sector leaves the map untouched.
+    pub fn write_sector_voxels(&mut self, data: &crate::persist::SectorVoxels) -> crate::persist::Result<()> {
+        data.check(self.config.sector_bricks)?;
+        for (i, &bk) in data.bricks.iter().enumerate() {
+            let (slot, _) = self.allocate(bk);
+            let n = crate::keys::BRICK_VOXELS;
+            self.pool.brick_mut(slot).copy_from_slice(&data.voxels[i * n..(i + 1) * n]);
+            self.mark_changed(bk);
+        }
+        Ok(())
+    }
     /// Remove a brick and free its slot; its sector and neighbours are marked dirty.
     pub fn remove(&mut self, key: BrickKey) -> bool {
         let Some(s) = self.index.remove(&key) else { return false };

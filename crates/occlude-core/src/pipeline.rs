@@ -6,6 +6,7 @@ use crate::error::Result;
 use crate::fusion::{IntegrateStats, Integrator};
 use crate::map::{MapMemory, TsdfMap};
 use crate::mesh::{Mesh, MeshUpdate, Mesher};
+use crate::persist;
 use crate::stats::StageTimes;
 use crate::types::PointCloud;
 
@@ -20,6 +21,15 @@ pub struct MemoryReport {
     pub mesh_bytes: usize,
     /// Hash map, sector index and lists.
     pub overhead_bytes: usize,
+}
+
+/// Summary of a save.
+#[derive(Copy, Clone, Debug, PartialEq, Eq, serde::Serialize)]
+pub struct SaveReport {
+    /// Sectors written.
+    pub sectors: u64,
+    /// File size, bytes.
+    pub bytes: u64,
 }
 
 /// Map, fusion and meshing together.
@@ -81,9 +91,118 @@ impl Reconstruction {
     pub fn mesh(&self) -> Mesh {
         self.mesher.merged().welded()
     }
+    /// Save the map (voxels, map and fusion config, frame count) atomically in the map
+    /// file format the engine also reads and writes (see [`crate::persist`]). Meshes are
+    /// not stored: they are rebuilt from the voxels on load.
+    pub fn save(&self, path: &std::path::Path) -> persist::Result<SaveReport> {
+        let mut keys = self.map.sector_keys();
+        keys.sort_unstable_by_key(|k| k.0.to_array());
+        let blobs: Vec<(u64, Vec<u8>)> = keys
+            .iter()
+            .filter_map(|&k| {
+                let data = self.map.sector_voxels(k)?;
+                Some((self.map.sector(k).map_or(0, |s| s.version), persist::codec::encode(&data)))
+            })
+            .collect();
+        let header = persist::MapFileHeader {
+            map: *self.map.config(),
+            fusion: *self.integrator.config(),
+            sectors: blobs.len() as u64,
+            frames_fused: self.frames as u64,
+            writer: format!("occlude-core {}", env!("CARGO_PKG_VERSION")),
+        };
+        let bytes = persist::write_map_file(path, &header, blobs.iter().map(|(r, b)| (*r, b.as_slice())))?;
+        Ok(SaveReport { sectors: blobs.len() as u64, bytes })
+    }
+
+    /// Load a map file written by [`Reconstruction::save`] or the engine's `save`: the
+    /// map and fusion config come from the file, every sector is verified (CRC of the
+    /// file and of each sector) before the reconstruction is returned, and the meshes are
+    /// rebuilt (call [`Reconstruction::update_mesh`] — every sector is dirty).
+    pub fn load(path: &std::path::Path) -> persist::Result<Reconstruction> {
+        let mut reader = persist::MapReader::open(path)?;
+        let header = reader.header().clone();
+        let mut recon = Reconstruction::new(header.map, header.fusion)?;
+        // Decode errors are reported only when the file's checksum holds (otherwise the
+        // damage is the better explanation).
+        let mut first_err = None;
+        while let Some((_, blob)) = reader.next_record()? {
+            if first_err.is_some() {
+                continue;
+            }
+            let r = persist::codec::decode(&blob).and_then(|d| {
+                if recon.map.sector(d.key).is_some_and(|s| !s.bricks.is_empty()) {
+                    return Err(reader.fail(format!("sector {:?} appears twice", d.key.0.to_array())));
+                }
+                recon.map.write_sector_voxels(&d)
+            });
+            if let Err(e) = r {
+                first_err = Some(e);
+            }
+        }
+        reader.finish()?;
+        if let Some(e) = first_err {
+            return Err(e);
+        }
+        recon.frames = header.frames_fused as usize;
+        Ok(recon)
+    }
+
     /// Memory by kind.
     pub fn memory(&self) -> MemoryReport {
         let MapMemory { voxels_bytes, live_voxels_bytes, overhead_bytes } = self.map.memory();
         MemoryReport { voxels_bytes, live_voxels_bytes, mesh_bytes: self.mesher.bytes(), overhead_bytes }
+    }
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::persist::PersistError;
+    use crate::types::{DepthData, DepthFrame, Intrinsics, Pose};
+    use glam::Vec3;
+
+    fn wall_frames() -> Vec<DepthFrame> {
+        let k = Intrinsics { width: 64, height: 48, fx: 50.0, fy: 50.0, cx: 31.5, cy: 23.5 };
+        (0..3)
+            .map(|i| DepthFrame {
+                intrinsics: k,
+                depth: DepthData::F32(vec![1.0 + 0.01 * i as f32; k.pixels()]),
+                world_from_camera: Pose::look_at(Vec3::new(0.02 * i as f32, 0.0, -1.0), Vec3::ZERO, Vec3::Y),
+                timestamp_s: i as f64,
+                camera_id: 0,
+            })
+            .collect()
+    }
+
+    #[test]
+    fn save_and_load_round_trip_and_reject_damage() {
+        let dir = std::env::temp_dir().join(format!("occlude-core-persist-{}", std::process::id()));
+        std::fs::create_dir_all(&dir).unwrap();
+        let path = dir.join("wall.occl");
+        let mut r = Reconstruction::new(MapConfig::with_voxel_size(0.02), FusionConfig::default()).unwrap();
+        for f in wall_frames() {
+            r.integrate(&f).unwrap();
+        }
+        r.update_mesh();
+        let rep = r.save(&path).unwrap();
+        assert_eq!(rep.bytes, std::fs::metadata(&path).unwrap().len());
+        let mut back = Reconstruction::load(&path).unwrap();
+        assert_eq!(back.map.content_digest(), r.map.content_digest());
+        assert_eq!(back.frames, 3);
+        assert_eq!(back.integrator.config(), r.integrator.config());
+        back.update_mesh();
+        assert_eq!(back.mesh(), r.mesh(), "meshes rebuilt from the voxels are the same");
+
+        // A flipped byte anywhere is a Format error, a missing file an Io error.
+        let mut bytes = std::fs::read(&path).unwrap();
+        let mid = bytes.len() / 2;
+        bytes[mid] ^= 0x40;
+        let bad = dir.join("bad.occl");
+        std::fs::write(&bad, &bytes).unwrap();
+        assert!(matches!(Reconstruction::load(&bad), Err(PersistError::Format { .. })));
+        assert!(matches!(Reconstruction::load(&dir.join("missing.occl")), Err(PersistError::Io { .. })));
+        std::fs::remove_dir_all(&dir).unwrap();
     }
 }

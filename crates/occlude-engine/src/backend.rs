@@ -13,28 +13,11 @@
 //! - `remove_sector` frees a sector's bricks and forgets its dirty state.
 
 use crate::error::{EngineError, Result};
-use occlude_core::keys::{BrickKey, SectorKey, BRICK_VOXELS};
+use occlude_core::keys::{BrickKey, SectorKey};
 use occlude_core::{Consumer, DepthFrame, IntegrateStats, Integrator, Mesh, PointCloud, TsdfMap};
 use rayon::prelude::*;
 
-/// The voxels of one sector, in a backend-neutral form: brick keys (sorted) and their
-/// 512 packed voxel words each, concatenated in the same order.
-#[derive(Clone, Debug, PartialEq, Eq)]
-pub struct SectorVoxels {
-    /// The sector.
-    pub key: SectorKey,
-    /// Brick keys, sorted.
-    pub bricks: Vec<BrickKey>,
-    /// `bricks.len() × 512` voxel words.
-    pub voxels: Vec<u32>,
-}
-
-impl SectorVoxels {
-    /// Raw byte size of the voxel words.
-    pub fn voxel_bytes(&self) -> usize {
-        self.voxels.len() * 4
-    }
-}
+pub use occlude_core::persist::SectorVoxels;
 
 /// Memory held by a backend, bytes.
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq, serde::Serialize)]
@@ -302,26 +285,11 @@ impl FusionBackend for CpuBackend {
             .collect())
     }
     fn read_sector(&self, key: SectorKey) -> Result<Option<SectorVoxels>> {
-        let Some(sec) = self.map.sector(key) else { return Ok(None) };
-        if sec.bricks.is_empty() {
-            return Ok(None);
-        }
-        let mut slots: Vec<(BrickKey, u32)> = sec.bricks.iter().map(|&s| (self.map.pool.keys[s as usize], s)).collect();
-        slots.sort_unstable();
-        let mut voxels = Vec::with_capacity(slots.len() * BRICK_VOXELS);
-        for &(_, s) in &slots {
-            voxels.extend_from_slice(self.map.pool.brick(s));
-        }
-        Ok(Some(SectorVoxels { key, bricks: slots.into_iter().map(|(k, _)| k).collect(), voxels }))
+        Ok(self.map.sector_voxels(key))
     }
     fn write_sector(&mut self, data: &SectorVoxels) -> Result<()> {
         check_sector_data(data, self.map.config().sector_bricks, "cpu", self.sector_bricks(data.key))?;
-        for (i, &bk) in data.bricks.iter().enumerate() {
-            let (slot, _) = self.map.allocate(bk);
-            self.map.pool.brick_mut(slot).copy_from_slice(&data.voxels[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS]);
-            self.map.mark_changed(bk);
-        }
-        Ok(())
+        Ok(self.map.write_sector_voxels(data)?)
     }
     fn remove_sector(&mut self, key: SectorKey) -> bool {
         let Some(sec) = self.map.sector(key) else { return false };
@@ -365,18 +333,7 @@ pub(crate) fn check_sector_data(
     backend: &'static str,
     resident: usize,
 ) -> Result<()> {
-    if data.voxels.len() != data.bricks.len() * BRICK_VOXELS {
-        return Err(EngineError::Format {
-            what: format!("sector {:?}", data.key.0.to_array()),
-            reason: format!("{} voxel words for {} bricks", data.voxels.len(), data.bricks.len()),
-        });
-    }
-    if let Some(b) = data.bricks.iter().find(|b| b.sector(sector_bricks) != data.key) {
-        return Err(EngineError::Format {
-            what: format!("sector {:?}", data.key.0.to_array()),
-            reason: format!("brick {:?} lies outside the sector", b.0.to_array()),
-        });
-    }
+    data.check(sector_bricks)?;
     if resident != 0 {
         return Err(EngineError::Backend {
             backend,

@@ -45,6 +45,17 @@ pub enum EngineError {
 /// Result alias for the engine crate.
 pub type Result<T, E = EngineError> = std::result::Result<T, E>;
 
+impl From<occlude_core::persist::PersistError> for EngineError {
+    fn from(e: occlude_core::persist::PersistError) -> Self {
+        use occlude_core::persist::PersistError as P;
+        match e {
+            P::Io { path, source } => EngineError::Io { path, source },
+            P::Format { what, reason } => EngineError::Format { what, reason },
+            P::Core(c) => EngineError::Core(c),
+        }
+    }
+}
+
 impl EngineError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
         EngineError::Io { path: path.into(), source }

@@ -18,7 +18,8 @@
 //!   level borders, chosen by camera distance with hysteresis.
 
 pub mod backend;
-pub mod codec;
+/// The sector codec lives in the core (map files are written below the engine).
+pub use occlude_core::persist::codec;
 pub mod config;
 pub mod engine;
 pub mod error;

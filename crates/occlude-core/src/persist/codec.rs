@@ -3,10 +3,9 @@
 //! second bytes, ...) before LZ4, which roughly doubles the ratio on TSDF data; a CRC-32
 //! of the raw keys and words proves a restored sector is bit-identical.
 
-use crate::backend::SectorVoxels;
-use crate::error::{EngineError, Result};
+use super::{PersistError, Result, SectorVoxels};
+use crate::keys::{BrickKey, SectorKey, BRICK_VOXELS};
 use glam::IVec3;
-use occlude_core::keys::{BrickKey, SectorKey, BRICK_VOXELS};
 
 const MAGIC: u32 = u32::from_le_bytes(*b"OCS1");
 const HEADER: usize = 4 + 12 + 4 + 4 + 4;
@@ -85,7 +84,7 @@ pub fn peek_key(blob: &[u8]) -> Option<SectorKey> {
 
 /// Decode and verify a blob.
 pub fn decode(blob: &[u8]) -> Result<SectorVoxels> {
-    let fail = |reason: &str| EngineError::Format { what: "sector blob".into(), reason: reason.into() };
+    let fail = |reason: &str| PersistError::Format { what: "sector blob".into(), reason: reason.into() };
     let key = peek_key(blob).ok_or_else(|| fail("bad magic or truncated header"))?;
     let nb = rd_u32(blob, 16) as usize;
     let crc = rd_u32(blob, 20);
@@ -108,7 +107,7 @@ pub fn decode(blob: &[u8]) -> Result<SectorVoxels> {
         Some(b) if u32::from_le_bytes([b[0], b[1], b[2], b[3]]) as usize == n * 4 => {}
         _ => return Err(fail("decompressed size mismatch")),
     }
-    let shuffled = lz4_flex::decompress_size_prepended(&blob[keys_end..]).map_err(|e| EngineError::Format {
+    let shuffled = lz4_flex::decompress_size_prepended(&blob[keys_end..]).map_err(|e| PersistError::Format {
         what: format!("sector {:?}", key.0.to_array()),
         reason: format!("lz4: {e}"),
     })?;
@@ -120,7 +119,7 @@ pub fn decode(blob: &[u8]) -> Result<SectorVoxels> {
         .collect();
     let data = SectorVoxels { key, bricks, voxels };
     if raw_crc(&data) != crc {
-        return Err(EngineError::Format {
+        return Err(PersistError::Format {
             what: format!("sector {:?}", key.0.to_array()),
             reason: "CRC-32 mismatch: content differs from what was stored".into(),
         });
