@@ -274,6 +274,8 @@ impl OccludeEngineConfig {
             slice_fusion: flag(self.slice_fusion, "slice_fusion")?,
             fusion_share: self.fusion_share,
             fail_over_to_cpu: flag(self.fail_over_to_cpu, "fail_over_to_cpu")?,
+            // Not in the C struct (yet): C callers get the Rust default.
+            gpu_mirror_every_ticks: EngineConfig::default().gpu_mirror_every_ticks,
         };
         let device = match self.backend {
             x if x == OccludeBackend::Cpu as u32 => None,

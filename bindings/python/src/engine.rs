@@ -184,6 +184,7 @@ struct Kw {
     slice_fusion: bool,
     fusion_share: f64,
     fail_over_to_cpu: bool,
+    gpu_mirror_every_ticks: u32,
     lod: bool,
     lod_distances: (f32, f32),
     lod_leave_factor: f32,
@@ -253,6 +254,7 @@ impl Kw {
             slice_fusion: self.slice_fusion,
             fusion_share: self.fusion_share,
             fail_over_to_cpu: self.fail_over_to_cpu,
+            gpu_mirror_every_ticks: self.gpu_mirror_every_ticks,
             // Fields added to the Rust config later take their Rust defaults until they get a
             // keyword (tests/test_engine.py lists every Rust field and fails on new ones).
             ..EngineConfig::default()
@@ -332,6 +334,7 @@ fn config_dict<'py>(
     d.set_item("slice_fusion", c.slice_fusion)?;
     d.set_item("fusion_share", c.fusion_share)?;
     d.set_item("fail_over_to_cpu", c.fail_over_to_cpu)?;
+    d.set_item("gpu_mirror_every_ticks", c.gpu_mirror_every_ticks)?;
     let lod = c.lod.unwrap_or_default();
     d.set_item("lod", c.lod.is_some())?;
     d.set_item("lod_distances", (lod.distances_m[0], lod.distances_m[1]))?;
@@ -504,7 +507,7 @@ impl PyEngine {
         active_range=8.0, range_hysteresis=1.0, near_range=3.0, ram_budget_mb=1024.0, gpu_budget_mb=1024.0,
         ram_cache_mb=64.0, store_path=None, max_residency_moves_per_tick=16, cost_ewma_alpha=0.25,
         initial_mesh_ms_per_brick=0.02, cost_model_learning=true, budget_margin=0.1, slice_fusion=true,
-        fusion_share=0.7, fail_over_to_cpu=true, lod=false,
+        fusion_share=0.7, fail_over_to_cpu=true, gpu_mirror_every_ticks=8, lod=false,
         lod_distances=(3.0, 6.0), lod_leave_factor=0.9, backend="cpu", adapter=None,
         forbid_cpu_adapter=false, pose_check="warn"))]
     #[allow(clippy::too_many_arguments)]
@@ -538,6 +541,7 @@ impl PyEngine {
         slice_fusion: bool,
         fusion_share: f64,
         fail_over_to_cpu: bool,
+        gpu_mirror_every_ticks: u32,
         lod: bool,
         lod_distances: (f32, f32),
         lod_leave_factor: f32,
@@ -575,6 +579,7 @@ impl PyEngine {
             slice_fusion,
             fusion_share,
             fail_over_to_cpu,
+            gpu_mirror_every_ticks,
             lod,
             lod_distances,
             lod_leave_factor,
@@ -599,7 +604,7 @@ impl PyEngine {
         active_range=8.0, range_hysteresis=1.0, near_range=3.0, ram_budget_mb=1024.0, gpu_budget_mb=1024.0,
         ram_cache_mb=64.0, store_path=None, max_residency_moves_per_tick=16, cost_ewma_alpha=0.25,
         initial_mesh_ms_per_brick=0.02, cost_model_learning=true, budget_margin=0.1, slice_fusion=true,
-        fusion_share=0.7, fail_over_to_cpu=true, lod=false,
+        fusion_share=0.7, fail_over_to_cpu=true, gpu_mirror_every_ticks=8, lod=false,
         lod_distances=(3.0, 6.0), lod_leave_factor=0.9, backend="cpu", adapter=None,
         forbid_cpu_adapter=false, pose_check="warn"))]
     #[allow(clippy::too_many_arguments)]
@@ -634,6 +639,7 @@ impl PyEngine {
         slice_fusion: bool,
         fusion_share: f64,
         fail_over_to_cpu: bool,
+        gpu_mirror_every_ticks: u32,
         lod: bool,
         lod_distances: (f32, f32),
         lod_leave_factor: f32,
@@ -671,6 +677,7 @@ impl PyEngine {
             slice_fusion,
             fusion_share,
             fail_over_to_cpu,
+            gpu_mirror_every_ticks,
             lod,
             lod_distances,
             lod_leave_factor,

@@ -96,7 +96,7 @@ RUST_FIELDS = {
     "max_residency_moves_per_tick": "max_residency_moves_per_tick", "cost_ewma_alpha": "cost_ewma_alpha",
     "initial_mesh_ms_per_brick": "initial_mesh_ms_per_brick", "cost_model_learning": "cost_model_learning",
     "budget_margin": "budget_margin", "slice_fusion": "slice_fusion", "fusion_share": "fusion_share",
-    "fail_over_to_cpu": "fail_over_to_cpu",
+    "fail_over_to_cpu": "fail_over_to_cpu", "gpu_mirror_every_ticks": "gpu_mirror_every_ticks",
 }
 
 

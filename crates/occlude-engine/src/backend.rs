@@ -128,6 +128,17 @@ pub trait FusionBackend: Send + std::fmt::Debug {
     fn mesh_sectors(&mut self, jobs: &[MeshJob]) -> Result<Vec<MeshedSector>>;
     /// Copy out a sector's voxels (`None` when it holds no bricks).
     fn read_sector(&self, key: SectorKey) -> Result<Option<SectorVoxels>>;
+    /// Copy out several sectors' voxels (one device round trip on a GPU backend);
+    /// output order follows the input. The default reads them one by one.
+    fn read_sectors(&self, keys: &[SectorKey]) -> Result<Vec<Option<SectorVoxels>>> {
+        keys.iter().map(|&k| self.read_sector(k)).collect()
+    }
+    /// Whether the voxels live only in device memory that a device loss takes away
+    /// (then the engine keeps a host mirror, see `EngineConfig::gpu_mirror_every_ticks`).
+    /// Default false (host memory).
+    fn device_resident(&self) -> bool {
+        false
+    }
     /// Allocate and fill a sector's bricks (the sector must hold none).
     fn write_sector(&mut self, data: &SectorVoxels) -> Result<()>;
     /// Free a sector's bricks; returns whether it held any.

@@ -91,6 +91,22 @@ pub struct EngineConfig {
     /// the engine on the faulted backend, reporting each failure.
     #[serde(default = "default_true")]
     pub fail_over_to_cpu: bool,
+    /// Host mirror of a GPU backend's sectors, for device loss: every this many ticks
+    /// (at the end of a tick with no frame half-fused) the sectors whose version changed
+    /// since the last mirror point are read back in one batch and kept compressed (the
+    /// RAM-tier codec) in host RAM; on a device loss fail-over restores each sector the
+    /// device cannot hand back from there. What is lost is then bounded by the frames
+    /// fused since the last mirror point (`TickReport::frames_lost`), at most this many
+    /// ticks' worth. Cost: one readback of the changed sectors per mirror point plus
+    /// their compression, and RAM for a compressed copy of every GPU-resident sector
+    /// (`EngineMemory::mirror_bytes`, counted in `ram_budget_bytes`). Default 8; 0 = off
+    /// (sectors only on a lost device are lost). Ignored on the CPU backend.
+    #[serde(default = "default_mirror_every_ticks")]
+    pub gpu_mirror_every_ticks: u32,
+}
+
+fn default_mirror_every_ticks() -> u32 {
+    8
 }
 
 fn default_true() -> bool {
@@ -122,6 +138,7 @@ impl Default for EngineConfig {
             slice_fusion: true,
             fusion_share: 0.7,
             fail_over_to_cpu: true,
+            gpu_mirror_every_ticks: default_mirror_every_ticks(),
         }
     }
 }

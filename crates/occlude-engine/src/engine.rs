@@ -94,8 +94,11 @@ pub struct EngineMemory {
     pub store_pending_bytes: usize,
     /// Queued input frames.
     pub queue_bytes: usize,
+    /// Host mirror of GPU-resident sectors (compressed; see
+    /// `EngineConfig::gpu_mirror_every_ticks`).
+    pub mirror_bytes: usize,
     /// What the RAM budget is enforced on: live voxels + map bookkeeping + meshes +
-    /// RAM tier + pending store writes + queue. (Free pool slots are reused before the
+    /// RAM tier + host mirror + pending store writes + queue. (Free pool slots are reused before the
     /// pool grows, so the pool's touched size tracks the peak of this figure.)
     pub accounted_ram_bytes: usize,
     /// Sectors resident in the backend.
@@ -137,6 +140,8 @@ pub struct TickReport {
     pub mesh_ms: f64,
     /// Eviction, spilling and restore, ms.
     pub residency_ms: f64,
+    /// Host mirror point (readback and compression of changed GPU sectors), ms.
+    pub mirror_ms: f64,
     /// Frames fused.
     pub frames_fused: usize,
     /// Frames dropped by back-pressure since the previous tick.
@@ -151,8 +156,18 @@ pub struct TickReport {
     pub frame_in_progress: bool,
     /// The backend faulted in this tick and the engine moved to the CPU backend.
     pub failed_over: bool,
-    /// Sectors lost in that move (they lived only on a lost device).
+    /// Sectors lost in that move (they lived only on a lost device and were created
+    /// after the last mirror point, or the mirror is off).
     pub sectors_lost: usize,
+    /// Sectors the device could not hand back that were restored from the host mirror
+    /// (their state at the last mirror point).
+    pub sectors_recovered: usize,
+    /// Upper bound on the frames whose effect the move lost: the frames fused since the
+    /// last mirror point (since the start with the mirror off) when some sector came
+    /// back from the mirror changed since, or was lost; 0 when nothing was.
+    pub frames_lost: usize,
+    /// Sectors copied to the host mirror at this tick's mirror point.
+    pub mirrored: usize,
     /// Sectors re-meshed.
     pub sectors_meshed: usize,
     /// Bricks in those sectors.
@@ -215,6 +230,10 @@ pub struct EngineTotals {
     pub fail_overs: u64,
     /// Sectors lost in those moves.
     pub sectors_lost: u64,
+    /// Sectors restored from the host mirror in those moves.
+    pub sectors_recovered: u64,
+    /// Bound on the frames lost in those moves (see `TickReport::frames_lost`).
+    pub frames_lost: u64,
 }
 
 /// A sector mesh to draw.
@@ -243,6 +262,14 @@ const MIN_FUSE_SLICE_BRICKS: usize = 32;
 fn envelope(current: f64, observed: f64, alpha: f64) -> f64 {
     let a = if observed > current { (2.0 * alpha).min(1.0) } else { 0.5 * alpha };
     current + a * (observed - current)
+}
+
+/// A sector's copy in the host mirror: the backend's version when copied, and the
+/// compressed voxels (the RAM tier's codec).
+#[derive(Clone, Debug)]
+struct MirrorEntry {
+    version: u64,
+    blob: Arc<Vec<u8>>,
 }
 
 /// A depth frame fused over several ticks.
@@ -293,6 +320,14 @@ pub struct Engine {
     fallback_reason: Option<String>,
     /// Errors from places without a report at hand (eviction readback), for the next report.
     deferred_errors: Vec<String>,
+    /// Host mirror of device-resident sectors (GPU backends with the mirror on).
+    mirror: FxHashMap<SectorKey, MirrorEntry>,
+    /// Bytes of the mirror's blobs.
+    mirror_bytes: usize,
+    /// `totals.frames_fused` at the last mirror point.
+    frames_at_mirror: u64,
+    /// Tick of the last mirror point.
+    mirror_tick: u64,
 }
 
 impl Engine {
@@ -340,6 +375,10 @@ impl Engine {
             lod_level: FxHashMap::default(),
             fallback_reason: None,
             deferred_errors: Vec::new(),
+            mirror: FxHashMap::default(),
+            mirror_bytes: 0,
+            frames_at_mirror: 0,
+            mirror_tick: 0,
         })
     }
 
@@ -612,11 +651,25 @@ impl Engine {
         };
         cpu.reserve_voxel_bytes(self.config.ram_budget_bytes);
         let mut lost = Vec::new();
+        let (mut recovered, mut stale) = (0usize, false);
         for key in self.backend.sector_keys() {
             let moved = match self.backend.read_sector(key) {
                 Ok(Some(d)) => cpu.write_sector(&d),
                 Ok(None) => Ok(()),
                 Err(e) => Err(e),
+            };
+            let moved = match moved {
+                Err(_) if self.mirror.contains_key(&key) => {
+                    // The device cannot hand it back: take its state at the mirror point.
+                    let m = &self.mirror[&key];
+                    let res = codec::decode(&m.blob).and_then(|d| cpu.write_sector(&d));
+                    if res.is_ok() {
+                        recovered += 1;
+                        stale |= m.version != self.backend.sector_version(key);
+                    }
+                    res
+                }
+                other => other,
             };
             match moved {
                 Ok(()) => {
@@ -625,22 +678,106 @@ impl Engine {
                 Err(_) => lost.push(key),
             }
         }
+        let frames_lost = if stale || !lost.is_empty() {
+            (self.totals.frames_fused - self.frames_at_mirror.min(self.totals.frames_fused)) as usize
+        } else {
+            0
+        };
+        self.mirror.clear();
+        self.mirror_bytes = 0;
         for &key in &lost {
             self.withdraw_sector(key, false);
         }
         let from = self.backend.name();
         self.backend = Box::new(cpu);
         self.fusing = None;
-        let msg =
-            format!("{from} backend faulted ({reason}); continuing on the CPU backend, {} sector(s) lost", lost.len());
+        let msg = format!(
+            "{from} backend faulted ({reason}); continuing on the CPU backend, {} sector(s) lost, {recovered} restored \
+             from the host mirror, at most {frames_lost} frame(s) lost",
+            lost.len()
+        );
         eprintln!("occlude-engine: {msg}");
         r.errors.push(msg.clone());
         self.fallback_reason = Some(msg);
         r.failed_over = true;
         r.sectors_lost += lost.len();
+        r.sectors_recovered += recovered;
+        r.frames_lost += frames_lost;
         self.totals.fail_overs += 1;
         self.totals.sectors_lost += lost.len() as u64;
+        self.totals.sectors_recovered += recovered as u64;
+        self.totals.frames_lost += frames_lost as u64;
         lost.len()
+    }
+
+    /// Frames fused since the last host-mirror point: what a device loss now could cost
+    /// at most. `None` when no mirror is kept (mirror off, or a backend whose voxels
+    /// live in host memory).
+    pub fn frames_since_mirror(&self) -> Option<u64> {
+        (self.config.gpu_mirror_every_ticks > 0 && self.backend.device_resident())
+            .then(|| self.totals.frames_fused - self.frames_at_mirror.min(self.totals.frames_fused))
+    }
+
+    /// Mirror point (end of every `gpu_mirror_every_ticks`-th tick, postponed while a
+    /// frame is half-fused so the mirror never holds part of one).
+    fn mirror_point(&mut self, r: &mut TickReport) {
+        let n = self.config.gpu_mirror_every_ticks as u64;
+        if n == 0 || !self.backend.device_resident() {
+            return;
+        }
+        if self.tick - self.mirror_tick.min(self.tick) < n || self.fusing.is_some() {
+            return;
+        }
+        // Drop the copies of sectors that left the backend, then copy the changed ones.
+        let keys = self.backend.sector_keys();
+        let live: FxHashSet<SectorKey> = keys.iter().copied().collect();
+        let mut freed = 0;
+        self.mirror.retain(|k, m| {
+            let keep = live.contains(k);
+            if !keep {
+                freed += m.blob.len();
+            }
+            keep
+        });
+        self.mirror_bytes -= freed;
+        let changed: Vec<(SectorKey, u64)> = keys
+            .into_iter()
+            .map(|k| (k, self.backend.sector_version(k)))
+            .filter(|(k, v)| self.mirror.get(k).is_none_or(|m| m.version != *v))
+            .collect();
+        let ks: Vec<SectorKey> = changed.iter().map(|c| c.0).collect();
+        let data = match self.backend.read_sectors(&ks) {
+            Ok(d) => d,
+            Err(e) => {
+                // The mirror point does not advance: the previous one still bounds the loss.
+                r.errors.push(format!("host mirror: {e}"));
+                if self.config.fail_over_to_cpu && self.backend.is_device_fault(&e) {
+                    self.fail_over(&e.to_string(), r);
+                }
+                return;
+            }
+        };
+        let blobs: Vec<Option<Vec<u8>>> = data.par_iter().map(|d| d.as_ref().map(codec::encode)).collect();
+        for ((k, version), blob) in changed.into_iter().zip(blobs) {
+            let old = match blob {
+                Some(b) => {
+                    self.mirror_bytes += b.len();
+                    self.mirror.insert(k, MirrorEntry { version, blob: Arc::new(b) })
+                }
+                None => self.mirror.remove(&k),
+            };
+            self.mirror_bytes -= old.map_or(0, |m| m.blob.len());
+        }
+        r.mirrored += ks.len();
+        self.mirror_tick = self.tick;
+        self.frames_at_mirror = self.totals.frames_fused;
+    }
+
+    /// Forget a sector's mirror copy (it left the backend).
+    fn unmirror(&mut self, key: SectorKey) {
+        if let Some(m) = self.mirror.remove(&key) {
+            self.mirror_bytes -= m.blob.len();
+        }
     }
 
     /// Testing hook: make the backend simulate a device fault (see
@@ -840,6 +977,11 @@ impl Engine {
         self.enforce_ram_budget(&mut r);
         r.residency_ms += elapsed(&tres);
 
+        // 5. Host mirror of a GPU backend's sectors (bounds what a device loss loses).
+        let tmi = Instant::now();
+        self.mirror_point(&mut r);
+        r.mirror_ms = elapsed(&tmi);
+
         r.sectors_deferred = self.pending.len();
         r.mesh_ms_per_brick = self.cost.ms_per_brick();
         r.memory = self.memory();
@@ -957,6 +1099,12 @@ impl Engine {
             self.cold.insert(key, cold);
             return Err(e);
         }
+        if self.config.gpu_mirror_every_ticks > 0 && self.backend.device_resident() {
+            // The blob is the sector's exact content now: it is its mirror copy too.
+            self.unmirror(key);
+            self.mirror_bytes += blob.len();
+            self.mirror.insert(key, MirrorEntry { version: self.backend.sector_version(key), blob: blob.clone() });
+        }
         if matches!(cold.tier, ColdTier::Disk { .. }) {
             if let Some(s) = &self.store {
                 s.remove(key)?;
@@ -1008,6 +1156,7 @@ impl Engine {
         let blob = codec::encode(&data);
         let crc = codec::stored_crc(&blob).unwrap_or_default();
         self.backend.remove_sector(key);
+        self.unmirror(key);
         let st = self.withdraw_sector(key, true);
         let revision = st.revision + st.mesh.is_some() as u64;
         self.cold_ram_bytes += blob.len();
@@ -1091,6 +1240,7 @@ impl Engine {
             disk_bytes,
             store_pending_bytes: pending,
             queue_bytes: self.queue_bytes,
+            mirror_bytes: self.mirror_bytes,
             accounted_ram_bytes: self.accounted_ram(),
             resident_sectors: self.backend.sector_keys().len(),
             ram_tier_sectors: self.cold.len() - disk,
@@ -1102,7 +1252,13 @@ impl Engine {
     fn accounted_ram(&self) -> usize {
         let b = self.backend.memory();
         let pending = self.store.as_ref().map_or(0, |s| s.pending_bytes());
-        b.live_voxel_bytes + b.overhead_bytes + self.mesh_bytes + self.cold_ram_bytes + pending + self.queue_bytes
+        b.live_voxel_bytes
+            + b.overhead_bytes
+            + self.mesh_bytes
+            + self.cold_ram_bytes
+            + self.mirror_bytes
+            + pending
+            + self.queue_bytes
     }
 
     /// Evict sectors, farthest from every camera first, while accounted RAM exceeds the

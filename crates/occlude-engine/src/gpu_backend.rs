@@ -199,6 +199,33 @@ impl FusionBackend for GpuBackend {
         debug_assert_eq!(voxels.len(), bricks.len() * BRICK_VOXELS);
         Ok(Some(SectorVoxels { key, bricks, voxels }))
     }
+    fn read_sectors(&self, keys: &[SectorKey]) -> Result<Vec<Option<SectorVoxels>>> {
+        // One batched copy and map for all of them (the host mirror reads many at once).
+        let per: Vec<Vec<BrickKey>> = keys.iter().map(|&k| self.sector_brick_keys(k)).collect();
+        let all: Vec<BrickKey> = per.iter().flatten().copied().collect();
+        if all.is_empty() {
+            return Ok(vec![None; keys.len()]);
+        }
+        self.check_fault(false)?;
+        let voxels = self.recon.read_bricks(&all).map_err(gpu_err)?;
+        let mut at = 0;
+        Ok(keys
+            .iter()
+            .zip(per)
+            .map(|(&key, bricks)| {
+                if bricks.is_empty() {
+                    return None;
+                }
+                let n = bricks.len() * BRICK_VOXELS;
+                let v = voxels[at..at + n].to_vec();
+                at += n;
+                Some(SectorVoxels { key, bricks, voxels: v })
+            })
+            .collect())
+    }
+    fn device_resident(&self) -> bool {
+        true
+    }
     fn write_sector(&mut self, data: &SectorVoxels) -> Result<()> {
         check_sector_data(data, self.recon.map.config().sector_bricks, "gpu", self.sector_bricks(data.key))?;
         self.check_fault(true)?;

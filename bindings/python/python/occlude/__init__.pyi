@@ -200,6 +200,7 @@ class EngineConfig(TypedDict):
     slice_fusion: bool
     fusion_share: float
     fail_over_to_cpu: bool
+    gpu_mirror_every_ticks: int  # host mirror of GPU sectors every N ticks (0 = off)
     lod: bool
     lod_distances: Tuple[float, float]
     lod_leave_factor: float
@@ -217,6 +218,7 @@ class EngineMemory(TypedDict):
     disk_bytes: int
     store_pending_bytes: int
     queue_bytes: int
+    mirror_bytes: int  # host mirror of GPU-resident sectors (compressed)
     accounted_ram_bytes: int  # what ram_budget_mb is enforced on
     resident_sectors: int
     ram_tier_sectors: int
@@ -236,6 +238,7 @@ class TickReport(TypedDict):
     fuse_ms: float
     mesh_ms: float
     residency_ms: float
+    mirror_ms: float  # host mirror point (readback + compression of changed GPU sectors)
     frames_fused: int  # frames completed (a time-sliced frame counts when its last slice is fused)
     frames_dropped: int  # by back-pressure since the previous tick (coalesced frames included)
     frames_queued: int
@@ -243,7 +246,10 @@ class TickReport(TypedDict):
     bricks_fused: int  # bricks integrated in slices of a time-sliced frame
     frame_in_progress: bool  # a frame is partly fused and continues next tick
     failed_over: bool  # the backend faulted and the engine moved to the CPU backend
-    sectors_lost: int  # sectors lost in that move (only copy was on a lost device)
+    sectors_lost: int  # sectors lost in that move (only copy was on a lost device, not mirrored)
+    sectors_recovered: int  # sectors restored from the host mirror in that move
+    frames_lost: int  # bound on the frames the move lost (fused since the last mirror point)
+    mirrored: int  # sectors copied to the host mirror this tick
     sectors_meshed: int
     bricks_meshed: int
     triangles_meshed: int
@@ -273,6 +279,8 @@ class EngineTotals(TypedDict):
     sectors_meshed: int
     fail_overs: int
     sectors_lost: int
+    sectors_recovered: int
+    frames_lost: int
 
 class SaveReport(TypedDict):
     sectors: int
@@ -327,6 +335,7 @@ class Engine:
         slice_fusion: bool = True,
         fusion_share: float = 0.7,
         fail_over_to_cpu: bool = True,
+        gpu_mirror_every_ticks: int = 8,
         lod: bool = False,
         lod_distances: Tuple[float, float] = (3.0, 6.0),
         lod_leave_factor: float = 0.9,
@@ -367,6 +376,7 @@ class Engine:
         slice_fusion: bool = True,
         fusion_share: float = 0.7,
         fail_over_to_cpu: bool = True,
+        gpu_mirror_every_ticks: int = 8,
         lod: bool = False,
         lod_distances: Tuple[float, float] = (3.0, 6.0),
         lod_leave_factor: float = 0.9,
