@@ -662,7 +662,7 @@ impl Engine {
                 Err(_) if self.mirror.contains_key(&key) => {
                     // The device cannot hand it back: take its state at the mirror point.
                     let m = &self.mirror[&key];
-                    let res = codec::decode(&m.blob).and_then(|d| cpu.write_sector(&d));
+                    let res = codec::decode(&m.blob).map_err(EngineError::from).and_then(|d| cpu.write_sector(&d));
                     if res.is_ok() {
                         recovered += 1;
                         stale |= m.version != self.backend.sector_version(key);
