@@ -243,7 +243,7 @@ fn reconstruction_saves_and_loads_map_files() {
         let mid = bytes.len() / 2;
         bytes[mid] ^= 0x10;
         std::fs::write(dir.join("bad.occl"), &bytes).unwrap();
-        let mut out = 1 as *mut OccludeReconstruction;
+        let mut out = std::ptr::dangling_mut::<OccludeReconstruction>();
         assert_eq!(occlude_load(bad.as_ptr(), &mut out), OccludeStatus::Format);
         assert!(out.is_null());
         assert!(last_error().contains("bad.occl"), "{}", last_error());

@@ -772,7 +772,7 @@ fn write_report(suite: &Suite, dir: &Path) -> Result<()> {
             continue;
         }
         let file = format!("{}.svg", r.scenario);
-        let labelled: Vec<(String, String, &Vec<(f64, f64)>)> = r
+        let labelled: Vec<Labelled> = r
             .series
             .iter()
             .map(|(k, v)| {
@@ -814,6 +814,9 @@ fn write_report(suite: &Suite, dir: &Path) -> Result<()> {
     std::fs::write(dir.join("suite.json"), serde_json::to_string_pretty(suite)?)?;
     Ok(())
 }
+
+/// A series with its human label and unit.
+type Labelled<'a> = (String, String, &'a Vec<(f64, f64)>);
 
 fn x_label(scenario: &str) -> &'static str {
     match scenario {

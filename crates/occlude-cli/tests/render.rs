@@ -1,4 +1,5 @@
 //! `occlude render` as a user runs it: the built-in room (small) and a 7-Scenes folder.
+#![allow(clippy::unwrap_used)]
 
 use std::path::{Path, PathBuf};
 use std::process::Command;

@@ -92,6 +92,10 @@ fn mb(b: u64) -> f64 {
     b as f64 / (1 << 20) as f64
 }
 
+/// One soak sample: time (s), accounted bytes, RSS, peak RSS, then resident / RAM-tier /
+/// disk-tier sector counts.
+type Sample = (f64, usize, u64, u64, usize, usize, usize);
+
 fn main() {
     let a = parse();
     let building = BuildingScene::office();
@@ -122,7 +126,7 @@ fn main() {
         building.floor_area_m2(),
         a.voxel * 1e3,
         a.ram_mb,
-        (a.ram_mb << 20) / 8 >> 20,
+        ((a.ram_mb << 20) / 8) >> 20,
         a.budget_ms,
         camera.intrinsics.width,
         camera.intrinsics.height,
@@ -134,7 +138,7 @@ fn main() {
     let mut n = 0usize;
     let (mut max_accounted, mut over_ticks, mut errors) = (0usize, 0usize, 0usize);
     // Samples: (seconds, accounted bytes, RSS, peak RSS, resident, RAM tier, disk).
-    let mut samples: Vec<(f64, usize, u64, u64, usize, usize, usize)> = Vec::new();
+    let mut samples: Vec<Sample> = Vec::new();
     let mut next_sample = 0.0;
     while t0.elapsed().as_secs_f64() < seconds {
         engine.submit(frame(n)).unwrap();
@@ -160,7 +164,7 @@ fn main() {
                 m.ram_tier_sectors,
                 m.disk_tier_sectors,
             );
-            if samples.len() % 5 == 0 {
+            if samples.len().is_multiple_of(5) {
                 println!(
                     "  {:6.0} s  frame {:6}  accounted {:6.1} MiB  RSS {:6.1} MiB (peak {:6.1})  sectors: resident {} / RAM tier {} / disk {}",
                     s.0,
@@ -187,7 +191,7 @@ fn main() {
     let peak_rss = peak_rss_bytes().unwrap_or(0);
     // Growth: the RSS and accounted bytes of the last quarter against the second quarter
     // (after warm-up, when the building's first rooms have been seen).
-    let q = |lo: f64, hi: f64, f: &dyn Fn(&(f64, usize, u64, u64, usize, usize, usize)) -> u64| {
+    let q = |lo: f64, hi: f64, f: &dyn Fn(&Sample) -> u64| {
         samples.iter().filter(|s| s.0 >= lo * soak_s && s.0 < hi * soak_s).map(f).max().unwrap_or(0)
     };
     let rss_q2 = q(0.25, 0.5, &|s| s.2);

@@ -342,7 +342,7 @@ fn reconstruction_and_engine_read_each_others_map_files() {
     let from_engine = dir.path().join("engine.occl");
     e.save(&from_engine).unwrap();
     let mut r = occlude_core::Reconstruction::load(&from_engine).unwrap();
-    assert_eq!(r.frames as u64, e.totals().frames_fused as u64);
+    assert_eq!(r.frames as u64, e.totals().frames_fused);
     assert_eq!(sorted(r.map.sector_keys()), sorted(e.all_sectors()));
     for k in e.all_sectors() {
         assert_eq!(r.map.sector_voxels(k), e.sector_voxels(k).unwrap(), "sector {k:?}");

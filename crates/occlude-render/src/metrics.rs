@@ -93,6 +93,8 @@ pub fn truth_depth(scene: &dyn Scene, cam: &Camera, max_range_m: f32) -> Vec<f32
     out
 }
 
+// `x` indexes the row and, through `i`, the neighbourhood: the loop reads clearer indexed.
+#[allow(clippy::needless_range_loop)]
 fn edge_map(present: &[bool], vis: &[bool], w: usize, h: usize) -> Vec<bool> {
     let mut e = vec![false; w * h];
     e.par_chunks_mut(w).enumerate().for_each(|(y, row)| {
@@ -313,7 +315,7 @@ mod tests {
                 assert!((d[y * w + x] - a.min(b)).abs() < 1e-4, "{x},{y}: {} vs {}", d[y * w + x], a.min(b));
             }
         }
-        assert!(distance_transform(&vec![false; 12], 4, 3).iter().all(|x| x.is_infinite()));
+        assert!(distance_transform(&[false; 12], 4, 3).iter().all(|x| x.is_infinite()));
     }
 
     #[test]

@@ -59,8 +59,8 @@ pub fn rasterise(cam: &Camera, proj: &Projection, meshes: &[&Mesh]) -> VisBuffer
     let bands = h.div_ceil(BAND_ROWS);
     let mut bins: Vec<Vec<u32>> = vec![Vec::new(); bands];
     for (i, t) in tris.iter().enumerate() {
-        for b in (t.bbox[2] as usize / BAND_ROWS)..=(t.bbox[3] as usize / BAND_ROWS) {
-            bins[b].push(i as u32);
+        for bin in &mut bins[(t.bbox[2] as usize / BAND_ROWS)..=(t.bbox[3] as usize / BAND_ROWS)] {
+            bin.push(i as u32);
         }
     }
     let mut out = VisBuffer { z: vec![f32::INFINITY; w * h], id: vec![NO_TRIANGLE; w * h] };

@@ -298,6 +298,8 @@ fn both_backends(f: impl Fn(&mut RenderFn, &str)) {
 }
 
 #[test]
+// Pixel `i` indexes four buffers at once.
+#[allow(clippy::needless_range_loop)]
 fn hybrid_live_depth_hides_hologram_behind_unmeshed_object() {
     both_backends(|render: &mut RenderFn, tag: &str| {
         let (cam, _, _) = wall_setup();

@@ -1,6 +1,7 @@
 //! Moving objects leave no ghosts: each vacated spot clears within a bounded time, and
 //! the static scene is reconstructed as well as without the movers. Also shows the
 //! thesis's corner erosion under naive carving, and that change detection avoids it.
+#![allow(clippy::unwrap_used)]
 
 use occlude_core::{DynamicConfig, FusionConfig, MapConfig};
 use occlude_sim::dynamic::{DynamicRun, DynamicWorld};
