@@ -187,3 +187,53 @@ fn distances_inside_the_band_match_the_scene_sdf() {
     assert_eq!(q.distance(Vec3::new(40.0, 0.0, 0.0), 1.0).unwrap(), None);
     assert_eq!(q.distance(Vec3::splat(1e30), 1.0).unwrap(), None);
 }
+
+#[test]
+fn planes_of_the_room_floor_and_table_top() {
+    use occlude_core::query::{detect_planes, PlaneConfig, PlaneKind};
+    let scene = ShapeScene::room();
+    let cam = camera();
+    let mut recon = Reconstruction::new(MapConfig::with_voxel_size(VOXEL), FusionConfig::default()).unwrap();
+    // Look at the table and the floor around it from a few places.
+    for (i, eye) in [[-0.8, 1.5, -0.8], [2.2, 1.4, 1.8], [-0.6, 1.6, 2.0], [2.4, 1.5, -0.6], [0.8, 1.7, -1.2]]
+        .into_iter()
+        .enumerate()
+    {
+        let pose = occlude_core::Pose::look_at(Vec3::from(eye), Vec3::new(0.8, 0.5, 0.6), Vec3::Y);
+        recon.integrate(&cam.capture(&scene, pose, i as f64, 0, i as u64).0).unwrap();
+    }
+    recon.update_mesh();
+    let planes = detect_planes(&recon.mesh(), &PlaneConfig::default());
+    let up: Vec<_> = planes.iter().filter(|p| p.kind == PlaneKind::HorizontalUp).collect();
+    let angle = |n: Vec3| n.dot(Vec3::Y).clamp(-1.0, 1.0).acos().to_degrees();
+    for p in &up {
+        eprintln!(
+            "up plane at {:.4} m, {:.2} deg, {:.2} m², {} inliers, centroid {:?}",
+            p.offset_m,
+            angle(p.normal),
+            p.area_m2,
+            p.inliers,
+            p.centroid
+        );
+    }
+    let floor = up.iter().find(|p| p.offset_m.abs() < 0.05).expect("floor found");
+    assert!(floor.offset_m.abs() <= 0.01 && floor.centroid.y.abs() <= 0.01, "floor {floor:?}");
+    assert!(angle(floor.normal) <= 2.0, "floor normal {}", floor.normal);
+    assert!(floor.area_m2 > 1.0, "floor area {}", floor.area_m2);
+    let table = up.iter().find(|p| (p.offset_m - 0.76).abs() < 0.05).expect("table top found");
+    assert!((table.offset_m - 0.76).abs() <= 0.01 && (table.centroid.y - 0.76).abs() <= 0.01, "table {table:?}");
+    assert!(angle(table.normal) <= 2.0, "table normal {}", table.normal);
+    // The table's extent lies on the top (x 0.2..1.4, z 0.2..1.0, with a 5 cm margin)
+    // and covers most of it (0.96 m²).
+    for q in &table.polygon {
+        assert!((0.15..=1.45).contains(&q.x) && (0.15..=1.05).contains(&q.z), "polygon corner {q}");
+        assert!((q.dot(table.normal) - table.offset_m).abs() < 1e-4, "corner {q} off the plane");
+    }
+    assert!(table.area_m2 > 0.5, "table area {}", table.area_m2);
+    // Walls: vertical planes with normals within 2 degrees of the horizontal.
+    let walls: Vec<_> = planes.iter().filter(|p| p.kind == PlaneKind::Vertical && p.area_m2 > 1.0).collect();
+    assert!(!walls.is_empty(), "no wall found");
+    for w in walls {
+        assert!((90.0 - angle(w.normal)).abs() <= 2.0, "wall {w:?}");
+    }
+}

@@ -2,12 +2,14 @@
 //! ([`MapQuery::raycast`]) and signed distances inside the truncation band
 //! ([`MapQuery::distance`]). Both read the voxels the mesher reads, interpolated
 //! trilinearly between voxel centres, so a hit lies on (within interpolation error of)
-//! the surface the mesh shows. Voxels under a weight threshold count as unknown: a ray
+//! the surface the mesh shows. Plane anchors come from the mesh ([`planes`]). Voxels under a weight threshold count as unknown: a ray
 //! passes through unknown space and a point there has no distance.
 
+pub mod planes;
 mod raycast;
 mod sampler;
 
+pub use planes::{detect_planes, Plane, PlaneConfig, PlaneKind};
 pub use raycast::RayHit;
 
 use crate::keys::{BrickKey, SectorKey, VoxelIndex};
