@@ -7,6 +7,7 @@ mod demo;
 mod ghosts;
 mod plot;
 mod preview;
+mod query;
 mod realtime;
 mod reconstruct;
 mod render;
@@ -45,6 +46,8 @@ enum Command {
     /// AR occlusion: scan the room, render holograms hidden by the reconstruction (optical
     /// and video see-through, masks, debug views) and measure occlusion correctness.
     Render(render::RenderArgs),
+    /// Hit tests and signed distances against a saved map file, as JSON.
+    Query(query::QueryArgs),
 }
 
 fn main() {
@@ -57,6 +60,7 @@ fn main() {
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => serve::run(a),
         Command::Render(a) => render::run(a),
+        Command::Query(a) => query::run(a),
     };
     if let Err(e) = result {
         eprintln!("error: {e}");
