@@ -383,6 +383,12 @@ fn read_depth(
                 "depth dtype {dt} is not supported: use uint16 (with depth_scale) or float32 metres"
             )));
         };
+        if target == "uint16" && untyped.len() == 0 {
+            return Err(BufferSizeError::new_err(format!(
+                "depth array of shape {:?} is empty: expected an HxW image",
+                untyped.shape()
+            )));
+        }
         if target == "uint16" {
             let (lo, hi): (i64, i64) = (arr.call_method0("min")?.extract()?, arr.call_method0("max")?.extract()?);
             if lo < 0 || hi > u16::MAX as i64 {

@@ -131,3 +131,12 @@ def test_save_errors(recon, tmp_path):
     with pytest.raises(occlude.IoError) as e:
         recon.save_mesh(tmp_path / "missing-dir" / "mesh.ply")
     assert "missing-dir" in e.value.path
+
+
+def test_empty_integer_depth_is_a_clear_error(recon):
+    pose = np.eye(4)
+    before = snapshot(recon)
+    for empty in (np.zeros((0, 0), dtype=np.int32), np.zeros((0, 4), dtype=np.int64)):
+        with pytest.raises(occlude.BufferSizeError, match="empty"):
+            recon.integrate_depth(empty, intrinsics=K, world_from_camera=pose)
+    assert snapshot(recon) == before

@@ -131,7 +131,8 @@ pub type CloseReason = (CloseCode, String);
 /// What the server makes of one `WebSocket::read` result: `Ok(Some(message))` for a
 /// protocol message, `Ok(None)` for nothing to act on (ping, pong, timeout), or the close
 /// code and reason: 1002 for a malformed message, 1003 for a text message, 1009 for one
-/// over the size limit, 1001 when the connection is gone.
+/// over the size limit or a WebSocket protocol violation (bad framing, unmasked client
+/// frame, bad UTF-8 in a close reason) as 1002, and 1001 when the connection is gone.
 pub fn client_input(read: Result<tungstenite::Message, tungstenite::Error>) -> Result<Option<Message>, CloseReason> {
     match read {
         Ok(tungstenite::Message::Binary(b)) => match parse_client_message(&b) {
@@ -149,6 +150,10 @@ pub fn client_input(read: Result<tungstenite::Message, tungstenite::Error>) -> R
         }
         Err(tungstenite::Error::Capacity(e)) => {
             Err((CloseCode::Size, format!("message over {MAX_CLIENT_MESSAGE} bytes: {e}")))
+        }
+        // The peer broke the WebSocket rules: say so (1002), not "going away" (1001).
+        Err(e @ (tungstenite::Error::Protocol(_) | tungstenite::Error::Utf8)) => {
+            Err((CloseCode::Protocol, format!("WebSocket protocol error: {e}")))
         }
         Err(e) => Err((CloseCode::Away, format!("{e}"))),
     }
@@ -286,6 +291,9 @@ mod tests {
         let size = tungstenite::error::CapacityError::MessageTooLong { size: 1 << 20, max_size: MAX_CLIENT_MESSAGE };
         assert_eq!(code(Err(tungstenite::Error::Capacity(size))), Err(CloseCode::Size));
         assert_eq!(code(Err(tungstenite::Error::ConnectionClosed)), Err(CloseCode::Away));
+        // A framing violation is a protocol error (1002), not the peer going away (1001).
+        let framing = tungstenite::error::ProtocolError::UnmaskedFrameFromClient;
+        assert_eq!(code(Err(tungstenite::Error::Protocol(framing))), Err(CloseCode::Protocol));
         let cfg = client_ws_config();
         assert_eq!((cfg.max_message_size, cfg.max_frame_size), (Some(MAX_CLIENT_MESSAGE), Some(MAX_CLIENT_MESSAGE)));
     }
