@@ -151,7 +151,11 @@ pub fn client_input(read: Result<tungstenite::Message, tungstenite::Error>) -> R
         Err(tungstenite::Error::Capacity(e)) => {
             Err((CloseCode::Size, format!("message over {MAX_CLIENT_MESSAGE} bytes: {e}")))
         }
-        // The peer broke the WebSocket rules: say so (1002), not "going away" (1001).
+        // A stream that just ends is the peer going away (1001); any other broken WebSocket
+        // rule is a protocol error (1002).
+        Err(tungstenite::Error::Protocol(tungstenite::error::ProtocolError::ResetWithoutClosingHandshake)) => {
+            Err((CloseCode::Away, "connection reset without a closing handshake".into()))
+        }
         Err(e @ (tungstenite::Error::Protocol(_) | tungstenite::Error::Utf8)) => {
             Err((CloseCode::Protocol, format!("WebSocket protocol error: {e}")))
         }
@@ -294,6 +298,8 @@ mod tests {
         // A framing violation is a protocol error (1002), not the peer going away (1001).
         let framing = tungstenite::error::ProtocolError::UnmaskedFrameFromClient;
         assert_eq!(code(Err(tungstenite::Error::Protocol(framing))), Err(CloseCode::Protocol));
+        let reset = tungstenite::error::ProtocolError::ResetWithoutClosingHandshake;
+        assert_eq!(code(Err(tungstenite::Error::Protocol(reset))), Err(CloseCode::Away));
         let cfg = client_ws_config();
         assert_eq!((cfg.max_message_size, cfg.max_frame_size), (Some(MAX_CLIENT_MESSAGE), Some(MAX_CLIENT_MESSAGE)));
     }
