@@ -18,9 +18,7 @@ use crate::reconstruction::OccludeMeshEventKind;
 use crate::status::{copy_string_out, guard, invalid, panic_message, set_last_error, Fail, OccludeStatus};
 use glam::Vec3;
 use occlude_core::{export, DepthData, DepthFrame, Intrinsics, Mesh, PointCloud, SectorKey};
-use occlude_engine::{
-    CameraView, CpuBackend, DeviceConfig, Engine, EngineConfig, EngineError, FusionBackend, GpuBackend, MeshEventKind,
-};
+use occlude_engine::{CameraView, DeviceConfig, Engine, MeshEventKind};
 use std::ffi::{c_char, CString};
 use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
@@ -124,24 +122,6 @@ pub(crate) unsafe fn with_engine(
     })
 }
 
-/// The GPU backend, or the CPU one with the reason when no adapter can be used (the
-/// rule of `Engine::gpu`, for loading a map onto a chosen backend).
-fn open_gpu_backend(
-    config: &EngineConfig,
-    dev: &DeviceConfig,
-) -> Result<(Box<dyn FusionBackend>, Option<String>), EngineError> {
-    use occlude_gpu::GpuError;
-    config.validate()?;
-    match occlude_gpu::GpuReconstruction::new(config.map, config.fusion, dev) {
-        Ok(g) => Ok((Box::new(GpuBackend::new(g)), None)),
-        Err(e @ (GpuError::NoAdapter(_) | GpuError::Device(_) | GpuError::Unsupported(_))) => {
-            Ok((Box::new(CpuBackend::new(config.map, config.fusion)?), Some(e.to_string())))
-        }
-        Err(GpuError::Core(c)) => Err(c.into()),
-        Err(e) => Err(EngineError::Backend { backend: "gpu", message: e.to_string() }),
-    }
-}
-
 /// Build an engine (fresh or from a map file) and hand out its handle.
 ///
 /// # Safety
@@ -154,7 +134,7 @@ unsafe fn build(cfg: &OccludeEngineConfig, load: Option<&Path>, out: *mut *mut O
         (Some(dev), None) => (Engine::gpu(config, dev)?.0, None),
         (None, Some(path)) => (Engine::load_cpu(path, config)?, None),
         (Some(dev), Some(path)) => {
-            let (backend, reason) = open_gpu_backend(&config, dev)?;
+            let (backend, reason) = occlude_engine::open_backend(&config, dev)?;
             (Engine::load(path, config, backend)?, reason)
         }
     };

@@ -16,10 +16,7 @@ use glam::IVec3;
 use numpy::{PyArray1, PyArray2, PyArrayMethods};
 use occlude_core::keys::SectorKey;
 use occlude_core::{export, DynamicConfig, FusionConfig, Intrinsics, MapConfig, Mesh, PointCloud, Weighting};
-use occlude_engine::{
-    BackPressure, CameraView, CpuBackend, DeviceConfig, EngineConfig, EngineError, FusionBackend, GpuBackend,
-    LodConfig, MeshEventKind,
-};
+use occlude_engine::{BackPressure, CameraView, DeviceConfig, EngineConfig, EngineError, LodConfig, MeshEventKind};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
 use pyo3::IntoPyObjectExt;
@@ -464,7 +461,7 @@ impl PyEngine {
                 (Some(dev), None) => occlude_engine::Engine::gpu(config, &dev),
                 (None, Some(path)) => Ok((occlude_engine::Engine::load_cpu(&path, config)?, None)),
                 (Some(dev), Some(path)) => {
-                    let (backend, reason) = open_gpu_backend(&config, &dev)?;
+                    let (backend, reason) = occlude_engine::open_backend(&config, &dev)?;
                     Ok((occlude_engine::Engine::load(&path, config, backend)?, reason))
                 }
             }
@@ -477,24 +474,6 @@ impl PyEngine {
             device: kw.gpu()?.unwrap_or_default(),
             fallback_reason,
         })
-    }
-}
-
-/// The GPU backend, or the CPU one with the reason when no adapter can be used (the same
-/// rule as `Engine::gpu`).
-fn open_gpu_backend(
-    config: &EngineConfig,
-    dev: &DeviceConfig,
-) -> Result<(Box<dyn FusionBackend>, Option<String>), EngineError> {
-    use occlude_gpu::GpuError;
-    config.validate()?;
-    match occlude_gpu::GpuReconstruction::new(config.map, config.fusion, dev) {
-        Ok(g) => Ok((Box::new(GpuBackend::new(g)), None)),
-        Err(e @ (GpuError::NoAdapter(_) | GpuError::Device(_) | GpuError::Unsupported(_))) => {
-            Ok((Box::new(CpuBackend::new(config.map, config.fusion)?), Some(e.to_string())))
-        }
-        Err(GpuError::Core(c)) => Err(c.into()),
-        Err(e) => Err(EngineError::Backend { backend: "gpu", message: e.to_string() }),
     }
 }
 

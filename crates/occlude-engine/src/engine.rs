@@ -387,23 +387,13 @@ impl Engine {
     /// fallback is printed once, returned, and kept ([`Self::fallback_reason`]). Config
     /// errors are returned, never hidden behind a fallback.
     pub fn gpu(config: EngineConfig, device: &occlude_gpu::DeviceConfig) -> Result<(Self, Option<String>)> {
-        use occlude_gpu::GpuError;
-        config.validate()?;
-        match occlude_gpu::GpuReconstruction::new(config.map, config.fusion, device) {
-            Ok(g) => {
-                let backend = crate::gpu_backend::GpuBackend::new(g);
-                Ok((Self::new(config, Box::new(backend))?, None))
-            }
-            Err(e @ (GpuError::NoAdapter(_) | GpuError::Device(_) | GpuError::Unsupported(_))) => {
-                let reason = e.to_string();
-                eprintln!("occlude-engine: falling back to the CPU backend: {reason}");
-                let mut eng = Self::cpu(config)?;
-                eng.fallback_reason = Some(reason.clone());
-                Ok((eng, Some(reason)))
-            }
-            Err(GpuError::Core(c)) => Err(c.into()),
-            Err(e) => Err(EngineError::Backend { backend: "gpu", message: e.to_string() }),
+        let (backend, reason) = crate::gpu_backend::open_backend(&config, device)?;
+        if let Some(r) = &reason {
+            eprintln!("occlude-engine: falling back to the CPU backend: {r}");
         }
+        let mut eng = Self::new(config, backend)?;
+        eng.fallback_reason = reason.clone();
+        Ok((eng, reason))
     }
 
     /// Why a GPU engine runs on the CPU backend (`None`: it does not, or none was asked).

@@ -262,3 +262,21 @@ impl FusionBackend for GpuBackend {
         }
     }
 }
+
+/// The GPU backend for `config` on `device`, or the CPU backend with the reason when no
+/// usable adapter exists (no adapter, device creation failed, a missing capability). The one
+/// GPU-or-CPU rule: [`crate::Engine::gpu`] and the Python and C front ends all call it.
+pub fn open_backend(
+    config: &crate::EngineConfig,
+    device: &occlude_gpu::DeviceConfig,
+) -> Result<(Box<dyn crate::FusionBackend>, Option<String>)> {
+    config.validate()?;
+    match GpuReconstruction::new(config.map, config.fusion, device) {
+        Ok(g) => Ok((Box::new(GpuBackend::new(g)), None)),
+        Err(e @ (GpuError::NoAdapter(_) | GpuError::Device(_) | GpuError::Unsupported(_))) => {
+            Ok((Box::new(crate::CpuBackend::new(config.map, config.fusion)?), Some(e.to_string())))
+        }
+        Err(GpuError::Core(c)) => Err(c.into()),
+        Err(e) => Err(EngineError::Backend { backend: "gpu", message: e.to_string() }),
+    }
+}

@@ -40,7 +40,7 @@ pub use config::{BackPressure, EngineConfig};
 pub use engine::{DrawItem, Engine, EngineMemory, EngineTotals, LodStats, TickReport};
 pub use error::{EngineError, Result};
 pub use events::{MeshEvent, MeshEventKind};
-pub use gpu_backend::GpuBackend;
+pub use gpu_backend::{open_backend, GpuBackend};
 pub use lod::{LodConfig, Pyramid};
 pub use occlude_gpu::DeviceConfig;
 pub use passes::{PassContext, PostMeshPass, QuantizeSimplify};
