@@ -1,7 +1,8 @@
 //! Per-stage timings of the CPU and GPU backends on the same frames (a benchmark, not a
 //! test: run with `cargo test -p occlude-gpu --release --test bench -- --ignored --nocapture`).
 //! Reports wall time per stage for both backends and GPU timestamp-query times where the
-//! adapter supports them.
+//! adapter supports them, at each voxel size of `OCCLUDE_BENCH_VOXELS` (metres, comma
+//! separated; default `0.01,0.02`), then the GPU/CPU ratios of the fusion and meshing medians.
 
 #![allow(clippy::unwrap_used)] // unwrap is fine in tests (DESIGN: conventions)
 
@@ -29,11 +30,21 @@ fn bench_cpu_vs_gpu_stages() {
         .enumerate()
         .map(|(i, tp)| cam.capture(&scene, tp.pose, tp.t_s, 0, i as u64).0)
         .collect();
-    let map = MapConfig::with_voxel_size(0.02);
+    let voxels: Vec<f32> = std::env::var("OCCLUDE_BENCH_VOXELS")
+        .ok()
+        .map(|s| s.split(',').filter_map(|v| v.trim().parse().ok()).collect())
+        .unwrap_or_else(|| vec![0.01, 0.02]);
+    for vs in voxels {
+        bench_stages_at(&frames, cam.intrinsics, vs);
+    }
+}
+
+fn bench_stages_at(frames: &[occlude_core::DepthFrame], w: occlude_core::Intrinsics, voxel_m: f32) {
+    let map = MapConfig::with_voxel_size(voxel_m);
     let fusion = FusionConfig::default();
     let mut cpu = Reconstruction::new(map, fusion).unwrap();
     let t = Instant::now();
-    for f in &frames {
+    for f in frames {
         cpu.integrate(f).unwrap();
         cpu.update_mesh();
     }
@@ -46,14 +57,14 @@ fn bench_cpu_vs_gpu_stages() {
         }
     };
     let t = Instant::now();
-    for f in &frames {
+    for f in frames {
         gpu.integrate(f).unwrap();
         gpu.update_mesh().unwrap();
     }
     let gpu_s = t.elapsed().as_secs_f64();
-    let w = cam.intrinsics;
     println!(
-        "{} frames {}x{}, {} bricks, {} triangles",
+        "voxel {:.0} mm: {} frames {}x{}, {} bricks, {} triangles",
+        voxel_m * 1e3,
         frames.len(),
         w.width,
         w.height,
@@ -67,6 +78,13 @@ fn bench_cpu_vs_gpu_stages() {
                 "{name} {stage:<26} p50 {:>9.3} ms  p95 {:>9.3} ms  max {:>9.3} ms  (n={})",
                 p.p50, p.p95, p.max, p.count
             );
+        }
+    }
+    for stage in ["fusion", "meshing"] {
+        let p50 =
+            |t: &occlude_core::stats::StageTimes| t.summary().into_iter().find(|(s, _)| s == stage).map(|(_, p)| p.p50);
+        if let (Some(c), Some(g)) = (p50(&cpu.times), p50(&gpu.times)) {
+            println!("ratio {stage:<8} gpu/cpu p50 = {:.2} ({g:.3} ms / {c:.3} ms)", g / c);
         }
     }
     println!("total wall: cpu {:.3} s, gpu {:.3} s, gpu/cpu = {:.2}", cpu_s, gpu_s, gpu_s / cpu_s);

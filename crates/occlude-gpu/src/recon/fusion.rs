@@ -1,0 +1,275 @@
+//! Fusion: the core allocates each frame's band on the CPU, the GPU integrates it.
+
+use super::GpuReconstruction;
+use crate::buffers::{grid, read_mapped, wait};
+use crate::layout::{
+    DynParams, FuseParams, PointGroup, PointParams, DYN_FLAG_DETECT, FLAG_CARVE, FLAG_INV_DEPTH_SQ, OUT_CHANGED,
+    OUT_TRIGGERED, VISIT_WINDOW_BIT,
+};
+use crate::GpuError;
+use glam::IVec3;
+use occlude_core::{BrickKey, IntegrateStats, PointCloud, Weighting};
+use std::time::Instant;
+
+impl GpuReconstruction {
+    /// Fuse a depth frame: the core allocates the band on the CPU, the GPU integrates.
+    /// With [`FusionConfig::dynamic`] enabled the moving-object kernel runs instead of the
+    /// static one (free-space carving, decay, change detection, as the CPU's
+    /// `integrate_brick_dynamic`); its per-brick outcome is read back so the CPU opens
+    /// the change windows and marks exactly the changed bricks, as the CPU path does.
+    /// Input is validated first; on error nothing changes.
+    pub fn integrate<'f>(&mut self, frame: impl Into<occlude_core::DepthView<'f>>) -> Result<IntegrateStats, GpuError> {
+        let frame = frame.into();
+        let t0 = Instant::now();
+        let mut stats = self.integrator.allocate_depth(&mut self.map, frame)?;
+        let t1 = Instant::now();
+        self.ensure_slots(self.map.pool.capacity())?;
+        let cfg = self.fusion;
+        let dynamic = cfg.dynamic.enabled();
+        let mut visited = std::mem::take(&mut self.scratch.keys);
+        visited.clear();
+        visited.extend_from_slice(self.integrator.visited_keys());
+        let pairs: Vec<(u32, BrickKey)> =
+            visited.iter().map(|&k| (self.map.slot(k).expect("visited bricks are allocated"), k)).collect();
+        self.refresh_slots(&pairs);
+        self.scratch.slots.clear();
+        self.scratch.slots.extend(pairs.iter().map(|p| p.0));
+        let frame_index = if dynamic {
+            // As the CPU integrator: count the frame, then flag the bricks inside a window.
+            self.frame_index = self.frame_index.wrapping_add(1);
+            let f = self.frame_index;
+            self.change_until.resize(self.map.pool.capacity(), 0);
+            for s in &mut self.scratch.slots {
+                let until = self.change_until[*s as usize];
+                if until >= f && until != 0 {
+                    *s |= VISIT_WINDOW_BIT;
+                }
+            }
+            f
+        } else {
+            0
+        };
+        let n = self.scratch.slots.len();
+
+        let d = &self.ctx.device;
+        let depth = self.integrator.masked_depth_m();
+        let r1 = self.bufs.depth.ensure(d, depth.len() as u64 * 4);
+        let r2 = self.bufs.visit.ensure(d, n as u64 * 4);
+        let r3 = dynamic && self.bufs.brick_out.ensure(d, n as u64 * 4);
+        if dynamic {
+            self.bufs.brick_out_read.ensure(d, n as u64 * 4);
+        }
+        self.bufs.generation += (r1 | r2 | r3) as u64;
+        let q = &self.ctx.queue;
+        q.write_buffer(&self.bufs.depth.buf, 0, bytemuck::cast_slice(depth));
+        q.write_buffer(&self.bufs.visit.buf, 0, bytemuck::cast_slice(&self.scratch.slots));
+        let cam = frame.world_from_camera.inverse();
+        let k = frame.intrinsics;
+        let r = cam.rotation;
+        let mut flags = 0;
+        if cfg.carve_weight > 0.0 {
+            flags |= FLAG_CARVE;
+        }
+        if cfg.weighting == Weighting::InverseDepthSquared {
+            flags |= FLAG_INV_DEPTH_SQ;
+        }
+        let vs = self.map.voxel_size_m();
+        let trunc = cfg.truncation_m(self.map.config());
+        let params = FuseParams {
+            rot_x: r.x_axis.extend(0.0).to_array(),
+            rot_y: r.y_axis.extend(0.0).to_array(),
+            rot_z: r.z_axis.extend(0.0).to_array(),
+            trans: cam.translation.extend(0.0).to_array(),
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            width: k.width,
+            height: k.height,
+            brick_count: n as u32,
+            flags,
+            voxel_size_m: vs,
+            trunc_m: trunc,
+            min_depth_m: cfg.min_depth_m,
+            max_weight: cfg.max_weight,
+            carve_weight: cfg.carve_weight,
+            pad: [0.0; 3],
+        };
+        q.write_buffer(&self.bufs.fuse_params, 0, bytemuck::bytes_of(&params));
+        if dynamic {
+            let dy = cfg.dynamic;
+            let dp = DynParams {
+                max_depth_m: cfg.max_depth_m,
+                confident_m: trunc + dy.confident_margin_voxels * vs,
+                decay_weight: dy.decay_weight,
+                reset_weight: dy.reset_weight,
+                change_min_voxels: dy.change_min_voxels,
+                flags: if dy.change_min_voxels > 0 { DYN_FLAG_DETECT } else { 0 },
+                pad: [0; 2],
+            };
+            q.write_buffer(&self.bufs.dyn_params, 0, bytemuck::bytes_of(&dp));
+        }
+        self.bind_groups();
+        let groups = self.groups.as_ref().expect("bind groups built");
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        self.record_clear_slots(&mut enc, groups);
+        if n > 0 {
+            {
+                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                    label: Some(if dynamic { "occlude fuse depth (dynamic)" } else { "occlude fuse depth" }),
+                    timestamp_writes: self.ts_writes(0),
+                });
+                if dynamic {
+                    pass.set_pipeline(&self.pipes.fuse_dynamic);
+                    pass.set_bind_group(0, &groups.fuse_dynamic, &[]);
+                } else {
+                    pass.set_pipeline(&self.pipes.fuse);
+                    pass.set_bind_group(0, &groups.fuse, &[]);
+                }
+                let (x, y) = grid(n as u32);
+                pass.dispatch_workgroups(x, y, 1);
+            }
+            if dynamic {
+                enc.copy_buffer_to_buffer(&self.bufs.brick_out.buf, 0, &self.bufs.brick_out_read.buf, 0, n as u64 * 4);
+            }
+        }
+        self.resolve_ts(&mut enc, 0..2);
+        self.ctx.queue.submit([enc.finish()]);
+        let gpu = if self.ts.is_some() && n > 0 {
+            self.read_ts(&[0])?
+        } else {
+            wait(&self.ctx.device).map(|_| Vec::new())?
+        };
+        if dynamic && n > 0 {
+            read_mapped(&self.ctx.device, &self.bufs.brick_out_read.buf, n as u64 * 4, &mut self.scratch.bytes)?;
+            let out = || self.scratch.bytes.chunks_exact(4).map(|c| u32::from_ne_bytes([c[0], c[1], c[2], c[3]]));
+            let window = cfg.dynamic.change_window_frames;
+            let mut changed = 0;
+            for (o, &(_, key)) in out().zip(&pairs) {
+                if o & OUT_CHANGED != 0 {
+                    changed += 1;
+                    self.map.mark_changed(key);
+                }
+            }
+            // A change window around each triggered brick (as the CPU integrator).
+            for (o, &(_, key)) in out().zip(&pairs) {
+                if o & OUT_TRIGGERED != 0 {
+                    for dz in -1..=1 {
+                        for dy in -1..=1 {
+                            for dx in -1..=1 {
+                                if let Some(s) = self.map.slot(BrickKey(key.0 + IVec3::new(dx, dy, dz))) {
+                                    self.change_until[s as usize] = frame_index.wrapping_add(window);
+                                }
+                            }
+                        }
+                    }
+                }
+            }
+            stats.bricks_changed = changed;
+        } else {
+            // Without a per-brick readback the static path cannot tell which visited
+            // bricks changed, so all visited bricks mark their sectors (a superset of the
+            // CPU's).
+            for &key in &visited {
+                self.map.mark_changed(key);
+            }
+            stats.bricks_changed = visited.len();
+        }
+        self.scratch.keys = visited;
+        stats.integrate_ms = t1.elapsed().as_secs_f64() * 1e3;
+        let total = t0.elapsed().as_secs_f64() * 1e3;
+        stats.allocate_ms = total - stats.integrate_ms;
+        self.record(&stats, gpu.first().copied());
+        Ok(stats)
+    }
+
+    /// Fuse a point cloud along rays from its origin. Allocation and grouping of
+    /// (brick, ray) pairs run on the CPU exactly as in the core; the GPU applies each
+    /// brick's rays in one invocation (race-free by ownership, see fusion_points.wgsl).
+    pub fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats, GpuError> {
+        let t0 = Instant::now();
+        let cfg = self.fusion;
+        let vs = self.map.voxel_size_m();
+        let trunc = cfg.truncation_m(self.map.config());
+        let o = cloud.origin;
+        let s = &mut self.scratch;
+        let valid = occlude_core::fusion::cloud_brick_pairs(self.map.config(), &cfg, cloud, &mut s.pairs)?;
+        s.pairs.sort_unstable();
+        s.groups.clear();
+        s.rays.clear();
+        s.rays.extend(s.pairs.iter().map(|p| p.1));
+        let mut allocated = 0;
+        let mut visited: Vec<(u32, BrickKey)> = Vec::new();
+        let mut start = 0;
+        while start < s.pairs.len() {
+            let key = s.pairs[start].0;
+            let mut end = start;
+            while end < s.pairs.len() && s.pairs[end].0 == key {
+                end += 1;
+            }
+            let (slot, new) = self.map.allocate(key);
+            allocated += new as usize;
+            s.groups.push(PointGroup { slot, start: start as u32, end: end as u32, pad: 0 });
+            visited.push((slot, key));
+            start = end;
+        }
+        s.points.clear();
+        s.points.extend(cloud.points.iter().map(|p| [p.x, p.y, p.z, 0.0]));
+        let t1 = Instant::now();
+        self.ensure_slots(self.map.pool.capacity())?;
+        self.refresh_slots(&visited);
+        let d = &self.ctx.device;
+        let s = &self.scratch;
+        let r = self.bufs.points.ensure(d, s.points.len() as u64 * 16)
+            | self.bufs.rays.ensure(d, s.rays.len() as u64 * 4)
+            | self.bufs.groups.ensure(d, s.groups.len() as u64 * 16);
+        self.bufs.generation += r as u64;
+        let q = &self.ctx.queue;
+        q.write_buffer(&self.bufs.points.buf, 0, bytemuck::cast_slice(&s.points));
+        q.write_buffer(&self.bufs.rays.buf, 0, bytemuck::cast_slice(&s.rays));
+        q.write_buffer(&self.bufs.groups.buf, 0, bytemuck::cast_slice(&s.groups));
+        let params = PointParams {
+            origin: o.extend(0.0).to_array(),
+            voxel_size_m: vs,
+            trunc_m: trunc,
+            max_weight: cfg.max_weight,
+            group_count: s.groups.len() as u32,
+            flags: if cfg.weighting == Weighting::InverseDepthSquared { FLAG_INV_DEPTH_SQ } else { 0 },
+            inf_bits: f32::INFINITY.to_bits(),
+            pad: [0; 2],
+        };
+        q.write_buffer(&self.bufs.point_params, 0, bytemuck::bytes_of(&params));
+        let n_groups = s.groups.len() as u32;
+        self.bind_groups();
+        let groups = self.groups.as_ref().expect("bind groups built");
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        self.record_clear_slots(&mut enc, groups);
+        {
+            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+                label: Some("occlude fuse points"),
+                timestamp_writes: self.ts_writes(0),
+            });
+            pass.set_pipeline(&self.pipes.points);
+            pass.set_bind_group(0, &groups.points, &[]);
+            let (x, y) = grid(n_groups.div_ceil(64));
+            pass.dispatch_workgroups(x, y, 1);
+        }
+        self.resolve_ts(&mut enc, 0..2);
+        self.ctx.queue.submit([enc.finish()]);
+        let gpu = if self.ts.is_some() { self.read_ts(&[0])? } else { wait(&self.ctx.device).map(|_| Vec::new())? };
+        for &(_, key) in &visited {
+            self.map.mark_changed(key);
+        }
+        let stats = IntegrateStats {
+            valid,
+            invalid: cloud.points.len() - valid,
+            bricks_allocated: allocated,
+            bricks_visited: visited.len(),
+            bricks_changed: visited.len(),
+            allocate_ms: (t1 - t0).as_secs_f64() * 1e3,
+            integrate_ms: t1.elapsed().as_secs_f64() * 1e3,
+        };
+        self.record(&stats, gpu.first().copied());
+        Ok(stats)
+    }
+}

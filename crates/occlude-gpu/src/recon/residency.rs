@@ -1,0 +1,215 @@
+//! Sector meshes and voxels in and out of the GPU: drawable buffers, readback for export
+//! and CPU consumers, brick IO for the residency tiers.
+
+use super::resources::readback;
+use super::{GpuReconstruction, SLOT_BYTES};
+use crate::buffers::{make, read_mapped};
+use crate::layout::GpuVertex;
+use crate::GpuError;
+use glam::Vec3;
+use occlude_core::keys::BRICK_VOXELS;
+use occlude_core::{BrickKey, Mesh, SectorKey};
+
+impl GpuReconstruction {
+    /// Drawable buffers of a sector: (vertices as [`GpuVertex`], u32 indices, index count).
+    /// Written by the GPU and drawn from the same buffers; never published truncated.
+    pub fn sector_buffers(&self, key: SectorKey) -> Option<(&wgpu::Buffer, &wgpu::Buffer, u32)> {
+        self.sectors.get(&key).map(|s| (&s.entry.vertices, &s.entry.indices, s.tris * 3))
+    }
+    /// Sectors with a published mesh, sorted.
+    pub fn sector_keys(&self) -> Vec<SectorKey> {
+        let mut v: Vec<SectorKey> = self.sectors.keys().copied().collect();
+        v.sort_unstable();
+        v
+    }
+    /// Map version a sector's mesh was built from.
+    pub fn sector_version(&self, key: SectorKey) -> Option<u64> {
+        self.sectors.get(&key).map(|s| s.version)
+    }
+    /// Triangles over all published sectors.
+    pub fn triangle_count(&self) -> usize {
+        self.sectors.values().map(|s| s.tris as usize).sum()
+    }
+    /// Triangle capacity of a sector's buffer (for tests of the growth policy).
+    pub fn sector_capacity(&self, key: SectorKey) -> Option<u32> {
+        self.sectors.get(&key).map(|s| s.entry.cap_tris)
+    }
+
+    /// Read the published sector meshes back (one batched copy and map), unwelded, in
+    /// sector order.
+    pub fn sector_meshes(&mut self) -> Result<Vec<(SectorKey, Mesh)>, GpuError> {
+        let keys = self.sector_keys();
+        self.sector_meshes_of(&keys)
+    }
+
+    /// Read back the published meshes of the given sectors (one batched copy and map),
+    /// unwelded, in the given order; sectors without a published mesh are left out.
+    pub fn sector_meshes_of(&mut self, keys: &[SectorKey]) -> Result<Vec<(SectorKey, Mesh)>, GpuError> {
+        let keys: Vec<SectorKey> = keys.iter().copied().filter(|k| self.sectors.contains_key(k)).collect();
+        let vbytes = |t: u32| t as u64 * 3 * size_of::<GpuVertex>() as u64;
+        let total: u64 = keys.iter().map(|k| vbytes(self.sectors[k].tris)).sum();
+        if total == 0 {
+            return Ok(Vec::new());
+        }
+        self.bufs.mesh_read.ensure(&self.ctx.device, total);
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        let mut off = 0;
+        for k in &keys {
+            let s = &self.sectors[k];
+            let b = vbytes(s.tris);
+            enc.copy_buffer_to_buffer(&s.entry.vertices, 0, &self.bufs.mesh_read.buf, off, b);
+            off += b;
+        }
+        self.ctx.queue.submit([enc.finish()]);
+        read_mapped(&self.ctx.device, &self.bufs.mesh_read.buf, total, &mut self.scratch.bytes)?;
+        let verts: &[GpuVertex] = bytemuck::cast_slice(&self.scratch.bytes);
+        let mut out = Vec::with_capacity(keys.len());
+        let mut at = 0usize;
+        for k in keys {
+            let n = self.sectors[&k].tris as usize * 3;
+            let mut m = Mesh::default();
+            for v in &verts[at..at + n] {
+                m.positions.push(Vec3::from(v.position));
+                m.normals.push(Vec3::from(v.normal));
+            }
+            m.indices.extend(0..n as u32);
+            at += n;
+            out.push((k, m));
+        }
+        Ok(out)
+    }
+
+    /// The whole mesh read back from the GPU, welded (bit-identical vertices merged, as
+    /// the CPU path's `welded`), for export and CPU consumers.
+    pub fn mesh(&mut self) -> Result<Mesh, GpuError> {
+        let mut all = Mesh::default();
+        for (_, m) in self.sector_meshes()? {
+            all.append(&m);
+        }
+        Ok(all.welded())
+    }
+
+    /// Download the GPU voxel pool (slot-indexed, `capacity × 512` words, the CPU pool's
+    /// layout).
+    pub fn download_voxels(&mut self) -> Result<Vec<u32>, GpuError> {
+        let n = self.map.pool.capacity() as u64 * SLOT_BYTES;
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let rb = self.bufs.voxels_read.get_or_insert_with(|| readback(&self.ctx.device, "occlude voxel readback", n));
+        rb.ensure(&self.ctx.device, n);
+        let mut enc = self.ctx.device.create_command_encoder(&Default::default());
+        enc.copy_buffer_to_buffer(&self.bufs.voxels, 0, &rb.buf, 0, n);
+        self.ctx.queue.submit([enc.finish()]);
+        let mut bytes = Vec::new();
+        read_mapped(&self.ctx.device, &rb.buf, n, &mut bytes)?;
+        Ok(bytemuck::cast_slice(&bytes).to_vec())
+    }
+
+    /// Read the voxel words of the given allocated bricks back from the GPU pool:
+    /// `keys.len() × 512` words in key order (one batched copy into a temporary buffer).
+    /// Unallocated keys are an error.
+    pub fn read_bricks(&self, keys: &[BrickKey]) -> Result<Vec<u32>, GpuError> {
+        let n = keys.len() as u64 * SLOT_BYTES;
+        if n == 0 {
+            return Ok(Vec::new());
+        }
+        let d = &self.ctx.device;
+        let rb = make(d, "occlude brick readback", n, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
+        let mut enc = d.create_command_encoder(&Default::default());
+        for (i, &k) in keys.iter().enumerate() {
+            let slot = self
+                .map
+                .slot(k)
+                .ok_or_else(|| GpuError::Readback(format!("brick {:?} is not allocated", k.0.to_array())))?;
+            enc.copy_buffer_to_buffer(
+                &self.bufs.voxels,
+                slot as u64 * SLOT_BYTES,
+                &rb,
+                i as u64 * SLOT_BYTES,
+                SLOT_BYTES,
+            );
+        }
+        self.ctx.queue.submit([enc.finish()]);
+        let mut bytes = Vec::new();
+        read_mapped(d, &rb, n, &mut bytes)?;
+        Ok(bytemuck::cast_slice(&bytes).to_vec())
+    }
+
+    /// Copy the given bricks' GPU voxels into the CPU map's pool (so CPU consumers can
+    /// read just those bricks; cheaper than [`Self::sync_voxels_to_map`]).
+    pub fn sync_bricks_to_map(&mut self, keys: &[BrickKey]) -> Result<(), GpuError> {
+        let keys: Vec<BrickKey> = keys.iter().copied().filter(|&k| self.map.slot(k).is_some()).collect();
+        let v = self.read_bricks(&keys)?;
+        for (i, k) in keys.iter().enumerate() {
+            if let Some(slot) = self.map.slot(*k) {
+                self.map.pool.brick_mut(slot).copy_from_slice(&v[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS]);
+            }
+        }
+        Ok(())
+    }
+
+    /// Allocate bricks and upload their voxel words (`keys.len() × 512`, key order) into
+    /// the GPU pool, bit-exactly (residency restore). Each brick is marked changed.
+    pub fn write_bricks(&mut self, keys: &[BrickKey], voxels: &[u32]) -> Result<(), GpuError> {
+        if voxels.len() != keys.len() * BRICK_VOXELS {
+            return Err(GpuError::Unsupported(format!(
+                "write_bricks: {} voxel words for {} bricks",
+                voxels.len(),
+                keys.len()
+            )));
+        }
+        let slots: Vec<u32> = keys.iter().map(|&k| self.map.allocate(k).0).collect();
+        self.ensure_slots(self.map.pool.capacity())?;
+        for (i, (&k, &slot)) in keys.iter().zip(&slots).enumerate() {
+            let words = &voxels[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS];
+            // The CPU mirror gets the words too (cheap, and keeps it meaningful).
+            self.map.pool.brick_mut(slot).copy_from_slice(words);
+            self.gpu_keys[slot as usize] = Some(k);
+            let q = &self.ctx.queue;
+            q.write_buffer(&self.bufs.slot_keys, slot as u64 * 16, bytemuck::cast_slice(&[k.0.x, k.0.y, k.0.z, 0]));
+            q.write_buffer(&self.bufs.voxels, slot as u64 * SLOT_BYTES, bytemuck::cast_slice(words));
+            self.map.mark_changed(k);
+        }
+        Ok(())
+    }
+
+    /// Free bricks (residency eviction): their slots return to the pool and will be
+    /// cleared on reuse. Returns how many were allocated.
+    pub fn remove_bricks(&mut self, keys: &[BrickKey]) -> usize {
+        let mut n = 0;
+        for &k in keys {
+            if let Some(slot) = self.map.slot(k) {
+                self.gpu_keys[slot as usize] = None;
+                self.map.remove(k);
+                n += 1;
+            }
+        }
+        n
+    }
+
+    /// Drop a sector's published GPU mesh (its buffers go back to the pool); returns
+    /// whether it had one.
+    pub fn release_sector_mesh(&mut self, key: SectorKey) -> bool {
+        match self.sectors.remove(&key) {
+            Some(s) => {
+                self.pool.give(s.entry);
+                true
+            }
+            None => false,
+        }
+    }
+
+    /// Copy the GPU voxels into the CPU map (for persistence, the CPU mesher, tests).
+    pub fn sync_voxels_to_map(&mut self) -> Result<(), GpuError> {
+        let v = self.download_voxels()?;
+        let n = v.len().min(self.map.pool.voxels.len());
+        self.map.pool.voxels[..n].copy_from_slice(&v[..n]);
+        Ok(())
+    }
+
+    /// Drop the free buffers in the mesh pools.
+    pub fn trim_pools(&mut self) {
+        self.pool.trim();
+    }
+}
