@@ -14,6 +14,7 @@ mod render;
 mod report;
 mod serve;
 mod simulate;
+mod stream;
 
 use clap::{Parser, Subcommand};
 
@@ -41,8 +42,11 @@ enum Command {
     Eval(simulate::EvalArgs),
     /// Run the benchmark scenarios (JSON, optional Open3D side by side, HTML report).
     Bench(bench::BenchArgs),
-    /// Stream the live room reconstruction to a browser viewer over WebSocket.
+    /// Stream the live room reconstruction to a browser viewer over WebSocket (or, with
+    /// --ingest, the map devices stream to it).
     Serve(serve::ServeArgs),
+    /// Replay a dataset to `occlude serve --ingest` as one or more devices.
+    Stream(stream::StreamArgs),
     /// AR occlusion: scan the room, render holograms hidden by the reconstruction (optical
     /// and video see-through, masks, debug views) and measure occlusion correctness.
     Render(render::RenderArgs),
@@ -59,6 +63,7 @@ fn main() {
         Command::Eval(a) => simulate::eval(a),
         Command::Bench(a) => bench::run(a),
         Command::Serve(a) => serve::run(a),
+        Command::Stream(a) => stream::run(a),
         Command::Render(a) => render::run(a),
         Command::Query(a) => query::run(a),
     };

@@ -1,9 +1,11 @@
 //! `occlude serve`: the built-in room walk-through run through the engine, its sector
-//! meshes streamed over WebSocket to the browser viewer (`web/`).
+//! meshes streamed over WebSocket to the browser viewer (`web/`); with `--ingest`, the
+//! map is fused from the depth frames devices stream to `/ws`'s sibling `/ingest`.
 
 use anyhow::{Context, Result};
 use clap::Args;
-use occlude_serve::{default_web_dir, live, Hub, LiveConfig, Server, ServerConfig, StaticFiles};
+use occlude_serve::ingest::{self, DeviceSpec, Ingest};
+use occlude_serve::{default_web_dir, live, Hub, Limits, LiveConfig, Server, ServerConfig, StaticFiles};
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -54,6 +56,39 @@ pub struct ServeArgs {
     /// Stop after serving this many seconds (default: until interrupted). Range: 0 to 1e9.
     #[arg(long, value_parser = crate::args::f64_in(0.0, 1e9))]
     pub exit_after: Option<f64>,
+    /// Build the map from what devices stream to ws://HOST:PORT/ingest (see `occlude
+    /// stream`) instead of the room walk-through. Needs at least one --device-token.
+    #[arg(long)]
+    pub ingest: bool,
+    /// A device allowed to stream, as NAME=TOKEN (token rules as for --token), or NAME
+    /// alone to have a token generated and printed. Repeatable; devices get camera ids
+    /// 0, 1, ... in this order.
+    #[arg(long = "device-token", value_name = "NAME[=TOKEN]")]
+    pub device_tokens: Vec<String>,
+    /// Frames queued per device with --ingest; a newer frame replaces the oldest beyond
+    /// it (counted as dropped). Range: 1 to 64.
+    #[arg(long, value_parser = crate::args::int_in(1usize, 64), default_value_t = ingest::DEFAULT_QUEUE_PER_DEVICE)]
+    pub queue_per_device: usize,
+    /// With --ingest: depths beyond this many metres are ignored. Range: 0.2 to 100.
+    #[arg(long, value_parser = crate::args::f32_in(0.2, 100.0), default_value_t = 5.0)]
+    pub max_depth: f32,
+}
+
+/// `NAME=TOKEN` or `NAME` (token generated); the generated ones are returned for printing.
+fn device_specs(args: &[String]) -> Result<(Vec<DeviceSpec>, Vec<DeviceSpec>)> {
+    let (mut all, mut generated) = (Vec::new(), Vec::new());
+    for a in args {
+        let spec = match a.split_once('=') {
+            Some((name, token)) => DeviceSpec { name: name.to_owned(), token: token.to_owned() },
+            None => {
+                let s = DeviceSpec { name: a.clone(), token: occlude_serve::generate_token()? };
+                generated.push(s.clone());
+                s
+            }
+        };
+        all.push(spec);
+    }
+    Ok((all, generated))
 }
 
 pub fn run(a: ServeArgs) -> Result<()> {
@@ -74,6 +109,12 @@ pub fn run(a: ServeArgs) -> Result<()> {
             StaticFiles::default()
         }
     };
+    if a.ingest && a.device_tokens.is_empty() {
+        anyhow::bail!("--ingest needs at least one --device-token NAME[=TOKEN]");
+    }
+    if !a.ingest && !a.device_tokens.is_empty() {
+        anyhow::bail!("--device-token is for --ingest");
+    }
     let hub = Arc::new(Hub::new(
         live_config.voxel_size_m,
         live_config.sector_size_m(),
@@ -85,8 +126,24 @@ pub fn run(a: ServeArgs) -> Result<()> {
         None if !a.bind.ip().is_loopback() => (Some(occlude_serve::generate_token()?), true),
         None => (None, false),
     };
+    let engine_config = occlude_engine::EngineConfig {
+        map: live_config.map(),
+        fusion: occlude_core::FusionConfig { max_depth_m: a.max_depth, ..Default::default() },
+        ..Default::default()
+    };
+    let devices = if a.ingest {
+        let (specs, generated) = device_specs(&a.device_tokens)?;
+        let ing = Arc::new(Ingest::new(&specs, a.queue_per_device)?);
+        for s in &generated {
+            println!("occlude serve: device {} token {} (generated)", s.name, s.token);
+        }
+        Some(ing)
+    } else {
+        None
+    };
     let config = ServerConfig { bind: a.bind, token: token.clone(), files };
-    let mut server = Server::start(config, hub.clone())?;
+    let with = devices.as_ref().map(|d| (d.clone(), engine_config.map, engine_config.fusion));
+    let mut server = Server::start_ingest(config, hub.clone(), Limits::default(), with)?;
     let addr = server.local_addr();
     let query = match (&token, generated) {
         (Some(t), true) => format!("?token={t}"),
@@ -98,7 +155,14 @@ pub fn run(a: ServeArgs) -> Result<()> {
     }
     println!("occlude serve: http://{addr}/{query}  (WebSocket at ws://{addr}/ws)");
     let stop = Arc::new(AtomicBool::new(false));
-    let engine = live::spawn_room(hub.clone(), live_config, stop.clone());
+    let engine = match &devices {
+        Some(d) => {
+            let names: Vec<String> = d.stats().iter().map(|s| format!("{} (camera {})", s.name, s.camera_id)).collect();
+            println!("occlude serve: ingest at ws://{addr}/ingest for {}", names.join(", "));
+            ingest::spawn_ingest(hub.clone(), d.clone(), engine_config, a.budget_ms, stop.clone())?
+        }
+        None => live::spawn_room(hub.clone(), live_config, stop.clone()),
+    };
     let exit_after = a.exit_after.map(std::time::Duration::from_secs_f64);
     let watched = watch(engine, exit_after, &stop, || {
         let s = hub.stats();

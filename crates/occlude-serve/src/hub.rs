@@ -35,6 +35,8 @@ struct State {
     seq: u64,
     sectors: HashMap<[i32; 3], SectorEntry>,
     cameras: HashMap<u32, CameraEntry>,
+    /// Latest `FrameMeshed` marker per device camera (sent only to clients that ask).
+    marks: HashMap<u32, CameraEntry>,
     closed: bool,
 }
 
@@ -163,6 +165,19 @@ impl Hub {
         self.changed.notify_all();
     }
 
+    /// Record that meshes built after device camera `camera_id`'s frame `frame_id` was
+    /// fused have been published (a latency marker, ordered after those meshes).
+    pub fn set_meshed(&self, camera_id: u32, frame_id: u64, sent_unix_us: u64) {
+        let m = crate::device::DeviceMessage::Meshed { camera_id, frame_id, sent_unix_us };
+        let Ok(b) = crate::device::encode(&m) else { return };
+        let mut st = self.lock();
+        st.seq += 1;
+        let seq = st.seq;
+        st.marks.insert(camera_id, CameraEntry { seq, message: Arc::new(b) });
+        drop(st);
+        self.changed.notify_all();
+    }
+
     /// Every live sector mesh and camera, and the sequence number they are current at.
     pub fn snapshot(&self) -> Batch {
         let st = self.lock();
@@ -182,6 +197,12 @@ impl Hub {
     /// Wait up to `timeout` for changes after `seq`; returns them (possibly none, on
     /// timeout) in change order. `None` once the hub is closed.
     pub fn changes_since(&self, seq: u64, timeout: Duration) -> Option<Batch> {
+        self.changes_since_with(seq, timeout, false)
+    }
+
+    /// [`Hub::changes_since`], with the latency markers too when `marks` (counted in
+    /// neither `sectors` nor `cameras`).
+    pub fn changes_since_with(&self, seq: u64, timeout: Duration, marks: bool) -> Option<Batch> {
         let mut st = self.lock();
         if st.seq <= seq && !st.closed {
             st = self.changed.wait_timeout(st, timeout).unwrap_or_else(|e| e.into_inner()).0;
@@ -192,6 +213,12 @@ impl Hub {
         let mut items: Vec<(u64, &Bytes, bool)> = Vec::new();
         items.extend(st.sectors.values().filter(|e| e.seq > seq).map(|e| (e.seq, &e.message, true)));
         items.extend(st.cameras.values().filter(|c| c.seq > seq).map(|c| (c.seq, &c.message, false)));
+        let mut n_marks = 0;
+        if marks {
+            let before = items.len();
+            items.extend(st.marks.values().filter(|c| c.seq > seq).map(|c| (c.seq, &c.message, false)));
+            n_marks = items.len() - before;
+        }
         items.sort_by_key(|i| i.0);
         let mut b = Batch { seq: st.seq.max(seq), ..Default::default() };
         for (_, m, is_sector) in items {
@@ -202,6 +229,7 @@ impl Hub {
             }
             b.messages.push(m.clone());
         }
+        b.cameras -= n_marks as u32;
         Some(b)
     }
 

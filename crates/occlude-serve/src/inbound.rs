@@ -6,7 +6,9 @@
 //! `fuzz/fuzz_targets/viewer_{http,ws,message}.rs` call the same functions, so what is
 //! fuzzed is exactly what the server runs.
 
+use crate::device::{self, DepthFrameMsg, DeviceMessage, PointCloudMsg, MAX_DEVICE_MESSAGE};
 use crate::protocol::{self, DecodeError, Message, MAX_CLIENT_MESSAGE};
+use occlude_core::{DepthFrame, FusionConfig, Intrinsics, MapConfig, PointCloud, Pose};
 use tungstenite::protocol::frame::coding::CloseCode;
 use tungstenite::protocol::WebSocketConfig;
 
@@ -73,6 +75,8 @@ pub enum Route {
     HostNotLoopback,
     /// `Origin` host differs from `Host` and the URL has no valid token: 403.
     CrossOrigin,
+    /// `/ingest`: a device connection (WebSocket handshake, then `DeviceHello`).
+    Ingest,
     /// Go on with the WebSocket handshake.
     WebSocket {
         /// `?token=` from the URL, if any (checked again, in constant time, before Hello).
@@ -85,11 +89,21 @@ pub fn route(req: &RequestHead, token: Option<&str>) -> Route {
     if req.method != "GET" && req.method != "HEAD" {
         return Route::MethodNotAllowed;
     }
-    if req.path != "/ws" {
+    if req.path != "/ws" && req.path != "/ingest" {
         return Route::Page { path: req.path.clone(), head_only: req.method == "HEAD" };
     }
     if !req.header("upgrade").is_some_and(|v| v.eq_ignore_ascii_case("websocket")) {
         return Route::UpgradeRequired;
+    }
+    if req.path == "/ingest" {
+        // Devices always log in with a device token; a browser page of another site
+        // has no business streaming, with or without one.
+        return match (req.header("origin"), req.header("host")) {
+            (Some(o), Some(h)) if !o.split_once("://").map(|(_, x)| x).unwrap_or(o).eq_ignore_ascii_case(h) => {
+                Route::CrossOrigin
+            }
+            _ => Route::Ingest,
+        };
     }
     let url_token = query_param(&req.query, "token");
     let url_token_ok = match (token, url_token) {
@@ -134,8 +148,23 @@ pub type CloseReason = (CloseCode, String);
 /// over the size limit or a WebSocket protocol violation (bad framing, unmasked client
 /// frame, bad UTF-8 in a close reason) as 1002, and 1001 when the connection is gone.
 pub fn client_input(read: Result<tungstenite::Message, tungstenite::Error>) -> Result<Option<Message>, CloseReason> {
+    ws_input(read, parse_client_message)
+}
+
+/// [`client_input`] for a device connection: device-family messages of at most
+/// [`MAX_DEVICE_MESSAGE`] bytes (the WebSocket limit is lower until the device logs in).
+pub fn device_input(
+    read: Result<tungstenite::Message, tungstenite::Error>,
+) -> Result<Option<DeviceMessage>, CloseReason> {
+    ws_input(read, |b| device::decode(b, MAX_DEVICE_MESSAGE))
+}
+
+fn ws_input<T>(
+    read: Result<tungstenite::Message, tungstenite::Error>,
+    parse: impl FnOnce(&[u8]) -> Result<T, DecodeError>,
+) -> Result<Option<T>, CloseReason> {
     match read {
-        Ok(tungstenite::Message::Binary(b)) => match parse_client_message(&b) {
+        Ok(tungstenite::Message::Binary(b)) => match parse(&b) {
             Ok(m) => Ok(Some(m)),
             Err(e) => Err((CloseCode::Protocol, format!("bad message: {e}"))),
         },
@@ -148,9 +177,7 @@ pub fn client_input(read: Result<tungstenite::Message, tungstenite::Error>) -> R
         {
             Ok(None)
         }
-        Err(tungstenite::Error::Capacity(e)) => {
-            Err((CloseCode::Size, format!("message over {MAX_CLIENT_MESSAGE} bytes: {e}")))
-        }
+        Err(tungstenite::Error::Capacity(e)) => Err((CloseCode::Size, format!("message over the size limit: {e}"))),
         // A stream that just ends is the peer going away (1001); any other broken WebSocket
         // rule is a protocol error (1002).
         Err(tungstenite::Error::Protocol(tungstenite::error::ProtocolError::ResetWithoutClosingHandshake)) => {
@@ -161,6 +188,50 @@ pub fn client_input(read: Result<tungstenite::Message, tungstenite::Error>) -> R
         }
         Err(e) => Err((CloseCode::Away, format!("{e}"))),
     }
+}
+
+/// A device's depth frame as the engine takes it, or why it is refused (1008 before any
+/// `Intrinsics`, 1007 for content that does not fit them or the map: wrong size, a pose
+/// that is not rigid, samples that do not decompress, an extent the map cannot hold).
+/// Checked completely here, so a frame that is queued never fails in the engine.
+pub fn depth_frame(
+    msg: &DepthFrameMsg,
+    intrinsics: Option<Intrinsics>,
+    camera_id: u32,
+    map: &MapConfig,
+    fusion: &FusionConfig,
+) -> Result<DepthFrame, CloseReason> {
+    let invalid = |what: String| (CloseCode::Invalid, what);
+    let k = intrinsics.ok_or((CloseCode::Policy, "a DepthFrame before any Intrinsics".to_owned()))?;
+    if (msg.width, msg.height) != (k.width, k.height) {
+        return Err(invalid(format!(
+            "depth frame {} is {}x{}, the intrinsics say {}x{}",
+            msg.frame_id, msg.width, msg.height, k.width, k.height
+        )));
+    }
+    let depth = msg.samples().map_err(|e| invalid(format!("depth frame {}: {e}", msg.frame_id)))?;
+    let pose = Pose::from_row_major(&msg.world_from_camera)
+        .map_err(|e| invalid(format!("depth frame {}: {e}", msg.frame_id)))?;
+    let frame = DepthFrame { intrinsics: k, depth, world_from_camera: pose, timestamp_s: msg.timestamp_s, camera_id };
+    frame
+        .validate()
+        .and_then(|_| occlude_core::fusion::check_frame_extent(map, fusion, &frame))
+        .map_err(|e| invalid(format!("depth frame {}: {e}", msg.frame_id)))?;
+    Ok(frame)
+}
+
+/// A device's point cloud as the engine takes it, or why it is refused (1007).
+pub fn point_cloud(msg: &PointCloudMsg, map: &MapConfig, fusion: &FusionConfig) -> Result<PointCloud, CloseReason> {
+    let cloud = PointCloud {
+        points: msg.points.iter().map(|p| glam::Vec3::from_array(*p)).collect(),
+        origin: glam::Vec3::from_array(msg.origin),
+        timestamp_s: msg.timestamp_s,
+    };
+    cloud
+        .validate()
+        .and_then(|_| occlude_core::fusion::check_cloud_extent(map, fusion, &cloud))
+        .map_err(|e| (CloseCode::Invalid, format!("point cloud {}: {e}", msg.frame_id)))?;
+    Ok(cloud)
 }
 
 /// Token comparison in time that depends only on the length of `expected` (the server's

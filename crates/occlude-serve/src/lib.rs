@@ -11,8 +11,10 @@
 //!   default, a token for anything else, bounded message sizes.
 //! - [`live`]: the built-in room walk-through run through the engine as a source.
 
+pub mod device;
 pub mod hub;
 pub mod inbound;
+pub mod ingest;
 pub mod limits;
 pub mod live;
 pub mod protocol;

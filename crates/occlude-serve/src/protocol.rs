@@ -206,9 +206,14 @@ pub enum EncodeError {
 }
 
 fn header(out: &mut Vec<u8>, ty: MessageType, payload_len: usize) {
+    header_code(out, ty as u8, payload_len);
+}
+
+/// Write a header for type code `ty` (shared with the device family in [`crate::device`]).
+pub(crate) fn header_code(out: &mut Vec<u8>, ty: u8, payload_len: usize) {
     out.extend_from_slice(&MAGIC);
     out.extend_from_slice(&PROTOCOL_VERSION.to_le_bytes());
-    out.push(ty as u8);
+    out.push(ty);
     out.push(0);
     out.extend_from_slice(&(payload_len as u32).to_le_bytes());
 }
@@ -357,37 +362,37 @@ pub fn encode(msg: &Message) -> Result<Vec<u8>, EncodeError> {
 }
 
 /// Bounds-checked little-endian reader.
-struct Reader<'a> {
-    buf: &'a [u8],
-    pos: usize,
+pub(crate) struct Reader<'a> {
+    pub(crate) buf: &'a [u8],
+    pub(crate) pos: usize,
 }
 
 impl<'a> Reader<'a> {
-    fn take(&mut self, n: usize, what: &'static str) -> Result<&'a [u8], DecodeError> {
+    pub(crate) fn take(&mut self, n: usize, what: &'static str) -> Result<&'a [u8], DecodeError> {
         let end = self.pos.checked_add(n).ok_or(DecodeError::Truncated(what))?;
         let s = self.buf.get(self.pos..end).ok_or(DecodeError::Truncated(what))?;
         self.pos = end;
         Ok(s)
     }
-    fn arr<const N: usize>(&mut self, what: &'static str) -> Result<[u8; N], DecodeError> {
+    pub(crate) fn arr<const N: usize>(&mut self, what: &'static str) -> Result<[u8; N], DecodeError> {
         let s = self.take(N, what)?;
         let mut a = [0u8; N];
         a.copy_from_slice(s);
         Ok(a)
     }
-    fn u32(&mut self, what: &'static str) -> Result<u32, DecodeError> {
+    pub(crate) fn u32(&mut self, what: &'static str) -> Result<u32, DecodeError> {
         Ok(u32::from_le_bytes(self.arr(what)?))
     }
-    fn i32(&mut self, what: &'static str) -> Result<i32, DecodeError> {
+    pub(crate) fn i32(&mut self, what: &'static str) -> Result<i32, DecodeError> {
         Ok(i32::from_le_bytes(self.arr(what)?))
     }
-    fn u64(&mut self, what: &'static str) -> Result<u64, DecodeError> {
+    pub(crate) fn u64(&mut self, what: &'static str) -> Result<u64, DecodeError> {
         Ok(u64::from_le_bytes(self.arr(what)?))
     }
-    fn f32(&mut self, what: &'static str) -> Result<f32, DecodeError> {
+    pub(crate) fn f32(&mut self, what: &'static str) -> Result<f32, DecodeError> {
         Ok(f32::from_le_bytes(self.arr(what)?))
     }
-    fn finite(&mut self, what: &'static str) -> Result<f32, DecodeError> {
+    pub(crate) fn finite(&mut self, what: &'static str) -> Result<f32, DecodeError> {
         let v = self.f32(what)?;
         if v.is_finite() {
             Ok(v)
@@ -395,16 +400,17 @@ impl<'a> Reader<'a> {
             Err(DecodeError::Malformed(what))
         }
     }
-    fn key(&mut self) -> Result<[i32; 3], DecodeError> {
+    pub(crate) fn key(&mut self) -> Result<[i32; 3], DecodeError> {
         Ok([self.i32("key")?, self.i32("key")?, self.i32("key")?])
     }
-    fn vec3(&mut self, what: &'static str) -> Result<[f32; 3], DecodeError> {
+    pub(crate) fn vec3(&mut self, what: &'static str) -> Result<[f32; 3], DecodeError> {
         Ok([self.finite(what)?, self.finite(what)?, self.finite(what)?])
     }
 }
 
-/// Decode one message of at most `max_len` bytes.
-pub fn decode(buf: &[u8], max_len: usize) -> Result<Message, DecodeError> {
+/// Check the header of a message of at most `max_len` bytes whose type code is one that
+/// `known` accepts; returns the code and the payload (exactly as long as the header says).
+pub(crate) fn split_header(buf: &[u8], max_len: usize, known: impl Fn(u8) -> bool) -> Result<(u8, &[u8]), DecodeError> {
     let limit = max_len.min(MAX_MESSAGE);
     if buf.len() > limit {
         return Err(DecodeError::TooLarge { len: buf.len(), limit });
@@ -419,7 +425,9 @@ pub fn decode(buf: &[u8], max_len: usize) -> Result<Message, DecodeError> {
     if version != PROTOCOL_VERSION {
         return Err(DecodeError::Version(version));
     }
-    let ty = MessageType::from_u8(buf[6]).ok_or(DecodeError::UnknownType(buf[6]))?;
+    if !known(buf[6]) {
+        return Err(DecodeError::UnknownType(buf[6]));
+    }
     let payload_len = u32::from_le_bytes([buf[8], buf[9], buf[10], buf[11]]) as usize;
     let payload = &buf[HEADER_LEN..];
     if payload.len() < payload_len {
@@ -428,6 +436,14 @@ pub fn decode(buf: &[u8], max_len: usize) -> Result<Message, DecodeError> {
     if payload.len() > payload_len {
         return Err(DecodeError::Malformed("trailing bytes after payload"));
     }
+    Ok((buf[6], payload))
+}
+
+/// Decode one message of at most `max_len` bytes.
+pub fn decode(buf: &[u8], max_len: usize) -> Result<Message, DecodeError> {
+    let (code, payload) = split_header(buf, max_len, |c| MessageType::from_u8(c).is_some())?;
+    let ty = MessageType::from_u8(code).ok_or(DecodeError::UnknownType(code))?;
+    let payload_len = payload.len();
     let exact =
         |n: usize, what: &'static str| if payload_len == n { Ok(()) } else { Err(DecodeError::Malformed(what)) };
     let mut r = Reader { buf: payload, pos: 0 };

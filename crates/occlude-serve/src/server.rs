@@ -18,8 +18,10 @@
 //! request heads over 8 KiB get 431. Everything parsed from the network (request head,
 //! routing, client messages) is in [`crate::inbound`], as pure functions.
 
+use crate::device::{DeviceMessage, MAX_DEVICE_MESSAGE};
 use crate::hub::{Batch, Hub};
 use crate::inbound::{self, token_eq, CloseReason, Route};
+use crate::ingest::{Device, Ingest, Input};
 use crate::limits::{Admission, Event, Limits, QuietLog, Refusal, Ticket};
 use crate::protocol::{self, Message};
 use std::collections::HashMap;
@@ -57,7 +59,7 @@ pub fn generate_token() -> Result<String, ServeError> {
     }
 }
 
-fn check_token(t: &str) -> Result<(), ServeError> {
+pub(crate) fn check_token(t: &str) -> Result<(), ServeError> {
     if t.len() < MIN_TOKEN_LEN || t.len() > protocol::MAX_TOKEN_LEN {
         return Err(ServeError::BadToken(
             "must be 32 to 256 characters (128 bits or more; omit --token to have one generated)",
@@ -86,6 +88,9 @@ pub enum ServeError {
     /// Token unusable.
     #[error("invalid token: {0}")]
     BadToken(&'static str),
+    /// A device list entry unusable.
+    #[error("invalid device: {0}")]
+    BadDevice(String),
     /// Socket error.
     #[error("{0}")]
     Io(#[from] io::Error),
@@ -230,6 +235,18 @@ impl Server {
 
     /// [`Server::start`] with other quotas and deadlines.
     pub fn start_with_limits(config: ServerConfig, hub: Arc<Hub>, limits: Limits) -> Result<Server, ServeError> {
+        Self::start_ingest(config, hub, limits, None)
+    }
+
+    /// [`Server::start_with_limits`], also taking device streams at `/ingest` when
+    /// `ingest` is given (frames go to its queues; [`crate::ingest::run_ingest`] fuses
+    /// them). `map` and `fusion` are the engine's, to refuse frames it could not take.
+    pub fn start_ingest(
+        config: ServerConfig,
+        hub: Arc<Hub>,
+        limits: Limits,
+        ingest: Option<(Arc<Ingest>, occlude_core::MapConfig, occlude_core::FusionConfig)>,
+    ) -> Result<Server, ServeError> {
         config.validate()?;
         let listener = TcpListener::bind(config.bind)?;
         let addr = listener.local_addr()?;
@@ -241,6 +258,7 @@ impl Server {
             files: config.files,
             admission: Admission::new(limits),
             log: QuietLog::new(Duration::from_secs(10)),
+            ingest,
         });
         let (stop2, shared2) = (stop.clone(), shared.clone());
         let thread = std::thread::Builder::new().name("occlude-serve-accept".into()).spawn(move || {
@@ -343,6 +361,7 @@ struct Shared {
     files: StaticFiles,
     admission: Arc<Admission>,
     log: QuietLog,
+    ingest: Option<(Arc<Ingest>, occlude_core::MapConfig, occlude_core::FusionConfig)>,
 }
 
 impl Shared {
@@ -479,8 +498,36 @@ fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool, mut conn: C
             }
             return respond(&mut stream, "403 Forbidden", "text/plain", b"cross-origin WebSocket refused\n", false);
         }
+        Route::Ingest if shared.ingest.is_none() => {
+            return respond(
+                &mut stream,
+                "404 Not Found",
+                "text/plain",
+                b"ingest is off (occlude serve --ingest)\n",
+                false,
+            )
+        }
+        Route::Ingest => {
+            let replay = Replay { prefix: head, pos: 0, inner: stream.try_clone()? };
+            stream.set_read_timeout(Some(conn.left()?))?;
+            let ws = tungstenite::accept_hdr_with_config(
+                replay,
+                |_: &Request, r: Response| Ok(r),
+                Some(inbound::client_ws_config()),
+            )
+            .map_err(|e| io::Error::other(format!("handshake: {e}")))?;
+            let mut client = Client { ws, stream };
+            if let Err(reason) = client.run_device(shared, &mut conn, stop) {
+                if !matches!(reason.0, CloseCode::Away | CloseCode::Policy | CloseCode::Again) {
+                    shared.note(Event::Error, &format!("{} (device): closed ({}): {}", conn.peer, reason.0, reason.1));
+                }
+                client.close(reason.0, &reason.1);
+            }
+            return Ok(());
+        }
         Route::WebSocket { url_token } => url_token,
     };
+    let marks = inbound::query_param(&request.query, "marks") == Some("1");
     // Without a token everyone is let in; a URL token is checked now. A client let in
     // takes a session place before the handshake, so a full server says 503 in plain HTTP.
     let login = match (&shared.token, &url_token) {
@@ -509,7 +556,7 @@ fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool, mut conn: C
     let mut client = Client { ws, stream };
     let result = match login {
         Login::Refused => Err((CloseCode::Policy, "wrong token".into())),
-        _ => client.run(shared, &mut conn, authed, stop),
+        _ => client.run(shared, &mut conn, authed, marks, stop),
     };
     if let Err(reason) = &result {
         match reason.0 {
@@ -564,7 +611,26 @@ impl Client {
         inbound::client_input(self.ws.read())
     }
 
-    fn run(&mut self, shared: &Shared, conn: &mut Conn, authed: bool, stop: &AtomicBool) -> Result<(), CloseReason> {
+    /// Hello and a full snapshot; returns the sequence number it is current at.
+    fn send_snapshot(&mut self, hub: &Hub) -> Result<u64, CloseReason> {
+        self.send(&protocol::encode(&Message::Hello(hub.hello())).map_err(io_close)?)?;
+        let snap = hub.snapshot();
+        let begin = Message::SnapshotBegin { sectors: snap.sectors, cameras: snap.cameras, seq: snap.seq };
+        self.send(&protocol::encode(&begin).map_err(io_close)?)?;
+        self.send_batch(&snap)?;
+        self.send(&protocol::encode(&Message::SnapshotEnd { seq: snap.seq }).map_err(io_close)?)?;
+        self.ws.flush().map_err(io_close)?;
+        Ok(snap.seq)
+    }
+
+    fn run(
+        &mut self,
+        shared: &Shared,
+        conn: &mut Conn,
+        authed: bool,
+        marks: bool,
+        stop: &AtomicBool,
+    ) -> Result<(), CloseReason> {
         if let (false, Some(expected)) = (authed, &shared.token) {
             let ip = conn.peer.ip();
             loop {
@@ -591,14 +657,7 @@ impl Client {
             }
         }
         let hub = &shared.hub;
-        self.send(&protocol::encode(&Message::Hello(hub.hello())).map_err(io_close)?)?;
-        let snap = hub.snapshot();
-        let begin = Message::SnapshotBegin { sectors: snap.sectors, cameras: snap.cameras, seq: snap.seq };
-        self.send(&protocol::encode(&begin).map_err(io_close)?)?;
-        self.send_batch(&snap)?;
-        self.send(&protocol::encode(&Message::SnapshotEnd { seq: snap.seq }).map_err(io_close)?)?;
-        self.ws.flush().map_err(io_close)?;
-        let mut seq = snap.seq;
+        let mut seq = self.send_snapshot(hub)?;
         loop {
             if stop.load(Ordering::Relaxed) {
                 return Err((CloseCode::Away, "server stopping".into()));
@@ -609,13 +668,133 @@ impl Client {
                     return Err((CloseCode::Protocol, "unexpected message from client".into()));
                 }
             }
-            match hub.changes_since(seq, Duration::from_millis(50)) {
+            match hub.changes_since_with(seq, Duration::from_millis(50), marks) {
                 None => return Err((CloseCode::Away, "server stopping".into())),
                 Some(batch) => {
                     seq = batch.seq;
                     if !batch.messages.is_empty() {
                         self.send_batch(&batch)?;
                     }
+                }
+            }
+        }
+    }
+}
+
+impl Client {
+    /// A device connection: `DeviceHello` with a device token by the login deadline
+    /// (else 1008), then `DeviceWelcome`, the viewer stream (Hello, snapshot, deltas) and,
+    /// in between, the device's frames in and its acks out.
+    fn run_device(&mut self, shared: &Shared, conn: &mut Conn, stop: &AtomicBool) -> Result<(), CloseReason> {
+        let Some((ingest, map, fusion)) = &shared.ingest else {
+            return Err((CloseCode::Policy, "ingest is off".into()));
+        };
+        let ip = conn.peer.ip();
+        let device = loop {
+            let Ok(left) = conn.left() else {
+                shared.note(Event::TimedOut, "");
+                return Err((CloseCode::Policy, "DeviceHello required".into()));
+            };
+            self.stream.set_read_timeout(Some(left)).map_err(io_close)?;
+            match inbound::device_input(self.ws.read()) {
+                Ok(Some(DeviceMessage::Hello { token })) => match ingest.find(&token) {
+                    Some(d) => break d,
+                    None => {
+                        shared.admission.failed_login(ip, Instant::now());
+                        shared.note(Event::LoginFailed, "wrong device token");
+                        return Err((CloseCode::Policy, "wrong device token".into()));
+                    }
+                },
+                Ok(None) => {}
+                Err(e) if e.0 == CloseCode::Away => return Err(e),
+                // Oversized or malformed: its own code, and a failed login all the same.
+                Err(e) => {
+                    shared.admission.failed_login(ip, Instant::now());
+                    shared.note(Event::LoginFailed, "bad message before DeviceHello");
+                    return Err(e);
+                }
+                Ok(Some(_)) => {
+                    shared.admission.failed_login(ip, Instant::now());
+                    shared.note(Event::LoginFailed, "no DeviceHello");
+                    return Err((CloseCode::Policy, "the first message must be DeviceHello".into()));
+                }
+            }
+        };
+        shared.admission.logged_in(ip);
+        if !conn.ticket.promote() {
+            shared.note(Event::RefusedBusy, "every session place is taken");
+            return Err((CloseCode::Again, "too many connections".into()));
+        }
+        // Logged in: frames may now be as large as a device message.
+        self.ws.set_config(|c| {
+            c.max_message_size = Some(MAX_DEVICE_MESSAGE);
+            c.max_frame_size = Some(MAX_DEVICE_MESSAGE);
+        });
+        let epoch = device.connect();
+        eprintln!(
+            "occlude serve: device {} (camera {}) connected from {}",
+            device.name(),
+            device.camera_id(),
+            conn.peer
+        );
+        let result = self.device_loop(shared, &device, epoch, map, fusion, stop);
+        device.disconnect(epoch);
+        let why = result.as_ref().err().map(|r| format!(" ({}: {})", r.0, r.1)).unwrap_or_default();
+        eprintln!("occlude serve: device {} disconnected{why}", device.name());
+        result
+    }
+
+    fn device_loop(
+        &mut self,
+        shared: &Shared,
+        device: &Device,
+        epoch: u64,
+        map: &occlude_core::MapConfig,
+        fusion: &occlude_core::FusionConfig,
+        stop: &AtomicBool,
+    ) -> Result<(), CloseReason> {
+        let hub = &shared.hub;
+        let welcome = DeviceMessage::Welcome {
+            session: hub.hello().session,
+            camera_id: device.camera_id(),
+            max_message: MAX_DEVICE_MESSAGE as u32,
+        };
+        self.send(&crate::device::encode(&welcome).map_err(io_close)?)?;
+        let mut seq = self.send_snapshot(hub)?;
+        loop {
+            if stop.load(Ordering::Relaxed) {
+                return Err((CloseCode::Away, "server stopping".into()));
+            }
+            if !device.is_current(epoch) {
+                return Err((CloseCode::Library(4000), "replaced by a newer connection of this device".into()));
+            }
+            // Everything the device sent by now (bounded, so acks and meshes still go out).
+            for _ in 0..64 {
+                self.stream.set_read_timeout(Some(Duration::from_millis(2))).map_err(io_close)?;
+                let Some(m) = inbound::device_input(self.ws.read())? else { break };
+                match m {
+                    DeviceMessage::Intrinsics(k) => device.set_intrinsics(k),
+                    DeviceMessage::Depth(d) => {
+                        let bytes = d.data.len();
+                        let f = inbound::depth_frame(&d, device.intrinsics(), device.camera_id(), map, fusion)?;
+                        device.push(d.frame_id, d.sent_unix_us, Input::Depth(f), bytes);
+                    }
+                    DeviceMessage::Points(p) => {
+                        let bytes = 12 * p.points.len();
+                        let c = inbound::point_cloud(&p, map, fusion)?;
+                        device.push(p.frame_id, p.sent_unix_us, Input::Points(c), bytes);
+                    }
+                    _ => return Err((CloseCode::Protocol, "unexpected message from a device".into())),
+                }
+            }
+            for ack in device.take_acks() {
+                self.send(&crate::device::encode(&ack).map_err(io_close)?)?;
+            }
+            match hub.changes_since_with(seq, Duration::from_millis(1), true) {
+                None => return Err((CloseCode::Away, "server stopping".into())),
+                Some(batch) => {
+                    seq = batch.seq;
+                    self.send_batch(&batch)?;
                 }
             }
         }

@@ -125,11 +125,19 @@ pub fn check_http(data: &[u8]) -> Option<Route> {
         Route::MethodNotAllowed => assert!(!get_or_head),
         Route::Page { path, head_only } => {
             assert!(get_or_head);
-            assert_ne!(path, "/ws");
+            assert!(path != "/ws" && path != "/ingest");
             assert_eq!(*path, req.path);
             assert_eq!(*head_only, req.method == "HEAD");
         }
-        Route::UpgradeRequired => assert!(get_or_head && req.path == "/ws"),
+        Route::UpgradeRequired => assert!(get_or_head && (req.path == "/ws" || req.path == "/ingest")),
+        Route::Ingest => {
+            assert!(get_or_head && req.path == "/ingest");
+            assert!(req.header("upgrade").is_some_and(|u| u.eq_ignore_ascii_case("websocket")));
+            if let (Some(origin), Some(host)) = (req.header("origin"), req.header("host")) {
+                let origin_host = origin.split_once("://").map_or(origin, |(_, h)| h);
+                assert!(origin_host.eq_ignore_ascii_case(host), "a cross-origin device connection");
+            }
+        }
         Route::HostNotLoopback => assert!(token.is_none()),
         Route::CrossOrigin => assert!(req.header("origin").is_some()),
         Route::WebSocket { url_token } => {
