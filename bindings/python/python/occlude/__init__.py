@@ -27,6 +27,8 @@ from ._occlude import (
     Reconstruction,
     __version__,
 )
+# The pure-Python device client of `occlude serve --ingest` (see client.py).
+from .client import Client, ClientError
 
 __all__ = [
     "Reconstruction",

@@ -442,4 +442,6 @@ class Engine:
     @property
     def voxel_size(self) -> float: ...
 
+from .client import Client as Client, ClientError as ClientError
+
 __all__: List[str]
