@@ -5,7 +5,8 @@
 //          its apron into workgroup memory; triangles per brick;
 //   scan:  one thread per sector, exclusive prefix sum of its bricks' counts and the
 //          sector total (read back for all sectors in one copy);
-//   emit:  dispatched per sector into that sector's pooled vertex/index buffers; each
+//   emit:  dispatched per sector into that sector's pooled vertex/index buffers (the
+//          dispatches are independent: group 0 is read-only in emit); each
 //          brick writes at its scanned offset plus a workgroup prefix of its threads, so
 //          the output order is deterministic. Writes past the sector buffer's capacity
 //          are dropped; the host sees total > capacity and re-emits into a larger buffer
@@ -41,8 +42,11 @@ struct SectorParams {
 // 0xffffffff where the neighbour brick is not allocated.
 @group(0) @binding(2) var<storage, read> neighbours: array<u32>;
 @group(0) @binding(3) var<storage, read> bricks: array<MeshBrick>;
-// Per brick: [2b] triangle count, [2b+1] offset inside its sector.
+// Per brick: [2b] triangle count, [2b+1] offset inside its sector. Written by count and
+// scan; emit reads the same buffer through `brick_offsets`, declared read-only, so that
+// its per-sector dispatches share no writable binding and need no barrier between them.
 @group(0) @binding(4) var<storage, read_write> brick_scan: array<u32>;
+@group(0) @binding(4) var<storage, read> brick_offsets: array<u32>;
 // Per sector: (first brick, brick count).
 @group(0) @binding(5) var<storage, read> sector_ranges: array<vec2<u32>>;
 @group(0) @binding(6) var<storage, read_write> sector_counts: array<u32>;
@@ -256,7 +260,7 @@ fn emit(
     wg_counts[li] = column_triangles(x, y);
     workgroupBarrier();
     if li == 0u {
-        var running = brick_scan[2u * b + 1u];
+        var running = brick_offsets[2u * b + 1u];
         for (var i = 0u; i < 64u; i++) {
             wg_base[i] = running;
             running += wg_counts[i];

@@ -1,5 +1,6 @@
 //! Buffer helpers: growable buffers (×2), readback, dispatch grids.
 
+use crate::device::GpuContext;
 use crate::GpuError;
 
 /// Round up to a multiple of 256 bytes (keeps copies and bindings aligned everywhere).
@@ -7,8 +8,10 @@ pub(crate) fn align256(x: u64) -> u64 {
     x.div_ceil(256).max(1) * 256
 }
 
-pub(crate) fn make(device: &wgpu::Device, label: &str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
-    device.create_buffer(&wgpu::BufferDescriptor {
+/// Create a buffer (counted), its size rounded up to 256 bytes.
+pub(crate) fn make(ctx: &GpuContext, label: &str, size: u64, usage: wgpu::BufferUsages) -> wgpu::Buffer {
+    ctx.tally.buffer_created();
+    ctx.device.create_buffer(&wgpu::BufferDescriptor {
         label: Some(label),
         size: align256(size),
         usage,
@@ -26,16 +29,16 @@ pub(crate) struct Growable {
 }
 
 impl Growable {
-    pub fn new(device: &wgpu::Device, label: &'static str, size: u64, usage: wgpu::BufferUsages) -> Self {
-        Growable { buf: make(device, label, size, usage), label, usage }
+    pub fn new(ctx: &GpuContext, label: &'static str, size: u64, usage: wgpu::BufferUsages) -> Self {
+        Growable { buf: make(ctx, label, size, usage), label, usage }
     }
     /// Make room for `bytes`; true when the buffer was recreated (bind groups must follow).
-    pub fn ensure(&mut self, device: &wgpu::Device, bytes: u64) -> bool {
+    pub fn ensure(&mut self, ctx: &GpuContext, bytes: u64) -> bool {
         if bytes <= self.buf.size() {
             return false;
         }
         let size = bytes.max(self.buf.size() * 2);
-        self.buf = make(device, self.label, size, self.usage);
+        self.buf = make(ctx, self.label, size, self.usage);
         true
     }
     pub fn size(&self) -> u64 {
@@ -53,13 +56,9 @@ pub(crate) fn grid(n: u32) -> (u32, u32) {
     }
 }
 
-/// Map a MAP_READ buffer, wait for the device, copy out `bytes` bytes.
-pub(crate) fn read_mapped(
-    device: &wgpu::Device,
-    buf: &wgpu::Buffer,
-    bytes: u64,
-    out: &mut Vec<u8>,
-) -> Result<(), GpuError> {
+/// Map a MAP_READ buffer, wait for the device, copy out `bytes` bytes (counted: one
+/// blocking wait, the bytes read back).
+pub(crate) fn read_mapped(ctx: &GpuContext, buf: &wgpu::Buffer, bytes: u64, out: &mut Vec<u8>) -> Result<(), GpuError> {
     out.clear();
     if bytes == 0 {
         return Ok(());
@@ -69,17 +68,20 @@ pub(crate) fn read_mapped(
     slice.map_async(wgpu::MapMode::Read, move |r| {
         let _ = tx.send(r);
     });
-    device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| GpuError::Readback(e.to_string()))?;
+    ctx.tally.waited();
+    ctx.device.poll(wgpu::PollType::wait_indefinitely()).map_err(|e| GpuError::Readback(e.to_string()))?;
     rx.recv().map_err(|e| GpuError::Readback(e.to_string()))?.map_err(|e| GpuError::Readback(e.to_string()))?;
     {
         let view = slice.get_mapped_range().map_err(|e| GpuError::Readback(e.to_string()))?;
         out.extend_from_slice(&view);
+        ctx.tally.read_back(bytes);
     }
     buf.unmap();
     Ok(())
 }
 
-/// Wait until all submitted work is done.
-pub(crate) fn wait(device: &wgpu::Device) -> Result<(), GpuError> {
-    device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| GpuError::Readback(e.to_string()))
+/// Wait until all submitted work is done (counted).
+pub(crate) fn wait(ctx: &GpuContext) -> Result<(), GpuError> {
+    ctx.tally.waited();
+    ctx.device.poll(wgpu::PollType::wait_indefinitely()).map(|_| ()).map_err(|e| GpuError::Readback(e.to_string()))
 }

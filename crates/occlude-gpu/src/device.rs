@@ -64,6 +64,8 @@ pub struct GpuContext {
     pub info: wgpu::AdapterInfo,
     /// Capabilities and tier.
     pub caps: Capabilities,
+    /// Counters of the work issued through the crate's helpers (`counters.rs`).
+    pub(crate) tally: crate::counters::Tally,
 }
 
 fn rank(t: wgpu::DeviceType) -> u8 {
@@ -157,5 +159,5 @@ pub fn open_device(cfg: &DeviceConfig) -> Result<GpuContext, GpuError> {
         caps.tier,
         caps.max_storage_binding_bytes >> 20
     );
-    Ok(GpuContext { instance, adapter, device, queue, info, caps })
+    Ok(GpuContext { instance, adapter, device, queue, info, caps, tally: Default::default() })
 }

@@ -11,6 +11,7 @@
 
 mod backend;
 mod buffers;
+mod counters;
 pub mod device;
 pub mod layout;
 mod pool;
@@ -18,6 +19,7 @@ mod recon;
 pub mod shaders;
 
 pub use backend::Backend;
+pub use counters::GpuCounters;
 pub use device::{open_device, Capabilities, DeviceConfig, GpuContext, Tier, ADAPTER_ENV};
 pub use layout::GpuVertex;
 pub use pool::MeshBufferConfig;

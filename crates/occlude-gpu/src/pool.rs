@@ -1,7 +1,9 @@
 //! Size-class pools of per-sector mesh buffers.
 //!
 //! Class `k` holds `initial_triangles << k` triangles (3 vertices of 24 bytes and 3 u32
-//! indices each). A sector keeps its buffer while it fits; when its last triangle count
+//! indices each). A sector starts in the class its brick count asks for
+//! (`first_triangles_per_brick`) and keeps its buffer while it fits and its bricks do not
+//! ask for more; when its last triangle count
 //! passed `grow_at_fill` of the capacity it moves to the next class (×2) at its next
 //! re-mesh; when the GPU's counter shows it overflowed, it is re-emitted at once into the
 //! smallest class that fits under the fill limit, before it can be drawn. Released
@@ -9,6 +11,7 @@
 //! reused.
 
 use crate::buffers::make;
+use crate::device::GpuContext;
 use crate::layout::{GpuVertex, SectorParams};
 
 /// Mesh buffer growth policy.
@@ -18,11 +21,16 @@ pub struct MeshBufferConfig {
     pub initial_triangles: u32,
     /// Fill fraction past which a sector moves to the next class at its next re-mesh. Default 0.8.
     pub grow_at_fill: f32,
+    /// Expected triangles per brick, to size a sector's buffer from its brick count: a new
+    /// sector's first buffer, and a move up a class before the emit when a sector gained
+    /// bricks (the room scenes average ~105 per brick at 1 and 2 cm, so with the 80 % fill
+    /// limit an emit rarely overflows). 0 sizes by triangle counts alone. Default 96.
+    pub first_triangles_per_brick: u32,
 }
 
 impl Default for MeshBufferConfig {
     fn default() -> Self {
-        MeshBufferConfig { initial_triangles: 1024, grow_at_fill: 0.8 }
+        MeshBufferConfig { initial_triangles: 1024, grow_at_fill: 0.8, first_triangles_per_brick: 96 }
     }
 }
 
@@ -38,6 +46,10 @@ impl MeshBufferConfig {
             k += 1;
         }
         k
+    }
+    /// Class of a new sector's first buffer, from its brick count.
+    pub fn first_class(&self, bricks: u32) -> u32 {
+        self.class_for(bricks.saturating_mul(self.first_triangles_per_brick))
     }
 }
 
@@ -73,7 +85,7 @@ impl MeshPool {
     /// Take an entry of `class`: from the free list (second value true: needs a clear) or new.
     pub fn take(
         &mut self,
-        device: &wgpu::Device,
+        ctx: &GpuContext,
         cfg: &MeshBufferConfig,
         class: u32,
         emit_layout: &wgpu::BindGroupLayout,
@@ -87,19 +99,19 @@ impl MeshPool {
         let cap = cfg.capacity(class);
         let usage = wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_SRC | wgpu::BufferUsages::COPY_DST;
         let vertices = make(
-            device,
+            ctx,
             "occlude sector vertices",
             cap * 3 * size_of::<GpuVertex>() as u64,
             usage | wgpu::BufferUsages::VERTEX,
         );
-        let indices = make(device, "occlude sector indices", cap * 3 * 4, usage | wgpu::BufferUsages::INDEX);
+        let indices = make(ctx, "occlude sector indices", cap * 3 * 4, usage | wgpu::BufferUsages::INDEX);
         let params = make(
-            device,
+            ctx,
             "occlude sector params",
             size_of::<SectorParams>() as u64,
             wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST,
         );
-        let emit_bg = device.create_bind_group(&wgpu::BindGroupDescriptor {
+        let emit_bg = ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
             label: Some("occlude sector emit"),
             layout: emit_layout,
             entries: &[
@@ -109,7 +121,7 @@ impl MeshPool {
             ],
         });
         let clear = |b: &wgpu::Buffer| {
-            device.create_bind_group(&wgpu::BindGroupDescriptor {
+            ctx.device.create_bind_group(&wgpu::BindGroupDescriptor {
                 label: Some("occlude clear mesh buffer"),
                 layout: clear_layout,
                 entries: &[wgpu::BindGroupEntry { binding: 0, resource: b.as_entire_binding() }],
@@ -141,12 +153,17 @@ mod tests {
 
     #[test]
     fn growth_policy_classes() {
-        let c = MeshBufferConfig { initial_triangles: 100, grow_at_fill: 0.8 };
+        let c = MeshBufferConfig { initial_triangles: 100, grow_at_fill: 0.8, first_triangles_per_brick: 0 };
         assert_eq!(c.capacity(0), 100);
         assert_eq!(c.capacity(3), 800);
         assert_eq!(c.class_for(0), 0);
         assert_eq!(c.class_for(80), 0, "80 % fill still fits");
         assert_eq!(c.class_for(81), 1, "past 80 % the next class (×2)");
         assert_eq!(c.class_for(161), 2);
+        assert_eq!(c.first_class(50), 0, "no estimate: class 0");
+        let c = MeshBufferConfig { first_triangles_per_brick: 10, ..c };
+        assert_eq!(c.first_class(8), 0, "80 triangles fit class 0");
+        assert_eq!(c.first_class(9), 1);
+        assert_eq!(c.first_class(u32::MAX), c.class_for(u32::MAX), "no overflow in the estimate");
     }
 }

@@ -13,7 +13,7 @@ use crate::buffers::{align256, Growable};
 use crate::device::{open_device, DeviceConfig, GpuContext};
 use crate::layout::{GpuVertex, SectorParams};
 use crate::pool::{MeshBufferConfig, MeshEntry, MeshPool};
-use crate::GpuError;
+use crate::{GpuCounters, GpuError};
 use occlude_core::keys::BRICK_VOXELS;
 use occlude_core::stats::StageTimes;
 use occlude_core::{BrickKey, FusionConfig, Integrator, MapConfig, MemoryReport, SectorKey, TsdfMap};
@@ -118,6 +118,8 @@ pub struct GpuReconstruction {
     change_until: Vec<u32>,
     /// Dynamic frames integrated (wrapping), as the CPU integrator counts them.
     frame_index: u32,
+    /// Counters at the last [`Self::take_counters`].
+    counters_taken: GpuCounters,
 }
 
 impl GpuReconstruction {
@@ -155,6 +157,7 @@ impl GpuReconstruction {
             scratch: Scratch::default(),
             change_until: Vec::new(),
             frame_index: 0,
+            counters_taken: GpuCounters::default(),
             ctx,
         })
     }
@@ -170,6 +173,17 @@ impl GpuReconstruction {
     /// The fusion config.
     pub fn fusion_config(&self) -> &FusionConfig {
         &self.fusion
+    }
+    /// Device work issued so far (submissions, waits, buffers, bytes, dispatches), cumulative.
+    pub fn counters(&self) -> GpuCounters {
+        self.ctx.counters()
+    }
+    /// Device work issued since the previous call (or since creation), for per-call figures.
+    pub fn take_counters(&mut self) -> GpuCounters {
+        let now = self.ctx.counters();
+        let delta = now.since(&self.counters_taken);
+        self.counters_taken = now;
+        delta
     }
     /// Growth, overflow and pooling counters.
     pub fn stats(&self) -> GpuStats {

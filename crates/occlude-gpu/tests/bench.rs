@@ -8,7 +8,7 @@
 
 use glam::Vec3;
 use occlude_core::{FusionConfig, MapConfig, Reconstruction};
-use occlude_gpu::{DeviceConfig, GpuReconstruction};
+use occlude_gpu::{DeviceConfig, GpuCounters, GpuReconstruction};
 use occlude_sim::scene::ShapeScene;
 use occlude_sim::sensor::{DepthCamera, NoiseModel};
 use occlude_sim::trajectory::orbit;
@@ -56,10 +56,14 @@ fn bench_stages_at(frames: &[occlude_core::DepthFrame], w: occlude_core::Intrins
             return;
         }
     };
+    gpu.take_counters();
+    let (mut fuse_c, mut mesh_c) = (GpuCounters::default(), GpuCounters::default());
     let t = Instant::now();
     for f in frames {
         gpu.integrate(f).unwrap();
+        fuse_c = fuse_c + gpu.take_counters();
         gpu.update_mesh().unwrap();
+        mesh_c = mesh_c + gpu.take_counters();
     }
     let gpu_s = t.elapsed().as_secs_f64();
     println!(
@@ -80,6 +84,9 @@ fn bench_stages_at(frames: &[occlude_core::DepthFrame], w: occlude_core::Intrins
             );
         }
     }
+    println!("gpu counters over {} frames, fusion:  {fuse_c}", frames.len());
+    println!("gpu counters over {} frames, meshing: {mesh_c}", frames.len());
+    println!("gpu stats: {:?}", gpu.stats());
     for stage in ["fusion", "meshing"] {
         let p50 =
             |t: &occlude_core::stats::StageTimes| t.summary().into_iter().find(|(s, _)| s == stage).map(|(_, p)| p.p50);

@@ -285,8 +285,9 @@ fn overflow_is_detected_and_remeshed_before_publishing() {
     let map = MapConfig { voxel_size_m: voxel, sector_bricks: 4 };
     let fusion = FusionConfig::default();
     let Some(mut g) = gpu(map, fusion) else { return };
-    // Tiny first class: every non-trivial sector overflows on its first emit.
-    g.mesh_buffers = MeshBufferConfig { initial_triangles: 16, grow_at_fill: 0.8 };
+    // Tiny first class, not sized from the brick count: every non-trivial sector
+    // overflows on its first emit.
+    g.mesh_buffers = MeshBufferConfig { initial_triangles: 16, grow_at_fill: 0.8, first_triangles_per_brick: 0 };
     let frames = room_frames(3);
     g.integrate(&frames[0]).unwrap();
     g.update_mesh().unwrap();
@@ -323,9 +324,13 @@ fn steady_state_reuses_buffers_and_memory_is_exact() {
     let map = MapConfig { voxel_size_m: voxel, sector_bricks: 4 };
     let Some(mut g) = gpu(map, FusionConfig::default()) else { return };
     let frames = room_frames(2);
-    for f in &frames {
-        g.integrate(f).unwrap();
-        g.update_mesh().unwrap();
+    // Warm-up: two rounds, so that sectors whose first buffer (sized from their brick
+    // count) filled past 80 % as the weights grew have moved up a class.
+    for _ in 0..2 {
+        for f in &frames {
+            g.integrate(f).unwrap();
+            g.update_mesh().unwrap();
+        }
     }
     let created = g.stats().mesh_buffers_created;
     let before = g.memory();

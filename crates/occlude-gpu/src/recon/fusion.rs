@@ -51,7 +51,7 @@ impl GpuReconstruction {
         };
         let n = self.scratch.slots.len();
 
-        let d = &self.ctx.device;
+        let d = &self.ctx;
         let depth = self.integrator.masked_depth_m();
         let r1 = self.bufs.depth.ensure(d, depth.len() as u64 * 4);
         let r2 = self.bufs.visit.ensure(d, n as u64 * 4);
@@ -60,9 +60,9 @@ impl GpuReconstruction {
             self.bufs.brick_out_read.ensure(d, n as u64 * 4);
         }
         self.bufs.generation += (r1 | r2 | r3) as u64;
-        let q = &self.ctx.queue;
-        q.write_buffer(&self.bufs.depth.buf, 0, bytemuck::cast_slice(depth));
-        q.write_buffer(&self.bufs.visit.buf, 0, bytemuck::cast_slice(&self.scratch.slots));
+        let q = &self.ctx;
+        q.write(&self.bufs.depth.buf, 0, bytemuck::cast_slice(depth));
+        q.write(&self.bufs.visit.buf, 0, bytemuck::cast_slice(&self.scratch.slots));
         let cam = frame.world_from_camera.inverse();
         let k = frame.intrinsics;
         let r = cam.rotation;
@@ -95,7 +95,7 @@ impl GpuReconstruction {
             carve_weight: cfg.carve_weight,
             pad: [0.0; 3],
         };
-        q.write_buffer(&self.bufs.fuse_params, 0, bytemuck::bytes_of(&params));
+        q.write(&self.bufs.fuse_params, 0, bytemuck::bytes_of(&params));
         if dynamic {
             let dy = cfg.dynamic;
             let dp = DynParams {
@@ -107,7 +107,7 @@ impl GpuReconstruction {
                 flags: if dy.change_min_voxels > 0 { DYN_FLAG_DETECT } else { 0 },
                 pad: [0; 2],
             };
-            q.write_buffer(&self.bufs.dyn_params, 0, bytemuck::bytes_of(&dp));
+            q.write(&self.bufs.dyn_params, 0, bytemuck::bytes_of(&dp));
         }
         self.bind_groups();
         let groups = self.groups.as_ref().expect("bind groups built");
@@ -127,21 +127,17 @@ impl GpuReconstruction {
                     pass.set_bind_group(0, &groups.fuse, &[]);
                 }
                 let (x, y) = grid(n as u32);
-                pass.dispatch_workgroups(x, y, 1);
+                self.ctx.dispatch(&mut pass, x, y);
             }
             if dynamic {
                 enc.copy_buffer_to_buffer(&self.bufs.brick_out.buf, 0, &self.bufs.brick_out_read.buf, 0, n as u64 * 4);
             }
         }
         self.resolve_ts(&mut enc, 0..2);
-        self.ctx.queue.submit([enc.finish()]);
-        let gpu = if self.ts.is_some() && n > 0 {
-            self.read_ts(&[0])?
-        } else {
-            wait(&self.ctx.device).map(|_| Vec::new())?
-        };
+        self.ctx.submit(enc);
+        let gpu = if self.ts.is_some() && n > 0 { self.read_ts(&[0])? } else { wait(&self.ctx).map(|_| Vec::new())? };
         if dynamic && n > 0 {
-            read_mapped(&self.ctx.device, &self.bufs.brick_out_read.buf, n as u64 * 4, &mut self.scratch.bytes)?;
+            read_mapped(&self.ctx, &self.bufs.brick_out_read.buf, n as u64 * 4, &mut self.scratch.bytes)?;
             let out = || self.scratch.bytes.chunks_exact(4).map(|c| u32::from_ne_bytes([c[0], c[1], c[2], c[3]]));
             let window = cfg.dynamic.change_window_frames;
             let mut changed = 0;
@@ -218,16 +214,16 @@ impl GpuReconstruction {
         let t1 = Instant::now();
         self.ensure_slots(self.map.pool.capacity())?;
         self.refresh_slots(&visited);
-        let d = &self.ctx.device;
+        let d = &self.ctx;
         let s = &self.scratch;
         let r = self.bufs.points.ensure(d, s.points.len() as u64 * 16)
             | self.bufs.rays.ensure(d, s.rays.len() as u64 * 4)
             | self.bufs.groups.ensure(d, s.groups.len() as u64 * 16);
         self.bufs.generation += r as u64;
-        let q = &self.ctx.queue;
-        q.write_buffer(&self.bufs.points.buf, 0, bytemuck::cast_slice(&s.points));
-        q.write_buffer(&self.bufs.rays.buf, 0, bytemuck::cast_slice(&s.rays));
-        q.write_buffer(&self.bufs.groups.buf, 0, bytemuck::cast_slice(&s.groups));
+        let q = &self.ctx;
+        q.write(&self.bufs.points.buf, 0, bytemuck::cast_slice(&s.points));
+        q.write(&self.bufs.rays.buf, 0, bytemuck::cast_slice(&s.rays));
+        q.write(&self.bufs.groups.buf, 0, bytemuck::cast_slice(&s.groups));
         let params = PointParams {
             origin: o.extend(0.0).to_array(),
             voxel_size_m: vs,
@@ -238,7 +234,7 @@ impl GpuReconstruction {
             inf_bits: f32::INFINITY.to_bits(),
             pad: [0; 2],
         };
-        q.write_buffer(&self.bufs.point_params, 0, bytemuck::bytes_of(&params));
+        q.write(&self.bufs.point_params, 0, bytemuck::bytes_of(&params));
         let n_groups = s.groups.len() as u32;
         self.bind_groups();
         let groups = self.groups.as_ref().expect("bind groups built");
@@ -252,11 +248,11 @@ impl GpuReconstruction {
             pass.set_pipeline(&self.pipes.points);
             pass.set_bind_group(0, &groups.points, &[]);
             let (x, y) = grid(n_groups.div_ceil(64));
-            pass.dispatch_workgroups(x, y, 1);
+            self.ctx.dispatch(&mut pass, x, y);
         }
         self.resolve_ts(&mut enc, 0..2);
-        self.ctx.queue.submit([enc.finish()]);
-        let gpu = if self.ts.is_some() { self.read_ts(&[0])? } else { wait(&self.ctx.device).map(|_| Vec::new())? };
+        self.ctx.submit(enc);
+        let gpu = if self.ts.is_some() { self.read_ts(&[0])? } else { wait(&self.ctx).map(|_| Vec::new())? };
         for &(_, key) in &visited {
             self.map.mark_changed(key);
         }

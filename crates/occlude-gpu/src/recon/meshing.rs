@@ -42,7 +42,7 @@ impl GpuReconstruction {
             for &slot in &s.nbr_dirty[i..j] {
                 s.bytes.extend_from_slice(bytemuck::cast_slice(&self.nbr_mirror[slot as usize]));
             }
-            self.ctx.queue.write_buffer(&self.bufs.neighbours, s.nbr_dirty[i] as u64 * NEIGHBOURS as u64 * 4, &s.bytes);
+            self.ctx.write(&self.bufs.neighbours, s.nbr_dirty[i] as u64 * NEIGHBOURS as u64 * 4, &s.bytes);
             i = j;
         }
         s.nbr_dirty.clear();
@@ -51,7 +51,7 @@ impl GpuReconstruction {
     pub(super) fn take_entry(&mut self, class: u32) -> (MeshEntry, bool) {
         let emit_layout = self.pipes.emit.get_bind_group_layout(1);
         let clear_layout = self.pipes.clear_words.get_bind_group_layout(0);
-        self.pool.take(&self.ctx.device, &self.mesh_buffers, class, &emit_layout, &clear_layout)
+        self.pool.take(&self.ctx, &self.mesh_buffers, class, &emit_layout, &clear_layout)
     }
 
     pub(super) fn record_clear(&self, enc: &mut wgpu::CommandEncoder, e: &MeshEntry) {
@@ -63,7 +63,7 @@ impl GpuReconstruction {
         for (bg, bytes) in e.clear_bgs.iter().zip([e.vertices.size(), e.indices.size()]) {
             pass.set_bind_group(0, bg, &[]);
             let (x, y) = grid((bytes / 4).div_ceil(256) as u32);
-            pass.dispatch_workgroups(x, y, 1);
+            self.ctx.dispatch(&mut pass, x, y);
         }
     }
 
@@ -121,7 +121,7 @@ impl GpuReconstruction {
             ranges.push([first, bricks.len() as u32 - first]);
         }
         self.upload_neighbours();
-        let d = &self.ctx.device;
+        let d = &self.ctx;
         let nb = bricks.len() as u64;
         let ns = dirty.len() as u64;
         let r = self.bufs.bricks.ensure(d, nb * 16)
@@ -130,16 +130,16 @@ impl GpuReconstruction {
             | self.bufs.sector_counts.ensure(d, ns * 4);
         self.bufs.counts_read.ensure(d, ns * 4);
         self.note(r);
-        let q = &self.ctx.queue;
-        q.write_buffer(&self.bufs.bricks.buf, 0, bytemuck::cast_slice(&bricks));
-        q.write_buffer(&self.bufs.ranges.buf, 0, bytemuck::cast_slice(&ranges));
+        let q = &self.ctx;
+        q.write(&self.bufs.bricks.buf, 0, bytemuck::cast_slice(&bricks));
+        q.write(&self.bufs.ranges.buf, 0, bytemuck::cast_slice(&ranges));
         let mp = MeshParams {
             voxel_size_m: self.map.voxel_size_m(),
             min_weight: self.fusion.min_weight_for_mesh,
             brick_count: nb as u32,
             sector_count: ns as u32,
         };
-        q.write_buffer(&self.bufs.mesh_params, 0, bytemuck::bytes_of(&mp));
+        q.write(&self.bufs.mesh_params, 0, bytemuck::bytes_of(&mp));
 
         // Pick each sector's target buffer: keep the current one unless its last mesh
         // filled more than the growth threshold (then the next class, ×2).
@@ -157,13 +157,19 @@ impl GpuReconstruction {
                 targets.push(None);
                 continue;
             }
+            // The class the brick count alone asks for: a sector that gained bricks moves up
+            // before its emit rather than overflowing in it.
+            let by_bricks = self.mesh_buffers.first_class(n);
             let entry = match old {
-                Some(o) if (o.tris as f64) <= self.mesh_buffers.grow_at_fill as f64 * o.entry.cap_tris as f64 => {
+                Some(o)
+                    if (o.tris as f64) <= self.mesh_buffers.grow_at_fill as f64 * o.entry.cap_tris as f64
+                        && o.entry.class >= by_bricks =>
+                {
                     o.entry
                 }
                 Some(o) => {
                     self.stats.grows += 1;
-                    let class = (o.entry.class + 1).max(self.mesh_buffers.class_for(o.tris));
+                    let class = (o.entry.class + 1).max(self.mesh_buffers.class_for(o.tris)).max(by_bricks);
                     released.push(o.entry);
                     let (e, reused) = self.take_entry(class);
                     if reused {
@@ -172,7 +178,7 @@ impl GpuReconstruction {
                     e
                 }
                 None => {
-                    let (e, reused) = self.take_entry(0);
+                    let (e, reused) = self.take_entry(by_bricks);
                     if reused {
                         to_clear.push(i);
                     }
@@ -185,7 +191,7 @@ impl GpuReconstruction {
                 brick_count: n,
                 sector_index: i as u32,
             };
-            self.ctx.queue.write_buffer(&entry.params, 0, bytemuck::bytes_of(&sp));
+            self.ctx.write(&entry.params, 0, bytemuck::bytes_of(&sp));
             targets.push(Some(entry));
         }
 
@@ -205,10 +211,10 @@ impl GpuReconstruction {
             pass.set_pipeline(&self.pipes.count);
             pass.set_bind_group(0, &groups.count, &[]);
             let (x, y) = grid(nb as u32);
-            pass.dispatch_workgroups(x, y, 1);
+            self.ctx.dispatch(&mut pass, x, y);
             pass.set_pipeline(&self.pipes.scan);
             pass.set_bind_group(0, &groups.scan, &[]);
-            pass.dispatch_workgroups((ns as u32).div_ceil(64), 1, 1);
+            self.ctx.dispatch(&mut pass, (ns as u32).div_ceil(64), 1);
         } else {
             enc.clear_buffer(&self.bufs.sector_counts.buf, 0, None);
         }
@@ -223,7 +229,7 @@ impl GpuReconstruction {
                 if let Some(e) = t {
                     pass.set_bind_group(1, &e.emit_bg, &[]);
                     let (x, y) = grid(ranges[i][1]);
-                    pass.dispatch_workgroups(x, y, 1);
+                    self.ctx.dispatch(&mut pass, x, y);
                 }
             }
         }
@@ -232,9 +238,9 @@ impl GpuReconstruction {
         if nb > 0 {
             self.resolve_ts(&mut enc, 2..6);
         }
-        self.ctx.queue.submit([enc.finish()]);
+        self.ctx.submit(enc);
         let tr = Instant::now();
-        read_mapped(&self.ctx.device, &self.bufs.counts_read.buf, ns * 4, &mut self.scratch.bytes)?;
+        read_mapped(&self.ctx, &self.bufs.counts_read.buf, ns * 4, &mut self.scratch.bytes)?;
         self.stats.count_readbacks += 1;
         let counts: Vec<u32> = bytemuck::cast_slice(&self.scratch.bytes).to_vec();
         let readback_ms = tr.elapsed().as_secs_f64() * 1e3;
@@ -259,7 +265,7 @@ impl GpuReconstruction {
                     brick_count: ranges[i][1],
                     sector_index: i as u32,
                 };
-                self.ctx.queue.write_buffer(&e.params, 0, bytemuck::bytes_of(&sp));
+                self.ctx.write(&e.params, 0, bytemuck::bytes_of(&sp));
                 if reused {
                     redo_clear.push(i);
                 }
@@ -285,12 +291,12 @@ impl GpuReconstruction {
                     if let Some(e) = &targets[i] {
                         pass.set_bind_group(1, &e.emit_bg, &[]);
                         let (x, y) = grid(ranges[i][1]);
-                        pass.dispatch_workgroups(x, y, 1);
+                        self.ctx.dispatch(&mut pass, x, y);
                     }
                 }
             }
-            self.ctx.queue.submit([enc.finish()]);
-            wait(&self.ctx.device)?;
+            self.ctx.submit(enc);
+            wait(&self.ctx)?;
         }
 
         // Publish.

@@ -51,7 +51,7 @@ impl GpuReconstruction {
         if total == 0 {
             return Ok(Vec::new());
         }
-        self.bufs.mesh_read.ensure(&self.ctx.device, total);
+        self.bufs.mesh_read.ensure(&self.ctx, total);
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         let mut off = 0;
         for k in &keys {
@@ -60,8 +60,8 @@ impl GpuReconstruction {
             enc.copy_buffer_to_buffer(&s.entry.vertices, 0, &self.bufs.mesh_read.buf, off, b);
             off += b;
         }
-        self.ctx.queue.submit([enc.finish()]);
-        read_mapped(&self.ctx.device, &self.bufs.mesh_read.buf, total, &mut self.scratch.bytes)?;
+        self.ctx.submit(enc);
+        read_mapped(&self.ctx, &self.bufs.mesh_read.buf, total, &mut self.scratch.bytes)?;
         let verts: &[GpuVertex] = bytemuck::cast_slice(&self.scratch.bytes);
         let mut out = Vec::with_capacity(keys.len());
         let mut at = 0usize;
@@ -96,13 +96,13 @@ impl GpuReconstruction {
         if n == 0 {
             return Ok(Vec::new());
         }
-        let rb = self.bufs.voxels_read.get_or_insert_with(|| readback(&self.ctx.device, "occlude voxel readback", n));
-        rb.ensure(&self.ctx.device, n);
+        let rb = self.bufs.voxels_read.get_or_insert_with(|| readback(&self.ctx, "occlude voxel readback", n));
+        rb.ensure(&self.ctx, n);
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
         enc.copy_buffer_to_buffer(&self.bufs.voxels, 0, &rb.buf, 0, n);
-        self.ctx.queue.submit([enc.finish()]);
+        self.ctx.submit(enc);
         let mut bytes = Vec::new();
-        read_mapped(&self.ctx.device, &rb.buf, n, &mut bytes)?;
+        read_mapped(&self.ctx, &rb.buf, n, &mut bytes)?;
         Ok(bytemuck::cast_slice(&bytes).to_vec())
     }
 
@@ -114,9 +114,9 @@ impl GpuReconstruction {
         if n == 0 {
             return Ok(Vec::new());
         }
-        let d = &self.ctx.device;
+        let d = &self.ctx;
         let rb = make(d, "occlude brick readback", n, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST);
-        let mut enc = d.create_command_encoder(&Default::default());
+        let mut enc = d.device.create_command_encoder(&Default::default());
         for (i, &k) in keys.iter().enumerate() {
             let slot = self
                 .map
@@ -130,7 +130,7 @@ impl GpuReconstruction {
                 SLOT_BYTES,
             );
         }
-        self.ctx.queue.submit([enc.finish()]);
+        self.ctx.submit(enc);
         let mut bytes = Vec::new();
         read_mapped(d, &rb, n, &mut bytes)?;
         Ok(bytemuck::cast_slice(&bytes).to_vec())
@@ -166,9 +166,9 @@ impl GpuReconstruction {
             // The CPU mirror gets the words too (cheap, and keeps it meaningful).
             self.map.pool.brick_mut(slot).copy_from_slice(words);
             self.gpu_keys[slot as usize] = Some(k);
-            let q = &self.ctx.queue;
-            q.write_buffer(&self.bufs.slot_keys, slot as u64 * 16, bytemuck::cast_slice(&[k.0.x, k.0.y, k.0.z, 0]));
-            q.write_buffer(&self.bufs.voxels, slot as u64 * SLOT_BYTES, bytemuck::cast_slice(words));
+            let q = &self.ctx;
+            q.write(&self.bufs.slot_keys, slot as u64 * 16, bytemuck::cast_slice(&[k.0.x, k.0.y, k.0.z, 0]));
+            q.write(&self.bufs.voxels, slot as u64 * SLOT_BYTES, bytemuck::cast_slice(words));
             self.map.mark_changed(k);
         }
         Ok(())

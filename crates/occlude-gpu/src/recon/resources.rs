@@ -68,9 +68,10 @@ pub(super) struct BindGroups {
     pub(super) clear_slots: wgpu::BindGroup,
 }
 
-/// Buffers of the reconstruction. Upload buffers are written through `Queue::write_buffer`
-/// (wgpu stages those writes in its own reused staging memory) into these persistent
-/// destinations, which only ever grow ×2: no buffer is created per frame in steady state.
+/// Buffers of the reconstruction: persistent destinations that only ever grow ×2, so no
+/// buffer of ours is created per frame in steady state. Uploads go through
+/// `Queue::write_buffer`, which in wgpu 30 stages each write in a buffer of its own
+/// (counted as `uploads` in [`crate::GpuCounters`]).
 #[derive(Debug)]
 pub(super) struct Buffers {
     pub(super) generation: u64,
@@ -117,16 +118,16 @@ pub(super) struct Scratch {
     pub(super) bytes: Vec<u8>,
 }
 
-fn storage(device: &wgpu::Device, label: &'static str, size: u64, extra: wgpu::BufferUsages) -> Growable {
-    Growable::new(device, label, size, wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | extra)
+fn storage(ctx: &GpuContext, label: &'static str, size: u64, extra: wgpu::BufferUsages) -> Growable {
+    Growable::new(ctx, label, size, wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST | extra)
 }
 
-pub(super) fn readback(device: &wgpu::Device, label: &'static str, size: u64) -> Growable {
-    Growable::new(device, label, size, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST)
+pub(super) fn readback(ctx: &GpuContext, label: &'static str, size: u64) -> Growable {
+    Growable::new(ctx, label, size, wgpu::BufferUsages::MAP_READ | wgpu::BufferUsages::COPY_DST)
 }
 
-fn uniform(device: &wgpu::Device, label: &str, size: u64) -> wgpu::Buffer {
-    make(device, label, size, wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST)
+fn uniform(ctx: &GpuContext, label: &str, size: u64) -> wgpu::Buffer {
+    make(ctx, label, size, wgpu::BufferUsages::UNIFORM | wgpu::BufferUsages::COPY_DST)
 }
 
 fn pool_usage() -> wgpu::BufferUsages {
@@ -140,7 +141,7 @@ fn entries<'a>(list: &[(u32, &'a wgpu::Buffer)]) -> Vec<wgpu::BindGroupEntry<'a>
 impl Buffers {
     /// The persistent buffers at their initial sizes, with the marching-cubes tables uploaded.
     pub(super) fn new(ctx: &GpuContext) -> Self {
-        let d = &ctx.device;
+        let d = ctx;
         // Marching-cubes tables: 256 × 16 edge indices, then the 12 edges' corners.
         let mut tables: Vec<i32> = Vec::with_capacity(256 * 16 + 24);
         for row in tri_table().iter() {
@@ -155,7 +156,7 @@ impl Buffers {
             (tables.len() * 4) as u64,
             wgpu::BufferUsages::STORAGE | wgpu::BufferUsages::COPY_DST,
         );
-        ctx.queue.write_buffer(&tables_buf, 0, bytemuck::cast_slice(&tables));
+        ctx.write(&tables_buf, 0, bytemuck::cast_slice(&tables));
         let none = wgpu::BufferUsages::empty();
         Buffers {
             generation: 0,
@@ -200,8 +201,8 @@ impl GpuReconstruction {
             return Err(GpuError::Capacity { needed, limit });
         }
         let cap = needed.max(self.bufs.cap_slots * 2).min(limit);
-        let d = &self.ctx.device;
-        let mut enc = d.create_command_encoder(&Default::default());
+        let d = &self.ctx;
+        let mut enc = d.device.create_command_encoder(&Default::default());
         let mut grow = |old: &mut wgpu::Buffer, label: &str, per_slot: u64| {
             let new = make(d, label, cap * per_slot, pool_usage());
             enc.copy_buffer_to_buffer(old, 0, &new, 0, old.size());
@@ -210,7 +211,7 @@ impl GpuReconstruction {
         grow(&mut self.bufs.voxels, "occlude voxels", SLOT_BYTES);
         grow(&mut self.bufs.slot_keys, "occlude slot keys", 16);
         grow(&mut self.bufs.neighbours, "occlude neighbours", NEIGHBOURS as u64 * 4);
-        self.ctx.queue.submit([enc.finish()]);
+        self.ctx.submit(enc);
         self.bufs.cap_slots = cap;
         self.bufs.generation += 1;
         self.gpu_keys.resize(cap as usize, None);
@@ -228,11 +229,11 @@ impl GpuReconstruction {
     pub(super) fn bind_groups(&mut self) -> &BindGroups {
         let stale = self.groups.as_ref().is_none_or(|g| g.generation != self.bufs.generation);
         if stale {
-            let d = &self.ctx.device;
+            let d = &self.ctx;
             let b = &self.bufs;
             let p = &self.pipes;
             let bg = |pipe: &wgpu::ComputePipeline, list: &[(u32, &wgpu::Buffer)]| {
-                d.create_bind_group(&wgpu::BindGroupDescriptor {
+                d.device.create_bind_group(&wgpu::BindGroupDescriptor {
                     label: None,
                     layout: &pipe.get_bind_group_layout(0),
                     entries: &entries(list),
@@ -310,16 +311,16 @@ impl GpuReconstruction {
                 let k = self.gpu_keys[slot as usize].map_or(IVec3::ZERO, |k| k.0);
                 s.bytes.extend_from_slice(bytemuck::cast_slice(&[k.x, k.y, k.z, 0]));
             }
-            self.ctx.queue.write_buffer(&self.bufs.slot_keys, s.fresh[i] as u64 * 16, &s.bytes);
+            self.ctx.write(&self.bufs.slot_keys, s.fresh[i] as u64 * 16, &s.bytes);
             i = j;
         }
         // Fresh list for clear_slots: count, then slots.
         let n = s.fresh.len();
-        let r = self.bufs.fresh.ensure(&self.ctx.device, (n as u64 + 1) * 4);
+        let r = self.bufs.fresh.ensure(&self.ctx, (n as u64 + 1) * 4);
         if n > 0 {
             let s = &mut self.scratch;
             s.fresh.insert(0, n as u32);
-            self.ctx.queue.write_buffer(&self.bufs.fresh.buf, 0, bytemuck::cast_slice(&s.fresh));
+            self.ctx.write(&self.bufs.fresh.buf, 0, bytemuck::cast_slice(&s.fresh));
             s.fresh.remove(0);
         }
         self.note(r);
@@ -337,6 +338,6 @@ impl GpuReconstruction {
         pass.set_pipeline(&self.pipes.clear_slots);
         pass.set_bind_group(0, &groups.clear_slots, &[]);
         let (x, y) = grid(n);
-        pass.dispatch_workgroups(x, y, 1);
+        self.ctx.dispatch(&mut pass, x, y);
     }
 }

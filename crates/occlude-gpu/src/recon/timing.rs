@@ -22,9 +22,9 @@ pub(super) struct Timestamps {
 impl Timestamps {
     /// The query set and its resolve/readback buffers, where the adapter supports timestamps.
     pub(super) fn new(ctx: &GpuContext) -> Option<Self> {
-        let d = &ctx.device;
+        let d = ctx;
         ctx.caps.timestamps().then(|| Timestamps {
-            set: d.create_query_set(&wgpu::QuerySetDescriptor {
+            set: d.device.create_query_set(&wgpu::QuerySetDescriptor {
                 label: Some("occlude timestamps"),
                 ty: wgpu::QueryType::Timestamp,
                 count: QUERIES,
@@ -70,7 +70,7 @@ impl GpuReconstruction {
     /// GPU milliseconds of timestamp pairs starting at `pairs` (after the submission).
     pub(super) fn read_ts(&mut self, pairs: &[u32]) -> Result<Vec<f64>, GpuError> {
         let Some(t) = &self.ts else { return Ok(Vec::new()) };
-        read_mapped(&self.ctx.device, &t.read, TS_BYTES, &mut self.scratch.bytes)?;
+        read_mapped(&self.ctx, &t.read, TS_BYTES, &mut self.scratch.bytes)?;
         let ticks: &[u64] = bytemuck::cast_slice(&self.scratch.bytes);
         Ok(pairs
             .iter()
