@@ -235,11 +235,28 @@ pub fn run(a: StreamArgs) -> Result<()> {
         conns.len(),
         conns.iter().map(|c| c.camera_id.to_string()).collect::<Vec<_>>().join(", ")
     );
+    // Frames are read and compressed ahead on another thread, so pacing is not held up
+    // by PNG decoding.
+    let (tx, rx) = std::sync::mpsc::sync_channel::<Result<(usize, DepthFrameMsg)>>(8);
+    let loader = {
+        let (ds, indices) = (ds.clone(), indices.clone());
+        std::thread::spawn(move || {
+            for i in indices {
+                let msg = ds.load_frame(i).with_context(|| format!("frame {i}")).map(|f| {
+                    let m = f.world_from_camera.to_mat4().transpose().to_cols_array().map(f64::from);
+                    DepthFrameMsg::new(i as u64, f.timestamp_s, 0, m, (k.width, k.height), &f.depth)
+                });
+                if tx.send(msg.map(|m| (i, m))).is_err() {
+                    return;
+                }
+            }
+        })
+    };
     let pb = progress(indices.len() as u64, "streaming");
     let start = Instant::now();
     let mut bytes = 0u64;
-    for (n, &i) in indices.iter().enumerate() {
-        let frame = ds.load_frame(i).with_context(|| format!("frame {i}"))?;
+    for n in 0..indices.len() {
+        let (i, mut msg) = rx.recv().context("the frame reader stopped")??;
         if let Some(d) = due(n) {
             let n_conns = conns.len().max(1) as u32;
             while let Some(wait) = d.checked_sub(start.elapsed()) {
@@ -248,10 +265,10 @@ pub fn run(a: StreamArgs) -> Result<()> {
                 }
             }
         }
-        let m = frame.world_from_camera.to_mat4().transpose().to_cols_array().map(f64::from);
         for c in &mut conns {
-            let msg = DepthFrameMsg::new(i as u64, frame.timestamp_s, unix_us(), m, (k.width, k.height), &frame.depth);
-            let b = device::encode(&DeviceMessage::Depth(msg))?;
+            // Each device's copy gets its own send time.
+            msg.sent_unix_us = unix_us();
+            let b = device::encode(&DeviceMessage::Depth(msg.clone()))?;
             if b.len() > MAX_DEVICE_MESSAGE {
                 bail!("frame {i} takes {} bytes, over the device limit", b.len());
             }
@@ -261,6 +278,7 @@ pub fn run(a: StreamArgs) -> Result<()> {
         }
         pb.inc(1);
     }
+    let _ = loader.join();
     pb.finish_and_clear();
     let sent_s = start.elapsed().as_secs_f64();
     // Wait for every frame's ack (bounded).

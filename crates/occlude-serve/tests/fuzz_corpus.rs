@@ -12,6 +12,7 @@
 #[path = "../../../fuzz/fuzz_targets/common/viewer.rs"]
 mod viewer;
 
+use occlude_serve::device::{self, DepthFrameMsg, DeviceMessage, PointCloudMsg};
 use occlude_serve::inbound::Route;
 use occlude_serve::protocol::{self, CameraPose, Hello, Message, SectorMesh, MAX_CLIENT_MESSAGE};
 use std::path::{Path, PathBuf};
@@ -95,6 +96,10 @@ fn seeds() -> Vec<(&'static str, &'static str, Vec<u8>)> {
     for (name, m) in &messages {
         out.push(("viewer_message", name, cat(&[&[0], &protocol::encode(m).unwrap()])));
     }
+    // Device messages (/ingest), whole.
+    for (name, m) in device_messages() {
+        out.push(("viewer_message", name, cat(&[&[0], &device::encode(&m).unwrap()])));
+    }
     // Header-repaired form (mode 1): type index, then the payload only.
     let mesh = protocol::encode(&Message::SectorMesh(sample_mesh())).unwrap();
     out.push(("viewer_message", "repaired-sector-mesh", cat(&[&[1, 2], &mesh[protocol::HEADER_LEN..]])));
@@ -140,6 +145,30 @@ fn seeds() -> Vec<(&'static str, &'static str, Vec<u8>)> {
     out
 }
 
+fn device_messages() -> Vec<(&'static str, DeviceMessage)> {
+    let k = occlude_core::Intrinsics { width: 4, height: 2, fx: 3.0, fy: 3.0, cx: 1.5, cy: 0.5 };
+    let pose = [1.0, 0.0, 0.0, 0.1, 0.0, 1.0, 0.0, 0.2, 0.0, 0.0, 1.0, 0.3, 0.0, 0.0, 0.0, 1.0];
+    let u16s = occlude_core::DepthData::U16 { data: vec![1000, 0, 1200, 65535, 7, 8, 9, 10], scale_m: 0.001 };
+    let f32s = occlude_core::DepthData::F32(vec![1.0, 0.0, f32::NAN, 2.5, 3.0, -1.0, 0.5, 0.25]);
+    vec![
+        ("device-hello", DeviceMessage::Hello { token: "device-token".into() }),
+        ("device-intrinsics", DeviceMessage::Intrinsics(k)),
+        ("device-depth-u16", DeviceMessage::Depth(DepthFrameMsg::new(1, 0.5, 2, pose, (4, 2), &u16s))),
+        ("device-depth-f32", DeviceMessage::Depth(DepthFrameMsg::new(2, 0.6, 3, pose, (4, 2), &f32s))),
+        (
+            "device-points",
+            DeviceMessage::Points(PointCloudMsg {
+                frame_id: 3,
+                timestamp_s: 0.7,
+                sent_unix_us: 4,
+                origin: [0.0, 0.0, 0.0],
+                points: vec![[1.0, 0.0, 2.0], [0.0, 1.0, 2.0]],
+            }),
+        ),
+        ("device-ack", DeviceMessage::Ack { frame_id: 1, camera_id: 0, status: device::AckStatus::Fused }),
+    ]
+}
+
 fn seed(name: &str) -> Vec<u8> {
     seeds().into_iter().find(|s| s.1 == name).unwrap().2
 }
@@ -147,7 +176,9 @@ fn seed(name: &str) -> Vec<u8> {
 #[test]
 fn seeds_reach_their_paths() {
     for (target, name, bytes) in seeds() {
-        if target == "viewer_message" {
+        if target == "viewer_message" && name.starts_with("device-") {
+            assert!(viewer::check_device_message(&bytes).is_some(), "{name} decodes");
+        } else if target == "viewer_message" {
             assert!(viewer::check_message(&bytes).is_some(), "{name} decodes");
         }
     }
@@ -216,7 +247,7 @@ fn committed_corpus_and_regressions_replay_cleanly() {
                 let p = e.unwrap().path();
                 let data = std::fs::read(&p).unwrap();
                 let run = || match target {
-                    "viewer_message" => drop(viewer::check_message(&data)),
+                    "viewer_message" => drop((viewer::check_message(&data), viewer::check_device_message(&data))),
                     "viewer_http" => drop(viewer::check_http(&data)),
                     _ => drop(viewer::check_ws(&data)),
                 };

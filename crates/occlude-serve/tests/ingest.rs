@@ -256,3 +256,33 @@ fn bad_frames_and_tokens_close_only_their_connection_and_leave_the_map() {
     send(&mut a2, &message(f, 5));
     assert_eq!(acks(&mut a2, 1), vec![(5, AckStatus::Fused)]);
 }
+
+#[test]
+fn a_device_that_floods_and_never_reads_does_not_stall_another() {
+    let s = start();
+    let addr = s.server.local_addr();
+    // Device a sends frames as fast as it can and reads nothing the server sends.
+    let mut a = connect(addr, "/ingest");
+    assert_eq!(login(&mut a, T_A), 0);
+    let fa = frames(0, 12);
+    send(&mut a, &DeviceMessage::Intrinsics(fa[0].intrinsics));
+    for (i, f) in fa.iter().enumerate() {
+        send(&mut a, &message(f, i as u64));
+    }
+    // Device b, one frame at a time: each is fused, none waits behind a's.
+    let mut b = connect(addr, "/ingest");
+    assert_eq!(login(&mut b, T_B), 1);
+    let fb = frames(1, 3);
+    send(&mut b, &DeviceMessage::Intrinsics(fb[0].intrinsics));
+    for (i, f) in fb.iter().enumerate() {
+        send(&mut b, &message(f, i as u64));
+        assert_eq!(acks(&mut b, 1), vec![(i as u64, AckStatus::Fused)]);
+    }
+    // Every frame of a is accounted for: fused, or dropped from its own queue.
+    wait_for("device a's frames to be fused or dropped", || {
+        let st = &s.ingest.stats()[0];
+        st.frames_received == 12 && st.frames_fused + st.frames_dropped == 12
+    });
+    let st = s.ingest.stats();
+    assert_eq!((st[1].frames_fused, st[1].frames_dropped), (3, 0));
+}

@@ -1,4 +1,5 @@
-//! Checks of the viewer fuzz targets (`viewer_message`, `viewer_http`, `viewer_ws`).
+//! Checks of the viewer fuzz targets (`viewer_message`, which also covers the device
+//! messages of `/ingest`, `viewer_http`, `viewer_ws`).
 //!
 //! Shared, as source, with the stable replay test
 //! `crates/occlude-serve/tests/fuzz_corpus.rs` (`#[path]` include), so every committed
@@ -8,6 +9,7 @@
 //! handshake and frame reader with the server's configuration.
 #![allow(dead_code)]
 
+use occlude_serve::device::{self, DeviceMessage, MAX_DEVICE_MESSAGE};
 use occlude_serve::inbound::{self, Route, MAX_REQUEST_HEAD};
 use occlude_serve::protocol::{self, DecodeError, Message, HEADER_LEN, MAGIC, MAX_CLIENT_MESSAGE, MAX_MESSAGE};
 use std::io::{self, Read, Write};
@@ -76,6 +78,29 @@ pub fn check_message(data: &[u8]) -> Option<Message> {
     // The header matches except the flags byte, which decoders ignore (reserved).
     assert_eq!((&again[..7], &again[8..HEADER_LEN]), (&msg[..7], &msg[8..HEADER_LEN]), "re-encoded header");
     assert_eq!(protocol::decode(&again, MAX_MESSAGE).as_ref(), Ok(&m), "decode(encode(m)) = m");
+    Some(m)
+}
+
+/// The same input as a device-family message (`device::decode`, what the server runs on
+/// every `/ingest` message, at the device limit): message or error, never a panic; what
+/// decodes re-encodes to a message of the same length and header that decodes to the same
+/// value, and a depth frame's samples decompress to exactly width × height or fail.
+pub fn check_device_message(data: &[u8]) -> Option<DeviceMessage> {
+    let msg = message_bytes(data)?;
+    let got = device::decode(&msg, MAX_DEVICE_MESSAGE);
+    if let Err(DecodeError::TooLarge { len, .. }) = got {
+        assert!(len > MAX_DEVICE_MESSAGE);
+    }
+    let m = got.ok()?;
+    let again = device::encode(&m).expect("a decoded device message re-encodes");
+    assert_eq!(again.len(), msg.len(), "re-encoded length");
+    assert_eq!((&again[..7], &again[8..HEADER_LEN]), (&msg[..7], &msg[8..HEADER_LEN]), "re-encoded header");
+    assert_eq!(device::decode(&again, MAX_DEVICE_MESSAGE).as_ref(), Ok(&m), "decode(encode(m)) = m");
+    if let DeviceMessage::Depth(f) = &m {
+        if let Ok(samples) = f.samples() {
+            assert_eq!(samples.len() as u64, u64::from(f.width) * u64::from(f.height));
+        }
+    }
     Some(m)
 }
 
