@@ -2,11 +2,12 @@
 // corner and edge conventions, same interpolation clamp, same one-sided gradients).
 // Three kernels over the bricks of the dirty sectors of one update:
 //   count: one workgroup per brick (8×8 threads × 8 z) that first gathers the brick and
-//          its apron into workgroup memory; triangles per brick;
+//          its apron into workgroup memory; triangles per brick and per column of cubes;
 //   scan:  one thread per sector, exclusive prefix sum of its bricks' counts and the
 //          sector total (read back for all sectors in one copy);
 //   emit:  dispatched per sector into that sector's pooled vertex/index buffers (the
-//          dispatches are independent: group 0 is read-only in emit); each
+//          dispatches are independent: group 0 is read-only in emit); it skips bricks
+//          count found empty and takes the column counts from count; each
 //          brick writes at its scanned offset plus a workgroup prefix of its threads, so
 //          the output order is deterministic. Writes past the sector buffer's capacity
 //          are dropped; the host sees total > capacity and re-emits into a larger buffer
@@ -52,6 +53,11 @@ struct SectorParams {
 @group(0) @binding(6) var<storage, read_write> sector_counts: array<u32>;
 // 256 rows × 16 edge indices (-1 terminated), then 12 × (corner a, corner b).
 @group(0) @binding(7) var<storage, read> tables: array<i32>;
+// Per brick, 64 words: the triangle count of each (x, y) column of cubes, written by count
+// and read by emit (through the read-only `column_counts_in`), so that emit does not
+// classify every cube a second time.
+@group(0) @binding(8) var<storage, read_write> column_counts: array<u32>;
+@group(0) @binding(8) var<storage, read> column_counts_in: array<u32>;
 
 @group(1) @binding(0) var<uniform> S: SectorParams;
 @group(1) @binding(1) var<storage, read_write> out_vertices: array<f32>;
@@ -201,7 +207,9 @@ fn count(
         }
         return;
     }
-    wg_counts[li] = column_triangles(i32(lid.x), i32(lid.y));
+    let n = column_triangles(i32(lid.x), i32(lid.y));
+    wg_counts[li] = n;
+    column_counts[b * 64u + li] = n;
     workgroupBarrier();
     if li == 0u {
         var total = 0u;
@@ -250,6 +258,10 @@ fn emit(
         return;
     }
     let b = S.first_brick + local_b;
+    // A brick without triangles (count's result) is skipped before its gather.
+    if brick_offsets[2u * b] == 0u {
+        return;
+    }
     let br = bricks[b];
     let slot = br.slot;
     let x = i32(lid.x);
@@ -257,7 +269,7 @@ fn emit(
     if load_block(slot, li) != 3u {
         return;
     }
-    wg_counts[li] = column_triangles(x, y);
+    wg_counts[li] = column_counts_in[b * 64u + li];
     workgroupBarrier();
     if li == 0u {
         var running = brick_offsets[2u * b + 1u];

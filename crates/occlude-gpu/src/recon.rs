@@ -210,6 +210,7 @@ impl GpuReconstruction {
             &b.bricks.buf,
             &b.ranges.buf,
             &b.brick_scan.buf,
+            &b.column_counts.buf,
             &b.sector_counts.buf,
             &b.counts_read.buf,
             &b.mesh_read.buf,

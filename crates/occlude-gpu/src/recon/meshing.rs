@@ -127,6 +127,7 @@ impl GpuReconstruction {
         let r = self.bufs.bricks.ensure(d, nb * 16)
             | self.bufs.ranges.ensure(d, ns * 8)
             | self.bufs.brick_scan.ensure(d, nb * 8)
+            | self.bufs.column_counts.ensure(d, nb * 256)
             | self.bufs.sector_counts.ensure(d, ns * 4);
         self.bufs.counts_read.ensure(d, ns * 4);
         self.note(r);

@@ -96,6 +96,8 @@ pub(super) struct Buffers {
     pub(super) bricks: Growable,
     pub(super) ranges: Growable,
     pub(super) brick_scan: Growable,
+    /// Per brick, the triangle count of each of its 64 cube columns (count → emit).
+    pub(super) column_counts: Growable,
     pub(super) sector_counts: Growable,
     pub(super) counts_read: Growable,
     pub(super) mesh_read: Growable,
@@ -180,6 +182,7 @@ impl Buffers {
             bricks: storage(d, "occlude mesh bricks", 1024 * 16, none),
             ranges: storage(d, "occlude sector ranges", 256 * 8, none),
             brick_scan: storage(d, "occlude brick scan", 1024 * 8, none),
+            column_counts: storage(d, "occlude column counts", 1024 * 256, none),
             sector_counts: storage(d, "occlude sector counts", 256 * 4, wgpu::BufferUsages::COPY_SRC),
             counts_read: readback(d, "occlude counts readback", 256 * 4 + QUERIES as u64 * 8),
             mesh_read: readback(d, "occlude mesh readback", 256),
@@ -245,6 +248,7 @@ impl GpuReconstruction {
                 (2, &b.neighbours),
                 (3, &b.bricks.buf),
                 (4, &b.brick_scan.buf),
+                (8, &b.column_counts.buf),
                 (7, &b.tables),
             ];
             self.groups = Some(BindGroups {
