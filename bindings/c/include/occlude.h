@@ -1015,6 +1015,39 @@ enum OccludeStatus occlude_copy_merged_mesh(struct OccludeReconstruction *handle
                                             size_t *vertices_written,
                                             size_t *indices_written);
 
+// Build the merged mesh with level of detail seen from `viewpoint` (3 floats, world
+// frame, metres): sectors from `distance1_m` away are meshed with cells of 2 voxels,
+// from `distance2_m` with cells of 4, crack-free at level borders (welded, built from
+// the map, not from the sector meshes of `occlude_update_mesh`). Distances must be
+// finite, >= 0 and increasing (`OCCLUDE_STATUS_INVALID_CONFIG` otherwise, as for a
+// non-finite viewpoint). `*vertex_count_out` / `*index_count_out` receive its sizes;
+// copy it with `occlude_copy_lod_mesh`. It is kept until the next call.
+//
+// # Safety
+// `viewpoint` valid for 3 floats; out pointers null or writable.
+OCCLUDE_API
+enum OccludeStatus occlude_build_lod_mesh(struct OccludeReconstruction *handle,
+                                          const float *viewpoint,
+                                          float distance1_m,
+                                          float distance2_m,
+                                          size_t *vertex_count_out,
+                                          size_t *index_count_out);
+
+// Copy the mesh of the last `occlude_build_lod_mesh` (nothing, both counts 0, before
+// the first); buffers as in `occlude_copy_sector_mesh`.
+//
+// # Safety
+// As `occlude_copy_sector_mesh`.
+OCCLUDE_API
+enum OccludeStatus occlude_copy_lod_mesh(struct OccludeReconstruction *handle,
+                                         float *positions,
+                                         float *normals,
+                                         size_t vertex_capacity,
+                                         uint32_t *indices,
+                                         size_t index_capacity,
+                                         size_t *vertices_written,
+                                         size_t *indices_written);
+
 // Write the merged mesh to a file; format from the extension (`.ply`, `.obj`, `.glb`).
 // `path` is NUL-terminated UTF-8.
 //

@@ -8,7 +8,8 @@ use crate::ffi::{
 use crate::status::{guard, invalid, set_last_error, Fail, OccludeStatus};
 use glam::Vec3;
 use occlude_core::{
-    export, DepthSamples, DepthView, FusionConfig, IntegrateStats, MapConfig, Mesh, PointCloud, SectorKey, Weighting,
+    export, DepthSamples, DepthView, FusionConfig, IntegrateStats, LodConfig, MapConfig, Mesh, PointCloud, SectorKey,
+    Weighting,
 };
 use std::collections::BTreeSet;
 use std::ffi::{c_char, CStr};
@@ -177,6 +178,8 @@ pub struct OccludeReconstruction {
     events: Vec<OccludeMeshEvent>,
     /// The welded merged mesh, built on demand and dropped when the meshes change.
     merged: Option<Mesh>,
+    /// The mesh of the last `occlude_build_lod_mesh`, kept until the next one.
+    lod_mesh: Option<Mesh>,
     points_buf: Vec<Vec3>,
     /// Packed copies of strided depth images.
     scratch_u16: Vec<u16>,
@@ -266,6 +269,7 @@ impl OccludeReconstruction {
             announced: BTreeSet::new(),
             events: Vec::new(),
             merged: None,
+            lod_mesh: None,
             points_buf: Vec::new(),
             scratch_u16: Vec::new(),
             scratch_f32: Vec::new(),
@@ -706,6 +710,76 @@ pub unsafe extern "C" fn occlude_copy_merged_mesh(
         with_handle(handle, |h| {
             copy_mesh(
                 Some(merged(h)),
+                positions,
+                normals,
+                vertex_capacity,
+                indices,
+                index_capacity,
+                vertices_written,
+                indices_written,
+            )
+        })
+    }
+}
+
+/// Build the merged mesh with level of detail seen from `viewpoint` (3 floats, world
+/// frame, metres): sectors from `distance1_m` away are meshed with cells of 2 voxels,
+/// from `distance2_m` with cells of 4, crack-free at level borders (welded, built from
+/// the map, not from the sector meshes of `occlude_update_mesh`). Distances must be
+/// finite, >= 0 and increasing (`OCCLUDE_STATUS_INVALID_CONFIG` otherwise, as for a
+/// non-finite viewpoint). `*vertex_count_out` / `*index_count_out` receive its sizes;
+/// copy it with `occlude_copy_lod_mesh`. It is kept until the next call.
+///
+/// # Safety
+/// `viewpoint` valid for 3 floats; out pointers null or writable.
+#[no_mangle]
+pub unsafe extern "C" fn occlude_build_lod_mesh(
+    handle: *mut OccludeReconstruction,
+    viewpoint: *const f32,
+    distance1_m: f32,
+    distance2_m: f32,
+    vertex_count_out: *mut usize,
+    index_count_out: *mut usize,
+) -> OccludeStatus {
+    // SAFETY: caller's contract.
+    unsafe {
+        with_handle(handle, |h| {
+            put(vertex_count_out, 0);
+            put(index_count_out, 0);
+            let v = slice(viewpoint, 3, "viewpoint")?;
+            let cfg = LodConfig { distances_m: [distance1_m, distance2_m], ..LodConfig::default() };
+            let mesh = h.recon.mesh_lod(&cfg, Vec3::new(v[0], v[1], v[2]))?;
+            let (nv, ni) = mesh_sizes(Some(&mesh));
+            h.lod_mesh = Some(mesh);
+            put(vertex_count_out, nv);
+            put(index_count_out, ni);
+            Ok(())
+        })
+    }
+}
+
+/// Copy the mesh of the last `occlude_build_lod_mesh` (nothing, both counts 0, before
+/// the first); buffers as in `occlude_copy_sector_mesh`.
+///
+/// # Safety
+/// As `occlude_copy_sector_mesh`.
+#[no_mangle]
+#[allow(clippy::too_many_arguments)]
+pub unsafe extern "C" fn occlude_copy_lod_mesh(
+    handle: *mut OccludeReconstruction,
+    positions: *mut f32,
+    normals: *mut f32,
+    vertex_capacity: usize,
+    indices: *mut u32,
+    index_capacity: usize,
+    vertices_written: *mut usize,
+    indices_written: *mut usize,
+) -> OccludeStatus {
+    // SAFETY: caller's contract.
+    unsafe {
+        with_handle(handle, |h| {
+            copy_mesh(
+                h.lod_mesh.as_ref(),
                 positions,
                 normals,
                 vertex_capacity,

@@ -84,6 +84,49 @@ fn fuse_events_and_copy_out() {
 }
 
 #[test]
+fn lod_mesh_is_coarser_away_from_the_viewpoint() {
+    let h = create();
+    let depth = vec![1.0f32; (W * H) as usize];
+    // SAFETY: all buffers sized as declared (or deliberately null).
+    unsafe {
+        occlude_integrate_depth_f32(h, depth.as_ptr(), 4 * depth.len(), 0, &K, POSE.as_ptr(), 0.0, 0, null_mut());
+        let mut n = 0;
+        occlude_update_mesh(h, &mut n);
+        let (mut nv, mut ni) = (0, 0);
+        occlude_merged_mesh_size(h, &mut nv, &mut ni);
+        let eye = [0.0f32, 0.0, -1.0];
+        let copy = |nv: usize, ni: usize| {
+            let (mut pos, mut idx) = (vec![0f32; 3 * nv], vec![0u32; ni]);
+            let (mut vw, mut iw) = (0, 0);
+            let st = occlude_copy_lod_mesh(h, pos.as_mut_ptr(), null_mut(), nv, idx.as_mut_ptr(), ni, &mut vw, &mut iw);
+            assert_eq!((st, vw, iw), (OccludeStatus::Ok, nv, ni));
+            (pos, idx)
+        };
+        // Nothing built yet: an empty mesh.
+        assert_eq!(copy(0, 0).1.len(), 0);
+        // Every sector nearer than the first distance: the merged mesh.
+        let (mut lv, mut li) = (0, 0);
+        assert_eq!(occlude_build_lod_mesh(h, eye.as_ptr(), 100.0, 200.0, &mut lv, &mut li), OccludeStatus::Ok);
+        assert_eq!((lv, li), (nv, ni));
+        // Coarser from 0.5 m on (the wall is 1 m away): fewer triangles, on the wall.
+        assert_eq!(occlude_build_lod_mesh(h, eye.as_ptr(), 0.5, 0.8, &mut lv, &mut li), OccludeStatus::Ok);
+        assert!(li > 0 && li < ni / 2, "{li} vs {ni}");
+        let (pos, idx) = copy(lv, li);
+        assert!(pos.chunks(3).all(|p| p[2].abs() < 0.01) && idx.iter().all(|&i| (i as usize) < lv));
+        let mut small = 0;
+        let st = occlude_copy_lod_mesh(h, null_mut(), null_mut(), 0, null_mut(), 0, &mut small, null_mut());
+        assert_eq!(st, OccludeStatus::BufferSize);
+        // Bad distances or viewpoint are config errors; a null viewpoint an argument error.
+        assert_eq!(occlude_build_lod_mesh(h, eye.as_ptr(), 2.0, 1.0, &mut lv, &mut li), OccludeStatus::InvalidConfig);
+        assert!(last_error().contains("distances"), "{}", last_error());
+        let nan = [f32::NAN, 0.0, 0.0];
+        assert_eq!(occlude_build_lod_mesh(h, nan.as_ptr(), 0.5, 0.8, &mut lv, &mut li), OccludeStatus::InvalidConfig);
+        assert_eq!(occlude_build_lod_mesh(h, null(), 0.5, 0.8, &mut lv, &mut li), OccludeStatus::InvalidArgument);
+        occlude_destroy(h);
+    }
+}
+
+#[test]
 fn errors_are_categorised_and_leave_the_map_alone() {
     let h = create();
     let depth = vec![1000u16; (W * H) as usize];

@@ -731,10 +731,28 @@ impl Reconstruction {
     }
 
     /// The merged mesh, welded across sector borders: `(vertices Nx3 float32,
-    /// faces Mx3 uint32, normals Nx3 float32)`.
-    fn mesh<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyTuple>> {
+    /// faces Mx3 uint32, normals Nx3 float32)`. With `lod_viewpoint` (a world point,
+    /// metres) sectors are meshed with level of detail: cells of 2 voxels from
+    /// `lod_distances[0]` metres away, 4 voxels from `lod_distances[1]`, crack-free at
+    /// level borders (rebuilt from the map on each call). Raises `InvalidConfig` for
+    /// distances that are not finite, >= 0 and increasing, or a non-finite viewpoint.
+    #[pyo3(signature = (*, lod_viewpoint=None, lod_distances=(3.0, 6.0)))]
+    fn mesh<'py>(
+        &self,
+        py: Python<'py>,
+        lod_viewpoint: Option<&Bound<'py, PyAny>>,
+        lod_distances: (f32, f32),
+    ) -> PyResult<Bound<'py, PyTuple>> {
         let inner = &self.inner;
-        let mesh = py.detach(|| inner.mesh());
+        let mesh = match lod_viewpoint {
+            None => py.detach(|| inner.mesh()),
+            Some(v) => {
+                let eye = parse_vec3(py, v, "lod_viewpoint")?;
+                let cfg =
+                    occlude_core::LodConfig { distances_m: [lod_distances.0, lod_distances.1], ..Default::default() };
+                py.detach(|| inner.mesh_lod(&cfg, eye)).map_err(to_py)?
+            }
+        };
         mesh_arrays(py, mesh)
     }
 
@@ -775,13 +793,13 @@ impl Reconstruction {
 
     /// The merged mesh as a `trimesh.Trimesh` (needs `pip install trimesh`).
     fn to_trimesh<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let mesh = self.mesh(py)?;
+        let mesh = self.mesh(py, None, (3.0, 6.0))?;
         convert(py, "to_trimesh", mesh)
     }
 
     /// The merged mesh as an `open3d.geometry.TriangleMesh` (needs `pip install open3d`).
     fn to_open3d<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let mesh = self.mesh(py)?;
+        let mesh = self.mesh(py, None, (3.0, 6.0))?;
         convert(py, "to_open3d", mesh)
     }
 

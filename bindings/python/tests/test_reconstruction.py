@@ -129,6 +129,32 @@ def test_sector_meshes_and_events(wall):
     assert r.update_mesh()["updated"] == []  # nothing dirty any more
 
 
+def test_mesh_with_level_of_detail(wall):
+    depth, pose = wall
+    r = occlude.Reconstruction(sector_bricks=2)
+    r.integrate_depth(depth, intrinsics=K, world_from_camera=pose)
+    r.update_mesh()
+    v, f, n = r.mesh()
+    # Every sector within the first distance: exactly the full-resolution mesh.
+    lv, lf, ln = r.mesh(lod_viewpoint=pose[:3, 3], lod_distances=(100.0, 200.0))
+    assert np.array_equal(lv, v) and np.array_equal(lf, f) and np.array_equal(ln, n)
+    # Coarser away from the viewpoint (the wall is about 1.2 m away): a mix of levels has
+    # fewer triangles, every sector at the coarsest level far fewer; all on the wall.
+    eye = pose[:3, 3]
+    mv, mf, mn = r.mesh(lod_viewpoint=eye, lod_distances=(1.1, 1.3))
+    cv, cf, cn = r.mesh(lod_viewpoint=eye, lod_distances=(0.2, 0.4))
+    assert 0 < len(cf) < len(f) / 4 and 0 < len(mf) < len(f) and len(cf) < len(mf)
+    for lv, lf, ln in ((mv, mf, mn), (cv, cf, cn)):
+        assert lf.max() < len(lv) and ln.shape == lv.shape
+        assert np.abs(lv[:, 2] - 0.3).max() < VOXEL
+    with pytest.raises(occlude.InvalidConfig):
+        r.mesh(lod_viewpoint=(0.0, 0.0, 0.0), lod_distances=(2.0, 1.0))
+    with pytest.raises(occlude.InvalidConfig):
+        r.mesh(lod_viewpoint=(float("nan"), 0.0, 0.0))
+    with pytest.raises(occlude.BufferSizeError):
+        r.mesh(lod_viewpoint=(0.0, 0.0))
+
+
 def test_memory_and_timings(wall):
     depth, pose = wall
     r = occlude.Reconstruction()

@@ -2,8 +2,9 @@
 //! per-stage timings. The engine crate builds scheduling and residency on top of it.
 
 use crate::config::{FusionConfig, MapConfig};
-use crate::error::Result;
+use crate::error::{Error, Result};
 use crate::fusion::{IntegrateStats, Integrator};
+use crate::lod::{self, LodConfig};
 use crate::map::{MapMemory, TsdfMap};
 use crate::mesh::{Mesh, MeshUpdate, Mesher};
 use crate::persist;
@@ -91,6 +92,21 @@ impl Reconstruction {
     pub fn mesh(&self) -> Mesh {
         self.mesher.merged().welded()
     }
+    /// The whole mesh with level of detail seen from `viewpoint` (world frame, metres):
+    /// each sector is meshed at the level [`LodConfig::next_level`] gives for its distance
+    /// to `viewpoint`, levels balanced so the mesh has no cracks at level borders (see
+    /// [`crate::lod`]), welded. Built from the map on each call (the incremental sector
+    /// meshes are full resolution); level 0 everywhere gives exactly [`Self::mesh`]'s
+    /// result once [`Self::update_mesh`] has run. Rejects an out-of-range config or a
+    /// non-finite viewpoint.
+    pub fn mesh_lod(&self, config: &LodConfig, viewpoint: glam::Vec3) -> Result<Mesh> {
+        config.validate().map_err(Error::InvalidConfig)?;
+        if !viewpoint.is_finite() {
+            return Err(Error::InvalidConfig(format!("lod viewpoint must be finite, got {viewpoint:?}")));
+        }
+        let levels = lod::levels_from(&self.map, config, viewpoint);
+        Ok(lod::mesh_map_lod(&self.map, &levels, self.integrator.config().min_weight_for_mesh))
+    }
     /// Save the map (voxels, map and fusion config, frame count) atomically in the map
     /// file format the engine also reads and writes (see [`crate::persist`]). Meshes are
     /// not stored: they are rebuilt from the voxels on load.
@@ -174,6 +190,43 @@ mod tests {
                 camera_id: 0,
             })
             .collect()
+    }
+
+    #[test]
+    fn lod_mesh_is_full_resolution_near_coarser_far_and_closed() {
+        let mut r =
+            Reconstruction::new(MapConfig { voxel_size_m: 0.02, sector_bricks: 2 }, FusionConfig::default()).unwrap();
+        for f in wall_frames() {
+            r.integrate(&f).unwrap();
+        }
+        r.update_mesh();
+        let full = r.mesh();
+        let near = LodConfig { distances_m: [100.0, 200.0], leave_factor: 0.9 };
+        assert_eq!(r.mesh_lod(&near, Vec3::ZERO).unwrap(), full, "level 0 everywhere is the plain mesh");
+        // Seen from 1 m in front of the wall, sectors beyond 0.3 m / 0.6 m are coarser:
+        // fewer triangles, still on the (fused) wall, and no more open edges than the full
+        // mesh's rim (a crack at a level border would add some; closedness across levels
+        // is proven on a sphere in `lod::tests`).
+        let lod = LodConfig { distances_m: [0.3, 0.6], leave_factor: 0.9 };
+        let coarse = r.mesh_lod(&lod, Vec3::new(0.0, 0.0, -1.0)).unwrap();
+        assert!(coarse.triangle_count() > 0 && coarse.triangle_count() < full.triangle_count() / 2);
+        let (lo, hi) = full.positions.iter().fold((f32::MAX, f32::MIN), |(a, b), p| (a.min(p.z), b.max(p.z)));
+        assert!(coarse.positions.iter().all(|p| p.z > lo - 0.01 && p.z < hi + 0.01), "on the fused wall");
+        let boundary = |m: &Mesh| {
+            let mut edges: rustc_hash::FxHashMap<(u32, u32), i32> = Default::default();
+            for t in m.indices.chunks_exact(3) {
+                for k in 0..3 {
+                    let (a, b) = (t[k], t[(k + 1) % 3]);
+                    *edges.entry((a.min(b), a.max(b))).or_default() += 1;
+                }
+            }
+            edges.values().filter(|&&n| n == 1).count()
+        };
+        assert!(boundary(&coarse) <= boundary(&full), "no cracks: {} vs {}", boundary(&coarse), boundary(&full));
+        // Bad configs and viewpoints are errors.
+        let bad = LodConfig { distances_m: [2.0, 1.0], leave_factor: 0.9 };
+        assert!(matches!(r.mesh_lod(&bad, Vec3::ZERO), Err(Error::InvalidConfig(_))));
+        assert!(matches!(r.mesh_lod(&lod, Vec3::NAN), Err(Error::InvalidConfig(_))));
     }
 
     #[test]

@@ -14,6 +14,7 @@
 
 use crate::error::{EngineError, Result};
 use occlude_core::keys::{BrickKey, SectorKey};
+pub use occlude_core::lod::{MeshJob, MeshedSector};
 use occlude_core::{Consumer, DepthFrame, IntegrateStats, Integrator, Mesh, PointCloud, TsdfMap};
 use rayon::prelude::*;
 
@@ -44,42 +45,6 @@ pub enum InjectedFault {
     DeviceLost,
     /// The device is out of memory: fusion and uploads fail, readback still works.
     OutOfMemory,
-}
-
-/// One sector to mesh: its level of detail and the levels of its 26 neighbours.
-#[derive(Copy, Clone, Debug, PartialEq, Eq)]
-pub struct MeshJob {
-    /// The sector.
-    pub key: SectorKey,
-    /// Level of detail: cells of `2^lod` voxels (0 = full resolution).
-    pub lod: u8,
-    /// Levels of the 3×3×3 block of sectors around `key` (index
-    /// `(dx+1) + 3(dy+1) + 9(dz+1)`, the centre is `lod`); [`crate::lod::ABSENT`] for
-    /// sectors without bricks. Neighbours differ from `lod` by at most one.
-    pub neighbours: [u8; 27],
-}
-
-impl MeshJob {
-    /// A job at full resolution with every neighbour at full resolution.
-    pub fn full(key: SectorKey) -> Self {
-        MeshJob { key, lod: 0, neighbours: [0; 27] }
-    }
-}
-
-/// One meshed sector.
-#[derive(Clone, Debug)]
-pub struct MeshedSector {
-    /// The sector.
-    pub key: SectorKey,
-    /// Level of detail it was meshed at (0 = full resolution).
-    pub lod: u8,
-    /// Map version of the sector the mesh was built from.
-    pub map_version: u64,
-    /// The mesh (may be empty).
-    pub mesh: Mesh,
-    /// Time spent on this sector, ms (one thread's time; a backend meshing a batch at
-    /// once splits the batch time).
-    pub mesh_ms: f64,
 }
 
 /// A map plus its fusion and meshing kernels. See the module docs for the contract.
@@ -176,7 +141,7 @@ pub trait CpuSectorMesher: Send + Sync + std::fmt::Debug {
 }
 
 /// The built-in CPU mesher: seamless marching cubes from `occlude_core::mesh` at full
-/// resolution, and the crack-free LoD mesher of [`crate::lod`] at coarser levels.
+/// resolution, and the crack-free LoD mesher of [`occlude_core::lod`] at coarser levels.
 #[derive(Copy, Clone, Debug, Default)]
 pub struct MarchingCubes;
 
@@ -190,7 +155,7 @@ impl CpuSectorMesher for MarchingCubes {
         if job.lod == 0 {
             occlude_core::mesh::mesh_sector(map, job.key, min_weight)
         } else {
-            crate::lod::mesh_sector_lod(map, job, min_weight)
+            occlude_core::lod::mesh_sector_lod(map, job, min_weight)
         }
     }
 }

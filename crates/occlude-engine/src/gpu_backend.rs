@@ -167,7 +167,7 @@ impl FusionBackend for GpuBackend {
                 .par_iter()
                 .map(|j| {
                     let t = Instant::now();
-                    let m = crate::lod::mesh_sector_lod(map, j, min_w);
+                    let m = occlude_core::lod::mesh_sector_lod(map, j, min_w);
                     (j.key, m, t.elapsed().as_secs_f64() * 1e3 + sync_ms)
                 })
                 .collect();

@@ -13,7 +13,7 @@
 //!
 //! - Backends: [`Engine::cpu`], or [`Engine::gpu`] ([`GpuBackend`], wgpu) which falls
 //!   back to the CPU backend with the reason when no adapter can be used.
-//! - Level of detail ([`lod`], opt-in through `EngineConfig::lod`): three levels (cells
+//! - Level of detail (`occlude_core::lod`, re-exported as [`lod`]; opt-in through `EngineConfig::lod`): three levels (cells
 //!   of 1, 2 and 4 voxels) meshed from a downsampled TSDF pyramid, crack-free across
 //!   level borders, chosen by camera distance with hysteresis.
 
@@ -25,7 +25,8 @@ pub mod engine;
 pub mod error;
 pub mod events;
 pub mod gpu_backend;
-pub mod lod;
+/// Level of detail lives in the core (a pure map → mesh algorithm, like level 0).
+pub use occlude_core::lod;
 pub mod passes;
 pub mod persist;
 pub mod scheduler;

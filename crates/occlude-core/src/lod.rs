@@ -15,7 +15,7 @@
 //!
 //! # Crack-free borders (the documented equivalent of Transvoxel transition cells)
 //! Sectors meshed at level `L` use cubic cells of `2^L` voxels. Neighbouring sectors
-//! (26-neighbourhood) differ by at most one level (the engine balances levels). Every
+//! (26-neighbourhood) differ by at most one level ([`balance`] makes them so). Every
 //! piece of the cell complex is defined by one global rule, so both sides of any shared
 //! face see exactly the same samples:
 //! - A sample point takes its value from pyramid level `λ(p)` = the finest level among
@@ -25,7 +25,7 @@
 //!   the other side of it is finer. (Only cells on a sector border can have either.)
 //! - Each face of a cell is contoured on its own: a quad, a quad with midpoints on its
 //!   split edges (5–8 vertices), or four quads for a subdivided face. The rule on a face
-//!   is that of `occlude_core::mc_tables`: every maximal run of inside vertices (in
+//!   is that of `crate::mc_tables`: every maximal run of inside vertices (in
 //!   counter-clockwise order seen from outside the cell) is cut off by one segment, from
 //!   the crossing entering the run to the one leaving it. On a plain quad this is the
 //!   rule the full-resolution tables were generated with, so a coarse cell's subdivided
@@ -44,11 +44,13 @@
 //! the union is closed wherever the TSDF is observed (tested on a sphere straddling a
 //! level border).
 
-use crate::backend::MeshJob;
+use crate::keys::{BrickKey, SectorKey, BRICK_SIDE};
+use crate::map::TsdfMap;
+use crate::mc_tables::{corner_offset, edge_axis, tri_table, EDGE_CORNERS};
+use crate::mesh::Mesh;
+use crate::voxel;
 use glam::{IVec3, Vec3};
-use occlude_core::keys::{BrickKey, SectorKey, BRICK_SIDE};
-use occlude_core::mc_tables::{corner_offset, edge_axis, tri_table, EDGE_CORNERS};
-use occlude_core::{voxel, Mesh, TsdfMap};
+use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 
 /// Level of a sector that holds no bricks (it constrains nothing).
@@ -104,6 +106,100 @@ impl LodConfig {
             }
         }
     }
+}
+
+/// One sector to mesh: its level of detail and the levels of its 26 neighbours.
+#[derive(Copy, Clone, Debug, PartialEq, Eq)]
+pub struct MeshJob {
+    /// The sector.
+    pub key: SectorKey,
+    /// Level of detail: cells of `2^lod` voxels (0 = full resolution).
+    pub lod: u8,
+    /// Levels of the 3×3×3 block of sectors around `key` (index
+    /// `(dx+1) + 3(dy+1) + 9(dz+1)`, see [`nbr_index`]; the centre is `lod`); [`ABSENT`]
+    /// for sectors without bricks. Neighbours differ from `lod` by at most one.
+    pub neighbours: [u8; 27],
+}
+
+impl MeshJob {
+    /// A job at full resolution with every neighbour at full resolution.
+    pub fn full(key: SectorKey) -> Self {
+        MeshJob { key, lod: 0, neighbours: [0; 27] }
+    }
+    /// The job of sector `key` under a level assignment (sectors missing from `levels`
+    /// are [`ABSENT`]; `key` itself defaults to level 0).
+    pub fn from_levels(key: SectorKey, levels: &FxHashMap<SectorKey, u8>) -> Self {
+        let mut neighbours = [ABSENT; 27];
+        for dz in -1..=1 {
+            for dy in -1..=1 {
+                for dx in -1..=1 {
+                    let d = IVec3::new(dx, dy, dz);
+                    if let Some(&l) = levels.get(&SectorKey(key.0 + d)) {
+                        neighbours[nbr_index(d)] = l;
+                    }
+                }
+            }
+        }
+        let lod = levels.get(&key).copied().unwrap_or(0);
+        neighbours[nbr_index(IVec3::ZERO)] = lod;
+        MeshJob { key, lod, neighbours }
+    }
+}
+
+/// One meshed sector, as a backend returns it.
+#[derive(Clone, Debug)]
+pub struct MeshedSector {
+    /// The sector.
+    pub key: SectorKey,
+    /// Level of detail it was meshed at (0 = full resolution).
+    pub lod: u8,
+    /// Map version of the sector the mesh was built from.
+    pub map_version: u64,
+    /// The mesh (may be empty).
+    pub mesh: Mesh,
+    /// Time spent on this sector, ms (one thread's time; a backend meshing a batch at
+    /// once splits the batch time).
+    pub mesh_ms: f64,
+}
+
+/// Distance from `p` to the box a sector's voxel cells cover, metres (0 inside).
+pub fn sector_distance_m(map: &crate::MapConfig, key: SectorKey, p: Vec3) -> f32 {
+    let vs = map.voxel_size_m;
+    let n = map.sector_bricks * BRICK_SIDE;
+    let lo = (key.0 * n).as_vec3() * vs - 0.5 * vs;
+    let hi = lo + Vec3::splat(n as f32 * vs);
+    (lo - p).max(p - hi).max(Vec3::ZERO).length()
+}
+
+/// Levels of every sector of `map` seen from `viewpoint` (no hysteresis: a one-off
+/// choice), balanced so that neighbours differ by at most one.
+pub fn levels_from(map: &TsdfMap, config: &LodConfig, viewpoint: Vec3) -> FxHashMap<SectorKey, u8> {
+    let desired = map
+        .sector_keys()
+        .into_iter()
+        .map(|k| (k, config.next_level(None, sector_distance_m(map.config(), k, viewpoint))))
+        .collect();
+    balance(&desired)
+}
+
+/// Mesh every sector of `map` at the levels `levels` (sectors missing from it are at
+/// level 0; levels are balanced first, see [`balance`], so the result is crack-free), in
+/// parallel, welded into one mesh.
+pub fn mesh_map_lod(map: &TsdfMap, levels: &FxHashMap<SectorKey, u8>, min_weight_for_mesh: f32) -> Mesh {
+    let keys = map.sector_keys();
+    // Every sector with bricks gets a level, so a coarse sector sees its finer
+    // neighbours (an absent neighbour would constrain nothing and leave a crack), and
+    // the levels are balanced (a no-op on balanced input).
+    let levels = balance(&keys.iter().map(|&k| (k, levels.get(&k).copied().unwrap_or(0))).collect());
+    let parts: Vec<Mesh> = keys
+        .par_iter()
+        .map(|&k| mesh_sector_lod(map, &MeshJob::from_levels(k, &levels), min_weight_for_mesh))
+        .collect();
+    let mut out = Mesh::default();
+    for p in &parts {
+        out.append(p);
+    }
+    out.welded()
 }
 
 /// Index of a neighbour offset in [`MeshJob::neighbours`].
@@ -190,8 +286,8 @@ impl Pyramid {
         let n0 = side + 2 * APRON + 1;
         let cells = (n0 * n0 * n0) as usize;
         let mut l0 = Level { lo: -APRON, n: n0, shift: 0, value: vec![f32::NAN; cells], weight: vec![0.0; cells] };
-        let b0 = BrickKey::of_voxel(occlude_core::keys::VoxelIndex(origin - APRON)).0;
-        let b1 = BrickKey::of_voxel(occlude_core::keys::VoxelIndex(origin + side + APRON)).0;
+        let b0 = BrickKey::of_voxel(crate::keys::VoxelIndex(origin - APRON)).0;
+        let b1 = BrickKey::of_voxel(crate::keys::VoxelIndex(origin + side + APRON)).0;
         for bz in b0.z..=b1.z {
             for by in b0.y..=b1.y {
                 for bx in b0.x..=b1.x {
@@ -608,11 +704,11 @@ impl Ctx<'_> {
     }
 }
 
-/// Mesh a sector at `job.lod` (≥ 1; level 0 is `occlude_core::mesh::mesh_sector`) with
+/// Mesh a sector at `job.lod` (≥ 1; level 0 is `crate::mesh::mesh_sector`) with
 /// transition cells towards finer neighbours. Pure function of the map and the levels.
 pub fn mesh_sector_lod(map: &TsdfMap, job: &MeshJob, min_weight_for_mesh: f32) -> Mesh {
     if job.lod == 0 {
-        return occlude_core::mesh::mesh_sector(map, job.key, min_weight_for_mesh);
+        return crate::mesh::mesh_sector(map, job.key, min_weight_for_mesh);
     }
     if map.sector(job.key).is_none_or(|s| s.bricks.is_empty()) {
         return Mesh::default();
@@ -667,4 +763,77 @@ pub fn mesh_sector_lod(map: &TsdfMap, job: &MeshJob, min_weight_for_mesh: f32) -
         }
     }
     ctx.mesh
+}
+
+#[cfg(test)]
+#[allow(clippy::unwrap_used)]
+mod tests {
+    use super::*;
+    use crate::MapConfig;
+
+    /// A sphere written straight into the map (normalised TSDF, weight 1).
+    fn sphere_map(c: Vec3, r: f32) -> TsdfMap {
+        let mut map = TsdfMap::new(MapConfig { voxel_size_m: 0.02, sector_bricks: 2 }).unwrap();
+        let vs = map.voxel_size_m();
+        let lo = BrickKey::of_voxel(crate::keys::VoxelIndex(((c - (r + 0.12)) / vs).floor().as_ivec3())).0;
+        let hi = BrickKey::of_voxel(crate::keys::VoxelIndex(((c + (r + 0.12)) / vs).ceil().as_ivec3())).0;
+        for bz in lo.z..=hi.z {
+            for by in lo.y..=hi.y {
+                for bx in lo.x..=hi.x {
+                    let key = BrickKey(IVec3::new(bx, by, bz));
+                    let (slot, _) = map.allocate(key);
+                    let o = key.origin_voxel().0;
+                    let vox = map.pool.brick_mut(slot);
+                    for i in 0..512 {
+                        let g = o + IVec3::new(i % 8, (i / 8) % 8, i / 64);
+                        let d = ((g.as_vec3() * vs - c).length() - r) / 0.1;
+                        vox[i as usize] = voxel::pack(d.clamp(-1.0, 1.0), 1.0);
+                    }
+                    map.mark_changed(key);
+                }
+            }
+        }
+        map
+    }
+
+    #[test]
+    fn levels_from_a_viewpoint_are_balanced_and_mesh_closed() {
+        let c = Vec3::splat(0.3);
+        let map = sphere_map(c, 0.22);
+        // Seen from one side, the near half is fine and the far half coarse.
+        let eye = c - Vec3::new(0.5, 0.0, 0.0);
+        let cfg = LodConfig { distances_m: [0.35, 0.55], leave_factor: 0.9 };
+        let levels = levels_from(&map, &cfg, eye);
+        assert_eq!(levels.len(), map.sector_keys().len());
+        let used: std::collections::BTreeSet<u8> = levels.values().copied().collect();
+        assert_eq!(used.into_iter().collect::<Vec<_>>(), vec![0, 1, 2], "all three levels in use");
+        for (&k, &l) in &levels {
+            let d = sector_distance_m(map.config(), k, eye);
+            assert!(l <= cfg.next_level(None, d), "balancing only lowers levels");
+            for (&n, &ln) in &levels {
+                if (n.0 - k.0).abs().max_element() == 1 {
+                    assert!(l.abs_diff(ln) <= 1, "{k:?} at {l}, neighbour {n:?} at {ln}");
+                }
+            }
+        }
+        let mesh = mesh_map_lod(&map, &levels, 0.5);
+        assert_eq!(mesh.closed_manifold_euler(), Ok(2), "a sphere across three levels is closed");
+        let full = crate::Mesher::mesh_all(&map, 0.5).welded();
+        assert!(mesh.triangle_count() < full.triangle_count());
+        // Level 0 everywhere is the full-resolution mesh; missing sectors are level 0.
+        assert_eq!(mesh_map_lod(&map, &FxHashMap::default(), 0.5), full);
+    }
+
+    #[test]
+    fn job_from_levels_reads_the_neighbourhood() {
+        let k = SectorKey(IVec3::new(1, 2, 3));
+        let mut levels = FxHashMap::default();
+        levels.insert(k, 1);
+        levels.insert(SectorKey(k.0 + IVec3::X), 2);
+        let j = MeshJob::from_levels(k, &levels);
+        assert_eq!((j.key, j.lod), (k, 1));
+        assert_eq!(j.neighbours[nbr_index(IVec3::ZERO)], 1);
+        assert_eq!(j.neighbours[nbr_index(IVec3::X)], 2);
+        assert_eq!(j.neighbours[nbr_index(-IVec3::X)], ABSENT);
+    }
 }
