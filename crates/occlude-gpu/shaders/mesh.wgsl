@@ -283,37 +283,47 @@ fn emit(
     let origin = vec3<i32>(br.key_x, br.key_y, br.key_z) * 8;
     let vs = P.voxel_size_m;
     var vals: array<f32, 8>;
+    // Each intersected edge of a cube is computed once, though up to five triangles of
+    // the cube may use it (same arithmetic, so the output is unchanged).
+    var edge_pos: array<vec3<f32>, 12>;
+    var edge_nrm: array<vec3<f32>, 12>;
     for (var z = 0; z < 8; z++) {
         let p = vec3<i32>(x, y, z);
         let case_index = cube_case(p, &vals);
         if case_index == 0u {
             continue;
         }
+        var done = 0u;
         for (var i = 0u; i < 15u; i++) {
             let e = tables[case_index * 16u + i];
             if e < 0 {
                 break;
             }
-            let ca = u32(tables[4096 + 2 * e]);
-            let cb = u32(tables[4096 + 2 * e + 1]);
-            let owner = p + corner(ca);
-            let axis = e / 4;
-            let va = vals[ca];
-            let vb = vals[cb];
-            let t = clamp(va / (va - vb), 1e-3, 1.0 - 1e-3);
-            var pos = vec3<f32>(origin + owner);
-            pos[axis] += t;
-            let ga = gradient(owner);
-            let gb = gradient(p + corner(cb));
-            let g = ga * (1.0 - t) + gb * t;
-            let len = sqrt(dot(g, g));
-            var n = vec3<f32>(0.0, 0.0, 1.0);
-            if len > 0.0 {
-                n = g * (1.0 / len);
-            }
-            let vi = tri * 3u + i % 3u;
+            // Past the capacity nothing is written: the host re-emits into a larger buffer.
             if tri < S.capacity_tris {
-                put_vertex(vi, pos * vs, n);
+                if (done & (1u << u32(e))) == 0u {
+                    done |= 1u << u32(e);
+                    let ca = u32(tables[4096 + 2 * e]);
+                    let cb = u32(tables[4096 + 2 * e + 1]);
+                    let owner = p + corner(ca);
+                    let axis = e / 4;
+                    let va = vals[ca];
+                    let vb = vals[cb];
+                    let t = clamp(va / (va - vb), 1e-3, 1.0 - 1e-3);
+                    var pos = vec3<f32>(origin + owner);
+                    pos[axis] += t;
+                    let ga = gradient(owner);
+                    let gb = gradient(p + corner(cb));
+                    let g = ga * (1.0 - t) + gb * t;
+                    let len = sqrt(dot(g, g));
+                    var n = vec3<f32>(0.0, 0.0, 1.0);
+                    if len > 0.0 {
+                        n = g * (1.0 / len);
+                    }
+                    edge_pos[e] = pos * vs;
+                    edge_nrm[e] = n;
+                }
+                put_vertex(tri * 3u + i % 3u, edge_pos[e], edge_nrm[e]);
             }
             if i % 3u == 2u {
                 tri += 1u;
