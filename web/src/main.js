@@ -127,7 +127,8 @@ let inSnapshot = false;
 let seen = new Set();
 let backoff = 250;
 function connect() {
-  const url = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws`;
+  // stats=1: the ingest figures for the stats panel (only `serve --ingest` sends them).
+  const url = `${location.protocol === 'https:' ? 'wss' : 'ws'}://${location.host}/ws?stats=1`;
   const ws = new WebSocket(url);
   ws.binaryType = 'arraybuffer';
   stats.state = 'connecting';
@@ -157,6 +158,7 @@ function connect() {
         break;
       case T.SectorRemoved: removeSector(m); break;
       case T.CameraPose: applyCamera(m); break;
+      case T.ServerStats: showIngest(m.stats); break;
       case T.SnapshotEnd:
         for (const k of [...sectors.keys()]) if (!seen.has(k)) dropSector(k);
         inSnapshot = false;
@@ -174,6 +176,45 @@ function connect() {
   };
 }
 connect();
+
+// Stats panel for `occlude serve --ingest`: per device the ingest rate (from the change
+// of frames received between two stats messages), drops and the last send → mesh latency;
+// the engine's tick times and memory.
+const ingestEl = document.getElementById('ingest');
+let lastIngest = null;
+function showIngest(s) {
+  if (!s || !Array.isArray(s.devices) || !s.engine) return;
+  const dt = lastIngest ? (s.unix_ms - lastIngest.unix_ms) / 1000 : 0;
+  const before = new Map((lastIngest ? lastIngest.devices : []).map((d) => [d.camera_id, d]));
+  const rows = s.devices.map((d) => {
+    const prev = before.get(d.camera_id);
+    const rate = prev && dt > 0 ? ((d.frames_received - prev.frames_received) / dt).toFixed(1) : '–';
+    const lat = d.last_latency_ms == null ? '–' : `${d.last_latency_ms.toFixed(0)} ms`;
+    const tr = document.createElement('tr');
+    for (const v of [d.name, d.connected ? 'on' : 'off', `${rate}/s`, d.frames_fused, d.frames_dropped, lat]) {
+      const td = document.createElement('td');
+      td.textContent = String(v);
+      tr.appendChild(td);
+    }
+    return tr;
+  });
+  const head = document.createElement('tr');
+  for (const h of ['device', '', 'in', 'fused', 'dropped', 'latency']) {
+    const th = document.createElement('th');
+    th.textContent = h;
+    head.appendChild(th);
+  }
+  const table = document.createElement('table');
+  table.append(head, ...rows);
+  const e = s.engine;
+  const engine = document.createElement('div');
+  engine.textContent = `tick ${e.last_tick_ms.toFixed(1)} ms (p95 ${e.tick_p95_ms.toFixed(1)}) · ` +
+    `${(e.ram_bytes / 1048576).toFixed(0)} MiB`;
+  ingestEl.replaceChildren(table, engine);
+  ingestEl.hidden = false;
+  stats.ingest = s;
+  lastIngest = s;
+}
 
 // Until a coarse sector arrives, LoD colouring would paint everything in level 0's
 // colour, so the button says why instead of looking broken.

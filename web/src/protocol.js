@@ -4,7 +4,8 @@
 
 export const PROTOCOL_VERSION = 1;
 export const HEADER_LEN = 12;
-export const T = { Hello: 1, SnapshotBegin: 2, SectorMesh: 3, SectorRemoved: 4, CameraPose: 5, SnapshotEnd: 6, Auth: 16 };
+export const T = { Hello: 1, SnapshotBegin: 2, SectorMesh: 3, SectorRemoved: 4, CameraPose: 5, SnapshotEnd: 6, Auth: 16,
+  ServerStats: 43 };
 const SECTOR_FIXED = 56;
 
 export function encodeAuth(token) {
@@ -65,6 +66,14 @@ export function decode(buf) {
       return { type, key: key(p), version: dv.getBigUint64(p + 12, true), lod: dv.getUint8(p + 20),
         boundsMin: [b(0), b(1), b(2)], boundsMax: [b(3), b(4), b(5)],
         positions: new Float32Array(buf, posOff, 3 * nv), normals: new Int8Array(buf, nrmOff, 3 * nv), indices };
+    }
+    case T.ServerStats: {
+      // `occlude serve --ingest` figures, UTF-8 JSON (sent on /ws?stats=1).
+      try {
+        return { type, stats: JSON.parse(new TextDecoder('utf-8', { fatal: true }).decode(new Uint8Array(buf, p, len))) };
+      } catch (e) {
+        return null;
+      }
     }
     default:
       return null;

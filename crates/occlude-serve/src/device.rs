@@ -35,7 +35,12 @@ pub mod code {
     /// Server → subscribed clients: meshes built after a device's frame was fused have
     /// been sent (latency marker, after those meshes in change order).
     pub const FRAME_MESHED: u8 = 42;
+    /// Server → clients that ask (`/ws?stats=1`): ingest and engine figures, JSON.
+    pub const SERVER_STATS: u8 = 43;
 }
+
+/// Longest `ServerStats` JSON, bytes.
+pub const MAX_STATS_JSON: usize = 64 * 1024;
 
 /// Fixed part of a `DepthFrame` payload, bytes.
 const DEPTH_FIXED: usize = 8 + 8 + 8 + 8 * 16 + 4 + 4 + 4 + 4 + 4;
@@ -143,6 +148,11 @@ pub enum DeviceMessage {
         /// Outcome.
         status: AckStatus,
     },
+    /// Per-device and engine figures as JSON (see `PROTOCOL.md`).
+    Stats {
+        /// UTF-8 JSON, at most [`MAX_STATS_JSON`] bytes.
+        json: String,
+    },
     /// Meshes built after this frame was fused have been sent.
     Meshed {
         /// Camera id of the device.
@@ -234,6 +244,13 @@ pub fn encode(m: &DeviceMessage) -> Result<Vec<u8>, EncodeError> {
             put(&mut out, camera_id.to_le_bytes());
             out.extend_from_slice(&[*status as u8, 0, 0, 0]);
         }
+        DeviceMessage::Stats { json } => {
+            if json.len() > MAX_STATS_JSON {
+                return Err(EncodeError::TooLarge { len: json.len(), limit: MAX_STATS_JSON });
+            }
+            header_code(&mut out, code::SERVER_STATS, json.len());
+            out.extend_from_slice(json.as_bytes());
+        }
         DeviceMessage::Meshed { camera_id, frame_id, sent_unix_us } => {
             header_code(&mut out, code::FRAME_MESHED, 24);
             put(&mut out, camera_id.to_le_bytes());
@@ -247,7 +264,7 @@ pub fn encode(m: &DeviceMessage) -> Result<Vec<u8>, EncodeError> {
 
 /// Whether `c` is a device-family type code.
 pub fn is_device_code(c: u8) -> bool {
-    (code::DEVICE_HELLO..=code::POINT_CLOUD).contains(&c) || (code::DEVICE_WELCOME..=code::FRAME_MESHED).contains(&c)
+    (code::DEVICE_HELLO..=code::POINT_CLOUD).contains(&c) || (code::DEVICE_WELCOME..=code::SERVER_STATS).contains(&c)
 }
 
 impl Reader<'_> {
@@ -382,6 +399,14 @@ pub fn decode(buf: &[u8], max_len: usize) -> Result<DeviceMessage, DecodeError> 
             r.u32("reserved")?;
             DeviceMessage::Meshed { camera_id, frame_id: r.u64("frame id")?, sent_unix_us: r.u64("sent")? }
         }
+        code::SERVER_STATS => {
+            if n > MAX_STATS_JSON {
+                return Err(DecodeError::Malformed("stats too long"));
+            }
+            let json =
+                std::str::from_utf8(r.take(n, "stats")?).map_err(|_| DecodeError::Malformed("stats not UTF-8"))?;
+            DeviceMessage::Stats { json: json.to_owned() }
+        }
         _ => return Err(DecodeError::UnknownType(ty)),
     };
     if r.pos != n {
@@ -504,6 +529,7 @@ mod tests {
             DeviceMessage::Welcome { session: 42, camera_id: 3, max_message: MAX_DEVICE_MESSAGE as u32 },
             DeviceMessage::Ack { frame_id: 7, camera_id: 3, status: AckStatus::Dropped },
             DeviceMessage::Meshed { camera_id: 3, frame_id: 7, sent_unix_us: u64::MAX },
+            DeviceMessage::Stats { json: r#"{"devices":[]}"#.into() },
         ]
     }
 

@@ -37,6 +37,8 @@ struct State {
     cameras: HashMap<u32, CameraEntry>,
     /// Latest `FrameMeshed` marker per device camera (sent only to clients that ask).
     marks: HashMap<u32, CameraEntry>,
+    /// Latest `ServerStats` (sent only to clients that ask).
+    stats: Option<CameraEntry>,
     closed: bool,
 }
 
@@ -51,6 +53,15 @@ pub struct Batch {
     pub sectors: u32,
     /// Camera messages in `messages`.
     pub cameras: u32,
+}
+
+/// What a client gets beyond sectors and cameras.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
+pub struct Extras {
+    /// `FrameMeshed` latency markers.
+    pub marks: bool,
+    /// `ServerStats`.
+    pub stats: bool,
 }
 
 /// Counters, for logs and tests.
@@ -178,6 +189,17 @@ impl Hub {
         self.changed.notify_all();
     }
 
+    /// Replace the ingest figures sent to clients that ask for them (JSON).
+    pub fn set_stats(&self, json: String) {
+        let Ok(b) = crate::device::encode(&crate::device::DeviceMessage::Stats { json }) else { return };
+        let mut st = self.lock();
+        st.seq += 1;
+        let seq = st.seq;
+        st.stats = Some(CameraEntry { seq, message: Arc::new(b) });
+        drop(st);
+        self.changed.notify_all();
+    }
+
     /// Every live sector mesh and camera, and the sequence number they are current at.
     pub fn snapshot(&self) -> Batch {
         let st = self.lock();
@@ -197,12 +219,12 @@ impl Hub {
     /// Wait up to `timeout` for changes after `seq`; returns them (possibly none, on
     /// timeout) in change order. `None` once the hub is closed.
     pub fn changes_since(&self, seq: u64, timeout: Duration) -> Option<Batch> {
-        self.changes_since_with(seq, timeout, false)
+        self.changes_since_with(seq, timeout, Extras::default())
     }
 
-    /// [`Hub::changes_since`], with the latency markers too when `marks` (counted in
-    /// neither `sectors` nor `cameras`).
-    pub fn changes_since_with(&self, seq: u64, timeout: Duration, marks: bool) -> Option<Batch> {
+    /// [`Hub::changes_since`], with the latency markers and / or the ingest figures too
+    /// (counted in neither `sectors` nor `cameras`).
+    pub fn changes_since_with(&self, seq: u64, timeout: Duration, extras: Extras) -> Option<Batch> {
         let mut st = self.lock();
         if st.seq <= seq && !st.closed {
             st = self.changed.wait_timeout(st, timeout).unwrap_or_else(|e| e.into_inner()).0;
@@ -213,12 +235,14 @@ impl Hub {
         let mut items: Vec<(u64, &Bytes, bool)> = Vec::new();
         items.extend(st.sectors.values().filter(|e| e.seq > seq).map(|e| (e.seq, &e.message, true)));
         items.extend(st.cameras.values().filter(|c| c.seq > seq).map(|c| (c.seq, &c.message, false)));
-        let mut n_marks = 0;
-        if marks {
-            let before = items.len();
+        let before = items.len();
+        if extras.marks {
             items.extend(st.marks.values().filter(|c| c.seq > seq).map(|c| (c.seq, &c.message, false)));
-            n_marks = items.len() - before;
         }
+        if extras.stats {
+            items.extend(st.stats.iter().filter(|c| c.seq > seq).map(|c| (c.seq, &c.message, false)));
+        }
+        let n_marks = items.len() - before;
         items.sort_by_key(|i| i.0);
         let mut b = Batch { seq: st.seq.max(seq), ..Default::default() };
         for (_, m, is_sector) in items {

@@ -327,7 +327,13 @@ pub fn run_ingest(
     let mut last_log = (Instant::now(), ingest.stats());
     let mut digested = false;
     let mut recent_ticks: VecDeque<f64> = VecDeque::with_capacity(256);
+    let mut last_stats: Option<Instant> = None;
     while !stop.load(Ordering::Relaxed) {
+        // The viewers' stats panel: once a second.
+        if last_stats.is_none_or(|t| t.elapsed() >= Duration::from_secs(1)) {
+            hub.set_stats(stats_json(ingest));
+            last_stats = Some(Instant::now());
+        }
         if engine.queued() == 0 && !engine.frame_in_progress() {
             for (device, q) in ingest.take_round() {
                 let result = match q.input {
@@ -399,6 +405,34 @@ pub fn run_ingest(
         eprintln!("occlude serve: {line}");
     }
     Ok(())
+}
+
+/// The figures of `ServerStats` (see `PROTOCOL.md`).
+pub fn stats_json(ingest: &Ingest) -> String {
+    let e = ingest.engine_stats();
+    let devices: Vec<serde_json::Value> = ingest
+        .stats()
+        .iter()
+        .map(|d| {
+            serde_json::json!({
+                "name": d.name, "camera_id": d.camera_id, "connected": d.connected,
+                "connections": d.connections, "frames_received": d.frames_received,
+                "frames_fused": d.frames_fused, "frames_dropped": d.frames_dropped,
+                "frames_rejected": d.frames_rejected, "bytes_received": d.bytes_received,
+                "queued": d.queued, "last_latency_ms": d.last_latency_ms,
+            })
+        })
+        .collect();
+    serde_json::json!({
+        "unix_ms": unix_us() / 1000,
+        "devices": devices,
+        "engine": {
+            "ticks": e.ticks, "frames_fused": e.frames_fused, "last_tick_ms": e.last_tick_ms,
+            "tick_p95_ms": e.tick_p95_ms, "ram_bytes": e.accounted_ram_bytes,
+            "live_voxel_bytes": e.live_voxel_bytes,
+        },
+    })
+    .to_string()
 }
 
 fn log_devices(ingest: &Ingest, last: &mut (Instant, Vec<DeviceStats>), every: Duration) {

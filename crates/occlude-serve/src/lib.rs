@@ -20,7 +20,7 @@ pub mod live;
 pub mod protocol;
 pub mod server;
 
-pub use hub::{Hub, HubStats};
+pub use hub::{Extras, Hub, HubStats};
 pub use limits::Limits;
 pub use live::{run_room, spawn_room, LiveConfig};
 pub use server::{generate_token, ServeError, Server, ServerConfig, ServerStats, StaticFiles};

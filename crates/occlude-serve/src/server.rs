@@ -19,7 +19,7 @@
 //! routing, client messages) is in [`crate::inbound`], as pure functions.
 
 use crate::device::{DeviceMessage, MAX_DEVICE_MESSAGE};
-use crate::hub::{Batch, Hub};
+use crate::hub::{Batch, Extras, Hub};
 use crate::inbound::{self, token_eq, CloseReason, Route};
 use crate::ingest::{Device, Ingest, Input};
 use crate::limits::{Admission, Event, Limits, QuietLog, Refusal, Ticket};
@@ -527,7 +527,10 @@ fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool, mut conn: C
         }
         Route::WebSocket { url_token } => url_token,
     };
-    let marks = inbound::query_param(&request.query, "marks") == Some("1");
+    let extras = Extras {
+        marks: inbound::query_param(&request.query, "marks") == Some("1"),
+        stats: inbound::query_param(&request.query, "stats") == Some("1"),
+    };
     // Without a token everyone is let in; a URL token is checked now. A client let in
     // takes a session place before the handshake, so a full server says 503 in plain HTTP.
     let login = match (&shared.token, &url_token) {
@@ -556,7 +559,7 @@ fn handle(mut stream: TcpStream, shared: &Shared, stop: &AtomicBool, mut conn: C
     let mut client = Client { ws, stream };
     let result = match login {
         Login::Refused => Err((CloseCode::Policy, "wrong token".into())),
-        _ => client.run(shared, &mut conn, authed, marks, stop),
+        _ => client.run(shared, &mut conn, authed, extras, stop),
     };
     if let Err(reason) = &result {
         match reason.0 {
@@ -628,7 +631,7 @@ impl Client {
         shared: &Shared,
         conn: &mut Conn,
         authed: bool,
-        marks: bool,
+        extras: Extras,
         stop: &AtomicBool,
     ) -> Result<(), CloseReason> {
         if let (false, Some(expected)) = (authed, &shared.token) {
@@ -668,7 +671,7 @@ impl Client {
                     return Err((CloseCode::Protocol, "unexpected message from client".into()));
                 }
             }
-            match hub.changes_since_with(seq, Duration::from_millis(50), marks) {
+            match hub.changes_since_with(seq, Duration::from_millis(50), extras) {
                 None => return Err((CloseCode::Away, "server stopping".into())),
                 Some(batch) => {
                     seq = batch.seq;
@@ -790,7 +793,7 @@ impl Client {
             for ack in device.take_acks() {
                 self.send(&crate::device::encode(&ack).map_err(io_close)?)?;
             }
-            match hub.changes_since_with(seq, Duration::from_millis(1), true) {
+            match hub.changes_since_with(seq, Duration::from_millis(1), Extras { marks: true, stats: false }) {
                 None => return Err((CloseCode::Away, "server stopping".into())),
                 Some(batch) => {
                     seq = batch.seq;

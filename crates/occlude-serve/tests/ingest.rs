@@ -145,7 +145,7 @@ fn acks(ws: &mut Ws, n: usize) -> Vec<(u64, AckStatus)> {
 fn two_devices_fuse_into_one_map_that_a_viewer_receives() {
     let s = start();
     let addr = s.server.local_addr();
-    let mut viewer = connect(addr, "/ws?marks=1");
+    let mut viewer = connect(addr, "/ws?marks=1&stats=1");
     let mut a = connect(addr, "/ingest");
     let mut b = connect(addr, "/ingest");
     assert_eq!((login(&mut a, T_A), login(&mut b, T_B)), (0, 1));
@@ -163,9 +163,9 @@ fn two_devices_fuse_into_one_map_that_a_viewer_receives() {
         assert!(got.iter().any(|(_, st)| *st == AckStatus::Fused), "{got:?}");
     }
     // The viewer gets sector meshes, both devices' frusta and latency markers.
-    let (mut sectors, mut cameras, mut marks) = (0, std::collections::HashSet::new(), 0);
+    let (mut sectors, mut cameras, mut marks, mut fused_stats) = (0, std::collections::HashSet::new(), 0, 0);
     let t0 = Instant::now();
-    while sectors == 0 || cameras.len() < 2 || marks == 0 {
+    while sectors == 0 || cameras.len() < 2 || marks == 0 || fused_stats == 0 {
         assert!(t0.elapsed() < Duration::from_secs(120), "viewer got {sectors} sectors, {cameras:?}, {marks} marks");
         let tungstenite::Message::Binary(m) = viewer.read().unwrap() else { continue };
         match protocol::decode(&m, MAX_MESSAGE) {
@@ -174,10 +174,26 @@ fn two_devices_fuse_into_one_map_that_a_viewer_receives() {
                 cameras.insert(c.id);
             }
             Ok(_) => {}
-            Err(_) => {
-                assert!(matches!(device::decode(&m, MAX_MESSAGE), Ok(DeviceMessage::Meshed { .. })));
-                marks += 1;
-            }
+            Err(_) => match device::decode(&m, MAX_MESSAGE).unwrap() {
+                DeviceMessage::Meshed { .. } => marks += 1,
+                DeviceMessage::Stats { json } => {
+                    // The stats panel's figures: both devices, by name, and the engine.
+                    let v: serde_json::Value = serde_json::from_str(&json).unwrap();
+                    let names: Vec<&str> =
+                        v["devices"].as_array().unwrap().iter().map(|d| d["name"].as_str().unwrap()).collect();
+                    assert_eq!(names, ["a", "b"]);
+                    let fused: u64 =
+                        v["devices"].as_array().unwrap().iter().map(|d| d["frames_fused"].as_u64().unwrap()).sum();
+                    if fused > 0 {
+                        assert!(
+                            v["engine"]["ticks"].as_u64().unwrap() > 0
+                                && v["engine"]["ram_bytes"].as_u64().unwrap() > 0
+                        );
+                        fused_stats += 1;
+                    }
+                }
+                other => panic!("unexpected {other:?}"),
+            },
         }
     }
     wait_for("the engine to go idle", || s.ingest.engine_stats().idle_digest.is_some());
