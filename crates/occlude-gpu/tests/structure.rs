@@ -48,7 +48,6 @@ fn room_frames(n: usize) -> Vec<occlude_core::DepthFrame> {
 fn steady_state_structure_by_counters() {
     let map = MapConfig { voxel_size_m: 0.04, sector_bricks: 4 };
     let Some(mut g) = gpu(map) else { return };
-    let timestamps = g.context().caps.timestamps() as u64;
     let frames = room_frames(2);
     // Warm-up: the same views until every buffer has its steady size and class.
     for _ in 0..3 {
@@ -73,7 +72,7 @@ fn steady_state_structure_by_counters() {
     assert_eq!(g.stats().overflows, overflows, "no overflow in steady state");
     assert_eq!(mesh.buffers_created, 0, "meshing creates no buffer in steady state: {mesh}");
     assert_eq!(mesh.submissions, 1, "one submission per mesh update: {mesh}");
-    assert_eq!(mesh.blocking_waits, 1 + timestamps, "the counts readback (+ timestamps): {mesh}");
+    assert_eq!(mesh.blocking_waits, 1, "one readback of the counts (and timestamps): {mesh}");
     assert!(mesh.bytes_read_back < 64 * 1024, "only counts come back, no vertices: {mesh}");
 
     // Dispatches of an explicit re-mesh: count, scan, then one emit per sector (the part

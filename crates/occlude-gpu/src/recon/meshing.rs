@@ -129,7 +129,12 @@ impl GpuReconstruction {
             | self.bufs.brick_scan.ensure(d, nb * 8)
             | self.bufs.column_counts.ensure(d, nb * 256)
             | self.bufs.sector_counts.ensure(d, ns * 4);
-        self.bufs.counts_read.ensure(d, ns * 4);
+        // The sector counts, then (8-aligned) the count+scan and emit timestamp pairs:
+        // one readback, one wait.
+        let with_ts = self.ts.is_some() && nb > 0;
+        let ts_at = (ns * 4).div_ceil(8) * 8;
+        let read_bytes = if with_ts { ts_at + 32 } else { ns * 4 };
+        self.bufs.counts_read.ensure(d, read_bytes);
         self.note(r);
         let q = &self.ctx;
         q.write(&self.bufs.bricks.buf, 0, bytemuck::cast_slice(&bricks));
@@ -234,18 +239,27 @@ impl GpuReconstruction {
                 }
             }
         }
-        // All sector triangle counts in one copy, one map.
+        // All sector triangle counts and the timestamps in one copy each, one map.
         enc.copy_buffer_to_buffer(&self.bufs.sector_counts.buf, 0, &self.bufs.counts_read.buf, 0, ns * 4);
-        if nb > 0 {
-            self.resolve_ts(&mut enc, 2..6);
+        if with_ts {
+            self.copy_ts_to(&mut enc, &[2, 4], &self.bufs.counts_read.buf, ts_at);
         }
         self.ctx.submit(enc);
         let tr = Instant::now();
-        read_mapped(&self.ctx, &self.bufs.counts_read.buf, ns * 4, &mut self.scratch.bytes)?;
+        read_mapped(&self.ctx, &self.bufs.counts_read.buf, read_bytes, &mut self.scratch.bytes)?;
         self.stats.count_readbacks += 1;
-        let counts: Vec<u32> = bytemuck::cast_slice(&self.scratch.bytes).to_vec();
+        let word = |b: &[u8]| u32::from_ne_bytes([b[0], b[1], b[2], b[3]]);
+        let counts: Vec<u32> = self.scratch.bytes[..ns as usize * 4].chunks_exact(4).map(word).collect();
         let readback_ms = tr.elapsed().as_secs_f64() * 1e3;
-        let gpu = if self.ts.is_some() && nb > 0 { self.read_ts(&[2, 4])? } else { Vec::new() };
+        let gpu = if with_ts {
+            let ticks: Vec<u64> = self.scratch.bytes[ts_at as usize..ts_at as usize + 32]
+                .chunks_exact(8)
+                .map(|b| u64::from(word(&b[..4])) | (u64::from(word(&b[4..])) << 32))
+                .collect();
+            self.ts_ms(&ticks)
+        } else {
+            Vec::new()
+        };
 
         // Overflow: the counter exceeded the buffer; re-emit into a class that fits,
         // before the sector is published (so a truncated mesh is never drawn).

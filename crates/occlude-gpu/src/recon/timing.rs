@@ -67,6 +67,24 @@ impl GpuReconstruction {
         }
     }
 
+    /// Resolve the timestamp pairs starting at `pairs` and copy them, 16 bytes each in
+    /// order, into `dst` at `at`, so that they come back with another readback (one wait).
+    pub(super) fn copy_ts_to(&self, enc: &mut wgpu::CommandEncoder, pairs: &[u32], dst: &wgpu::Buffer, at: u64) {
+        if let Some(t) = &self.ts {
+            for (k, &b) in pairs.iter().enumerate() {
+                let off = (b / 2) as u64 * TS_STRIDE;
+                enc.resolve_query_set(&t.set, b..b + 2, &t.resolve, off);
+                enc.copy_buffer_to_buffer(&t.resolve, off, dst, at + 16 * k as u64, 16);
+            }
+        }
+    }
+
+    /// GPU milliseconds of (begin, end) tick pairs.
+    pub(super) fn ts_ms(&self, ticks: &[u64]) -> Vec<f64> {
+        let Some(t) = &self.ts else { return Vec::new() };
+        ticks.chunks_exact(2).map(|p| p[1].saturating_sub(p[0]) as f64 * t.period_ns as f64 * 1e-6).collect()
+    }
+
     /// GPU milliseconds of timestamp pairs starting at `pairs` (after the submission).
     pub(super) fn read_ts(&mut self, pairs: &[u32]) -> Result<Vec<f64>, GpuError> {
         let Some(t) = &self.ts else { return Ok(Vec::new()) };
