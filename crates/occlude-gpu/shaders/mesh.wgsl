@@ -70,16 +70,17 @@ var<workgroup> wg_counts: array<u32, 64>;
 var<workgroup> wg_base: array<u32, 64>;
 // The brick plus its apron (voxels -1..=9 per axis), gathered once per workgroup.
 var<workgroup> block: array<f32, 1331>;
+var<workgroup> nbr_slots: array<u32, 27>;
 var<workgroup> sign_bits: atomic<u32>;
 var<workgroup> sign_flags: u32;
 
 // TSDF of a voxel at brick-local coordinates p ∈ [-1, 9]³, MISSING when unallocated or
 // under the weight threshold (mesh::gather).
-fn fetch(slot: u32, p: vec3<i32>) -> f32 {
+fn fetch(p: vec3<i32>) -> f32 {
     let bo = (p + vec3<i32>(8)) / 8 - vec3<i32>(1);
     let l = p - bo * 8;
     let ni = u32((bo.x + 1) + 3 * ((bo.y + 1) + 3 * (bo.z + 1)));
-    let s = neighbours[slot * 27u + ni];
+    let s = nbr_slots[ni];
     if s == NO_SLOT {
         return MISSING;
     }
@@ -102,10 +103,15 @@ fn val(p: vec3<i32>) -> f32 {
 // workgroup, whether the cube corners (0..=8) hold both signs (bit 0: negative seen,
 // bit 1: non-negative seen). A brick without a sign change is skipped, as on the CPU.
 fn load_block(slot: u32, li: u32) -> u32 {
+    // The brick's 27-neighbour row once per workgroup, not once per gathered voxel.
+    if li < 27u {
+        nbr_slots[li] = neighbours[slot * 27u + li];
+    }
+    workgroupBarrier();
     var bits = 0u;
     for (var i = li; i < 1331u; i += 64u) {
         let p = vec3<i32>(i32(i % 11u), i32((i / 11u) % 11u), i32(i / 121u)) - vec3<i32>(1);
-        let v = fetch(slot, p);
+        let v = fetch(p);
         block[i] = v;
         if v <= 2.0 && all(p >= vec3<i32>(0)) && all(p <= vec3<i32>(8)) {
             bits |= select(2u, 1u, v < 0.0);
