@@ -43,12 +43,23 @@ impl Drop for Setup {
 }
 
 fn start() -> Setup {
+    start_with(&[("a", T_A), ("b", T_B)], None)
+}
+
+fn token(i: usize) -> String {
+    format!("device-{i}-0123456789abcdefghijklmnop")
+}
+
+fn start_with(devices: &[(&str, &str)], ram_budget_bytes: Option<usize>) -> Setup {
     let map = MapConfig::with_voxel_size(0.05);
-    let config =
+    let mut config =
         EngineConfig { map, fusion: FusionConfig { max_depth_m: 4.0, ..Default::default() }, ..Default::default() };
+    if let Some(b) = ram_budget_bytes {
+        (config.ram_budget_bytes, config.ram_cache_bytes) = (b, b / 4);
+    }
     let hub = Arc::new(Hub::new(0.05, map.voxel_size_m * (map.sector_bricks * 8) as f32, 8 << 20));
-    let specs =
-        [DeviceSpec { name: "a".into(), token: T_A.into() }, DeviceSpec { name: "b".into(), token: T_B.into() }];
+    let specs: Vec<DeviceSpec> =
+        devices.iter().map(|(n, t)| DeviceSpec { name: (*n).into(), token: (*t).into() }).collect();
     let ingest = Arc::new(Ingest::new(&specs, 2).unwrap());
     let server_config =
         ServerConfig { bind: "127.0.0.1:0".parse().unwrap(), token: None, files: StaticFiles::default() };
@@ -301,4 +312,44 @@ fn a_device_that_floods_and_never_reads_does_not_stall_another() {
     });
     let st = s.ingest.stats();
     assert_eq!((st[1].frames_fused, st[1].frames_dropped), (3, 0));
+}
+
+#[test]
+fn eight_devices_flooding_stay_within_their_queues_and_the_ram_budget() {
+    const BUDGET: usize = 48 << 20;
+    let tokens: Vec<String> = (0..8).map(token).collect();
+    let names: Vec<String> = (0..8).map(|i| format!("d{i}")).collect();
+    let devices: Vec<(&str, &str)> = names.iter().map(String::as_str).zip(tokens.iter().map(String::as_str)).collect();
+    let s = start_with(&devices, Some(BUDGET));
+    let addr = s.server.local_addr();
+    let frames = frames(0, 6);
+    let mut conns: Vec<Ws> = Vec::new();
+    for (i, t) in tokens.iter().enumerate() {
+        let mut ws = connect(addr, "/ingest");
+        assert_eq!(login(&mut ws, t), i as u32);
+        send(&mut ws, &DeviceMessage::Intrinsics(frames[0].intrinsics));
+        conns.push(ws);
+    }
+    // Every device sends 3 rounds of its frames as fast as it can, reading nothing; the
+    // queues and the engine's accounted RAM are sampled meanwhile.
+    let (mut max_queued, mut max_ram) = (0, 0);
+    for round in 0..3u64 {
+        for ws in &mut conns {
+            for (j, f) in frames.iter().enumerate() {
+                send(ws, &message(f, round * 100 + j as u64));
+            }
+        }
+        for d in s.ingest.stats() {
+            max_queued = max_queued.max(d.queued);
+        }
+        max_ram = max_ram.max(s.ingest.engine_stats().accounted_ram_bytes);
+    }
+    wait_for("every frame to be fused or dropped", || {
+        s.ingest.stats().iter().all(|d| d.frames_received == 18 && d.frames_fused + d.frames_dropped == 18)
+    });
+    let e = s.ingest.engine_stats();
+    assert!(max_queued <= 2, "a device queue held {max_queued} frames (cap 2)");
+    let ram = max_ram.max(e.accounted_ram_bytes);
+    assert!(ram > 0 && ram <= BUDGET, "{ram} bytes against a budget of {BUDGET}");
+    assert!(e.frames_fused >= 8, "{e:?}");
 }
