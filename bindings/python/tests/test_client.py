@@ -85,3 +85,26 @@ def test_bad_token_and_bad_frames_are_refused(server):
             for _ in range(200):
                 list(c.events(timeout=0.5))
         assert e.value.code == 1007
+
+
+def test_realsense_example_streams_without_the_camera(server):
+    """The example's streaming loop, fed frames shaped like the camera's (no camera here)."""
+    import importlib.util
+    import pathlib
+
+    from occlude.client import Client
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "examples" / "stream_realsense.py"
+    spec = importlib.util.spec_from_file_location("stream_realsense", path)
+    example = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(example)
+    pose = look_at((0.2, -0.1, -0.9), (0.0, 0.0, 0.3))
+    depth = np.round(plane_depth(pose, np.array([0.0, 0.0, 1.0]), 0.3) * 1000).astype(np.uint16)
+    frames = ((depth, 0.001, (W, H, *K), 0.1 * i) for i in range(3))
+    with Client(server, TOKEN) as c:
+        acks = example.stream(c, frames, poses=[pose] * 3)
+    assert acks["rejected"] == 0 and acks["fused"] + acks["dropped"] == 3, acks
+    try:
+        import pyrealsense2  # noqa: F401
+    except ImportError:
+        assert example.main([server, TOKEN]) == 2  # says what to install
