@@ -106,6 +106,8 @@ impl From<Error> for Fail {
             Error::InvalidConfig(_) => OccludeStatus::InvalidConfig,
             Error::InvalidPointCloud(_) => OccludeStatus::InvalidPointCloud,
             Error::Io { .. } => OccludeStatus::Io,
+            Error::InvalidSector(_) => OccludeStatus::Format,
+            Error::Device { .. } | Error::Backend { .. } => OccludeStatus::Backend,
         };
         Fail(status, e.to_string())
     }
@@ -129,7 +131,7 @@ impl From<EngineError> for Fail {
             EngineError::InvalidConfig(_) => OccludeStatus::InvalidConfig,
             EngineError::Io { .. } | EngineError::Store(_) => OccludeStatus::Io,
             EngineError::Format { .. } => OccludeStatus::Format,
-            EngineError::Backend { .. } => OccludeStatus::Backend,
+            EngineError::Backend { .. } | EngineError::Device { .. } => OccludeStatus::Backend,
         };
         Fail(status, e.to_string())
     }

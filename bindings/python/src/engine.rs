@@ -72,7 +72,7 @@ fn engine_err(e: EngineError, store_path: Option<&PathBuf>) -> PyErr {
             let _ = err.value(py).setattr("what", what);
             err
         }),
-        EngineError::Backend { backend, .. } => Python::attach(|py| {
+        EngineError::Backend { backend, .. } | EngineError::Device { backend, .. } => Python::attach(|py| {
             let err = BackendError::new_err(msg);
             let _ = err.value(py).setattr("backend", backend);
             err

@@ -45,7 +45,8 @@ mod engine;
 mod queries;
 
 /// Map a core error to its Python exception; the message is the Rust `Display` text and
-/// structured fields become attributes (`what`/`got`/`expected`, `pixels`, `path`).
+/// structured fields become attributes (`what`/`got`/`expected`, `pixels`, `path`,
+/// `backend`).
 fn to_py(e: Error) -> PyErr {
     let msg = e.to_string();
     Python::attach(|py| {
@@ -57,6 +58,8 @@ fn to_py(e: Error) -> PyErr {
             Error::InvalidConfig(_) => InvalidConfig::new_err(msg),
             Error::InvalidPointCloud(_) => InvalidPointCloud::new_err(msg),
             Error::Io { .. } => IoError::new_err(msg),
+            Error::InvalidSector(_) => FormatError::new_err(msg),
+            Error::Device { .. } | Error::Backend { .. } => BackendError::new_err(msg),
         };
         let value = err.value(py);
         // Attribute setting on a fresh exception instance cannot fail in practice; if it
@@ -68,6 +71,7 @@ fn to_py(e: Error) -> PyErr {
                 .and_then(|_| value.setattr("expected", *expected)),
             Error::NoValidDepth { pixels } => value.setattr("pixels", *pixels),
             Error::Io { path, .. } => value.setattr("path", path.as_str()),
+            Error::Device { backend, .. } | Error::Backend { backend, .. } => value.setattr("backend", *backend),
             _ => Ok(()),
         };
         err

@@ -32,6 +32,28 @@ pub enum Error {
     /// A point cloud had NaN/inf coordinates or mismatched lengths.
     #[error("invalid point cloud: {0}")]
     InvalidPointCloud(String),
+    /// Sector voxels handed to a backend were malformed (word count, bricks outside the
+    /// sector).
+    #[error("invalid sector data: {0}")]
+    InvalidSector(String),
+    /// The device behind a backend can no longer be used (lost, out of device memory, its
+    /// brick pool full): what it held may be gone, and a front end should move to the CPU
+    /// backend.
+    #[error("device fault ({backend}): {message}")]
+    Device {
+        /// Backend name ("gpu").
+        backend: &'static str,
+        /// What happened.
+        message: String,
+    },
+    /// A backend failed in a way that is not a device fault.
+    #[error("backend {backend}: {message}")]
+    Backend {
+        /// Backend name.
+        backend: &'static str,
+        /// What happened.
+        message: String,
+    },
     /// Writing an export failed.
     #[error("I/O error on {path}: {message}")]
     Io {
@@ -44,3 +66,10 @@ pub enum Error {
 
 /// Result alias for the core crate.
 pub type Result<T, E = Error> = std::result::Result<T, E>;
+
+impl Error {
+    /// Whether this is a [`Error::Device`] fault (the backend's device is unusable).
+    pub fn is_device_fault(&self) -> bool {
+        matches!(self, Error::Device { .. })
+    }
+}

@@ -29,6 +29,7 @@
 //! ```
 
 pub mod atomic;
+pub mod backend;
 pub mod config;
 pub mod error;
 pub mod export;
@@ -46,6 +47,7 @@ pub mod stats;
 pub mod types;
 pub mod voxel;
 
+pub use backend::{Backend, BackendMemory, CpuBackend, CpuSectorMesher, InjectedFault, MarchingCubes};
 pub use config::{DynamicConfig, FusionConfig, MapConfig, Weighting};
 pub use error::{Error, Result};
 pub use fusion::{IntegrateStats, Integrator};

@@ -387,7 +387,7 @@ impl Engine {
     /// fallback is printed once, returned, and kept ([`Self::fallback_reason`]). Config
     /// errors are returned, never hidden behind a fallback.
     pub fn gpu(config: EngineConfig, device: &occlude_gpu::DeviceConfig) -> Result<(Self, Option<String>)> {
-        let (backend, reason) = crate::gpu_backend::open_backend(&config, device)?;
+        let (backend, reason) = crate::open_backend(&config, device)?;
         if let Some(r) = &reason {
             eprintln!("occlude-engine: falling back to the CPU backend: {r}");
         }
@@ -617,9 +617,9 @@ impl Engine {
 
     fn fuse_input(&mut self, input: &Input, slicing: bool) -> Result<Option<occlude_core::IntegrateStats>> {
         match input {
-            Input::Depth(f) if slicing => self.backend.begin_depth(f),
-            Input::Depth(f) => self.backend.integrate_depth(f).map(Some),
-            Input::Points { cloud, .. } => self.backend.integrate_points(cloud).map(Some),
+            Input::Depth(f) if slicing => self.backend.begin_depth(f).map_err(EngineError::from),
+            Input::Depth(f) => self.backend.integrate_depth(f).map(Some).map_err(EngineError::from),
+            Input::Points { cloud, .. } => self.backend.integrate_points(cloud).map(Some).map_err(EngineError::from),
         }
     }
 
@@ -644,15 +644,17 @@ impl Engine {
         let (mut recovered, mut stale) = (0usize, false);
         for key in self.backend.sector_keys() {
             let moved = match self.backend.read_sector(key) {
-                Ok(Some(d)) => cpu.write_sector(&d),
+                Ok(Some(d)) => cpu.write_sector(&d).map_err(EngineError::from),
                 Ok(None) => Ok(()),
-                Err(e) => Err(e),
+                Err(e) => Err(EngineError::from(e)),
             };
             let moved = match moved {
                 Err(_) if self.mirror.contains_key(&key) => {
                     // The device cannot hand it back: take its state at the mirror point.
                     let m = &self.mirror[&key];
-                    let res = codec::decode(&m.blob).map_err(EngineError::from).and_then(|d| cpu.write_sector(&d));
+                    let res = codec::decode(&m.blob)
+                        .map_err(EngineError::from)
+                        .and_then(|d| cpu.write_sector(&d).map_err(EngineError::from));
                     if res.is_ok() {
                         recovered += 1;
                         stale |= m.version != self.backend.sector_version(key);
@@ -741,7 +743,7 @@ impl Engine {
             Err(e) => {
                 // The mirror point does not advance: the previous one still bounds the loss.
                 r.errors.push(format!("host mirror: {e}"));
-                if self.config.fail_over_to_cpu && self.backend.is_device_fault(&e) {
+                if self.config.fail_over_to_cpu && e.is_device_fault() {
                     self.fail_over(&e.to_string(), r);
                 }
                 return;
@@ -864,7 +866,7 @@ impl Engine {
                 }
                 let mut res = self.fuse_input(&input, slicing);
                 if let Err(e) = &res {
-                    if self.config.fail_over_to_cpu && self.backend.is_device_fault(e) {
+                    if self.config.fail_over_to_cpu && e.is_device_fault() {
                         // Move to the CPU and fuse the same frame there: nothing is dropped.
                         r.errors.push(format!("frame from camera {}: {e}", input.camera_id()));
                         self.fail_over(&e.to_string(), &mut r);
@@ -1033,7 +1035,7 @@ impl Engine {
         for k in need {
             let mut res = self.restore(k);
             if let Err(e) = &res {
-                if self.config.fail_over_to_cpu && self.backend.is_device_fault(e) {
+                if self.config.fail_over_to_cpu && e.is_device_fault() {
                     r.errors.push(e.to_string());
                     self.fail_over(&e.to_string(), r);
                     res = self.restore(k);
@@ -1087,7 +1089,7 @@ impl Engine {
                 self.cold_ram_bytes += b.len();
             }
             self.cold.insert(key, cold);
-            return Err(e);
+            return Err(e.into());
         }
         if self.config.gpu_mirror_every_ticks > 0 && self.backend.device_resident() {
             // The blob is the sector's exact content now: it is its mirror copy too.
@@ -1457,7 +1459,7 @@ impl Engine {
                     for j in &keys {
                         self.pending.insert(j.key, self.tick);
                     }
-                    if self.config.fail_over_to_cpu && self.backend.is_device_fault(&e) {
+                    if self.config.fail_over_to_cpu && e.is_device_fault() {
                         // The next tick meshes on the CPU.
                         self.fail_over(&e.to_string(), r);
                     }

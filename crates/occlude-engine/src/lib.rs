@@ -3,8 +3,8 @@
 //! - [`Engine`]: `submit` frames from any number of cameras into a bounded queue
 //!   ([`BackPressure`]), `tick(budget_ms)` to fuse, re-mesh by priority under the
 //!   budget, and move sectors between tiers; `drain_events` for [`MeshEvent`]s.
-//! - [`FusionBackend`]: the small trait a backend implements ([`CpuBackend`] here; a
-//!   GPU backend implements the same trait).
+//! - [`FusionBackend`] (`occlude_core::Backend`): the small trait a backend implements
+//!   ([`CpuBackend`] in the core, [`GpuBackend`] in `occlude-gpu`).
 //! - Residency: sectors beyond the active range of every camera, or beyond the RAM
 //!   budget, are encoded ([`codec`]), kept compressed in RAM and spilled to a redb
 //!   file ([`store`]); they come back bit-exact (CRC-verified) before fusion touches them.
@@ -24,7 +24,6 @@ pub mod config;
 pub mod engine;
 pub mod error;
 pub mod events;
-pub mod gpu_backend;
 /// Level of detail lives in the core (a pure map → mesh algorithm, like level 0).
 pub use occlude_core::lod;
 pub mod passes;
@@ -33,6 +32,7 @@ pub mod scheduler;
 pub mod store;
 pub mod view;
 
+pub use backend::open_backend;
 pub use backend::{
     BackendMemory, CpuBackend, CpuSectorMesher, FusionBackend, InjectedFault, MarchingCubes, MeshJob, MeshedSector,
     SectorVoxels,
@@ -41,9 +41,9 @@ pub use config::{BackPressure, EngineConfig};
 pub use engine::{DrawItem, Engine, EngineMemory, EngineTotals, LodStats, TickReport};
 pub use error::{EngineError, Result};
 pub use events::{MeshEvent, MeshEventKind};
-pub use gpu_backend::{open_backend, GpuBackend};
 pub use lod::{LodConfig, Pyramid};
 pub use occlude_gpu::DeviceConfig;
+pub use occlude_gpu::GpuBackend;
 pub use passes::{PassContext, PostMeshPass, QuantizeSimplify};
 pub use persist::{MapFileHeader, SaveReport, FORMAT_VERSION};
 pub use scheduler::{CostModel, Priority};

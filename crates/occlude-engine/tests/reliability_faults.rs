@@ -13,6 +13,7 @@
 mod common;
 
 use occlude_core::keys::SectorKey;
+use occlude_core::Error as CoreError;
 use occlude_core::{DepthFrame, IntegrateStats, PointCloud};
 use occlude_engine::{
     BackendMemory, CpuBackend, Engine, EngineError, FusionBackend, MeshJob, MeshedSector, SectorVoxels,
@@ -34,9 +35,9 @@ struct FaultyBackend {
 }
 
 impl FaultyBackend {
-    fn lost(&self) -> Result<(), EngineError> {
+    fn lost(&self) -> Result<(), CoreError> {
         if self.faults.device_lost.load(Ordering::SeqCst) {
-            return Err(EngineError::Backend { backend: "faulty-gpu", message: "device lost".into() });
+            return Err(CoreError::Backend { backend: "faulty-gpu", message: "device lost".into() });
         }
         Ok(())
     }
@@ -49,11 +50,11 @@ impl FusionBackend for FaultyBackend {
     fn map_config(&self) -> occlude_core::MapConfig {
         self.inner.map_config()
     }
-    fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats, EngineError> {
+    fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats, CoreError> {
         self.lost()?;
         self.inner.integrate_depth(frame)
     }
-    fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats, EngineError> {
+    fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats, CoreError> {
         self.lost()?;
         self.inner.integrate_points(cloud)
     }
@@ -69,17 +70,17 @@ impl FusionBackend for FaultyBackend {
     fn sector_version(&self, key: SectorKey) -> u64 {
         self.inner.sector_version(key)
     }
-    fn mesh_sectors(&mut self, jobs: &[MeshJob]) -> Result<Vec<MeshedSector>, EngineError> {
+    fn mesh_sectors(&mut self, jobs: &[MeshJob]) -> Result<Vec<MeshedSector>, CoreError> {
         self.lost()?;
         self.inner.mesh_sectors(jobs)
     }
-    fn read_sector(&self, key: SectorKey) -> Result<Option<SectorVoxels>, EngineError> {
+    fn read_sector(&self, key: SectorKey) -> Result<Option<SectorVoxels>, CoreError> {
         self.inner.read_sector(key)
     }
-    fn write_sector(&mut self, data: &SectorVoxels) -> Result<(), EngineError> {
+    fn write_sector(&mut self, data: &SectorVoxels) -> Result<(), CoreError> {
         self.lost()?;
         if self.faults.out_of_memory.load(Ordering::SeqCst) {
-            return Err(EngineError::Backend { backend: "faulty-gpu", message: "out of device memory".into() });
+            return Err(CoreError::Backend { backend: "faulty-gpu", message: "out of device memory".into() });
         }
         self.inner.write_sector(data)
     }

@@ -1,34 +1,36 @@
-//! The GPU implementation of [`FusionBackend`] over `occlude_gpu::GpuReconstruction`.
+//! The GPU implementation of [`occlude_core::Backend`] over [`GpuReconstruction`], and
+//! [`open_backend`], the one GPU-or-CPU rule every front end calls.
 //!
 //! - Fusion and full-resolution meshing run in the WGSL kernels; the map's brick keys,
 //!   slots and dirty bits stay on the CPU (the reconstruction's authoritative map).
 //! - Meshes are read back per batch (one copy and map) and welded per sector, so the
 //!   engine publishes the same indexed meshes as on the CPU backend.
-//! - Coarser levels of detail are meshed on the CPU by [`crate::lod`] from a readback of
+//! - Coarser levels of detail are meshed on the CPU by [`occlude_core::lod`] from a readback of
 //!   just the bricks the sector's mesh reads (the sector and a one-brick ring).
 //! - Residency: `read_sector` reads a sector's bricks back from the GPU pool,
 //!   `write_sector` uploads them into fresh slots, `remove_sector` frees the slots and
 //!   the sector's GPU mesh buffers. Both directions are bit-exact.
 
-use crate::backend::{
-    check_sector_data, BackendMemory, FusionBackend, InjectedFault, MeshJob, MeshedSector, SectorVoxels,
-};
-use crate::error::{EngineError, Result};
+use crate::device::DeviceConfig;
+use crate::{GpuError, GpuReconstruction};
 use glam::IVec3;
+use occlude_core::backend::{check_sector_data, Backend, BackendMemory, InjectedFault, SectorVoxels};
 use occlude_core::keys::{BrickKey, SectorKey, BRICK_VOXELS};
-use occlude_core::{Consumer, DepthFrame, IntegrateStats, Mesh, PointCloud};
-use occlude_gpu::{GpuError, GpuReconstruction};
+use occlude_core::{
+    Consumer, CpuBackend, DepthFrame, Error, FusionConfig, IntegrateStats, MapConfig, Mesh, MeshJob, MeshedSector,
+    PointCloud, Result,
+};
 use rayon::prelude::*;
 use std::time::Instant;
 
-fn gpu_err(e: GpuError) -> EngineError {
+fn gpu_err(e: GpuError) -> Error {
     match e {
-        GpuError::Core(c) => EngineError::Core(c),
+        GpuError::Core(c) => c,
         // Readback failures come from a lost device; a full pool cannot take more.
         e @ (GpuError::Readback(_) | GpuError::Capacity { .. } | GpuError::Device(_)) => {
-            EngineError::Backend { backend: "gpu", message: format!("{FAULT}{e}") }
+            Error::Device { backend: "gpu", message: e.to_string() }
         }
-        e => EngineError::Backend { backend: "gpu", message: e.to_string() },
+        e => Error::Backend { backend: "gpu", message: e.to_string() },
     }
 }
 
@@ -40,9 +42,6 @@ pub struct GpuBackend {
     /// A simulated device fault (tests), checked before each device operation.
     fault: Option<InjectedFault>,
 }
-
-/// Prefix of every device-fault message, so the engine can tell them from input errors.
-const FAULT: &str = "device fault: ";
 
 impl GpuBackend {
     /// Wrap an open GPU reconstruction.
@@ -56,10 +55,10 @@ impl GpuBackend {
     fn check_fault(&self, writes: bool) -> Result<()> {
         match self.fault {
             Some(InjectedFault::DeviceLost) => {
-                Err(EngineError::Backend { backend: "gpu", message: format!("{FAULT}device lost (injected)") })
+                Err(Error::Device { backend: "gpu", message: "device lost (injected)".into() })
             }
             Some(InjectedFault::OutOfMemory) if writes => {
-                Err(EngineError::Backend { backend: "gpu", message: format!("{FAULT}out of device memory (injected)") })
+                Err(Error::Device { backend: "gpu", message: "out of device memory (injected)".into() })
             }
             _ => Ok(()),
         }
@@ -98,11 +97,11 @@ impl GpuBackend {
     }
 }
 
-impl FusionBackend for GpuBackend {
+impl Backend for GpuBackend {
     fn name(&self) -> &'static str {
         "gpu"
     }
-    fn map_config(&self) -> occlude_core::MapConfig {
+    fn map_config(&self) -> MapConfig {
         *self.recon.map.config()
     }
     fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats> {
@@ -244,9 +243,6 @@ impl FusionBackend for GpuBackend {
         self.fault = Some(fault);
         true
     }
-    fn is_device_fault(&self, e: &EngineError) -> bool {
-        matches!(e, EngineError::Backend { backend: "gpu", message } if message.starts_with(FAULT))
-    }
     fn memory(&self) -> BackendMemory {
         let g = self.recon.memory();
         let live = self.recon.map.brick_count() * BRICK_VOXELS * 4;
@@ -263,20 +259,23 @@ impl FusionBackend for GpuBackend {
     }
 }
 
-/// The GPU backend for `config` on `device`, or the CPU backend with the reason when no
-/// usable adapter exists (no adapter, device creation failed, a missing capability). The one
-/// GPU-or-CPU rule: [`crate::Engine::gpu`] and the Python and C front ends all call it.
+/// The GPU backend for `map` and `fusion` on `device`, or the CPU backend with the reason
+/// when no usable adapter exists (no adapter, device creation failed, a missing
+/// capability). The one GPU-or-CPU rule: the engine (`Engine::gpu`), the CLI and the
+/// Python and C front ends all call it. Config errors are returned, never hidden behind a
+/// fallback.
 pub fn open_backend(
-    config: &crate::EngineConfig,
-    device: &occlude_gpu::DeviceConfig,
-) -> Result<(Box<dyn crate::FusionBackend>, Option<String>)> {
-    config.validate()?;
-    match GpuReconstruction::new(config.map, config.fusion, device) {
+    map: MapConfig,
+    fusion: FusionConfig,
+    device: &DeviceConfig,
+) -> Result<(Box<dyn Backend>, Option<String>)> {
+    map.validate()?;
+    fusion.validate()?;
+    match GpuReconstruction::new(map, fusion, device) {
         Ok(g) => Ok((Box::new(GpuBackend::new(g)), None)),
         Err(e @ (GpuError::NoAdapter(_) | GpuError::Device(_) | GpuError::Unsupported(_))) => {
-            Ok((Box::new(crate::CpuBackend::new(config.map, config.fusion)?), Some(e.to_string())))
+            Ok((Box::new(CpuBackend::new(map, fusion)?), Some(e.to_string())))
         }
-        Err(GpuError::Core(c)) => Err(c.into()),
-        Err(e) => Err(EngineError::Backend { backend: "gpu", message: e.to_string() }),
+        Err(e) => Err(gpu_err(e)),
     }
 }
