@@ -18,6 +18,7 @@ use crate::pipeline::Reconstruction;
 use glam::Vec3;
 use rayon::prelude::*;
 use sampler::Sampler;
+use std::sync::OnceLock;
 
 /// Bad query input. Queries never panic; an empty map or a ray that hits nothing is a
 /// regular "no hit" (`Ok(None)`), not an error.
@@ -53,12 +54,15 @@ pub struct DistanceSample {
     pub gradient: Vec3,
 }
 
-/// Read-only query view of a map. Cheap to build; borrow a [`Reconstruction`] through
+/// Read-only query view of a map. Its first hit test indexes which bricks exist (one
+/// pass over the brick keys), so keep one view for many queries; borrow a [`Reconstruction`] through
 /// [`Reconstruction::query`].
-#[derive(Copy, Clone, Debug)]
+#[derive(Clone, Debug)]
 pub struct MapQuery<'a> {
     map: &'a TsdfMap,
     truncation_voxels: f32,
+    /// Built by the first hit test (distance queries don't need it).
+    occupancy: OnceLock<Option<raycast::Occupancy>>,
 }
 
 impl<'a> MapQuery<'a> {
@@ -70,12 +74,16 @@ impl<'a> MapQuery<'a> {
                 "truncation_voxels must be finite and >= 1, got {truncation_voxels}"
             )));
         }
-        Ok(MapQuery { map, truncation_voxels })
+        Ok(MapQuery { map, truncation_voxels, occupancy: OnceLock::new() })
     }
 
     /// The map queried.
     pub fn map(&self) -> &'a TsdfMap {
         self.map
+    }
+
+    fn occupancy(&self) -> Option<&raycast::Occupancy> {
+        self.occupancy.get_or_init(|| raycast::Occupancy::of(self.map)).as_ref()
     }
 
     /// First surface crossing (free space to inside) along a ray from `origin` in
@@ -92,7 +100,7 @@ impl<'a> MapQuery<'a> {
         check_params(max_distance_m, min_weight)?;
         let dir = check_ray(0, origin, direction)?;
         let mut s = Sampler::new(self.map, min_weight);
-        Ok(raycast::march(&mut s, self.truncation_voxels, origin, dir, max_distance_m))
+        Ok(raycast::march(&mut s, self.occupancy(), self.truncation_voxels, origin, dir, max_distance_m))
     }
 
     /// [`Self::raycast`] for many rays `(origin, direction)`, in parallel. Results are in
@@ -114,7 +122,7 @@ impl<'a> MapQuery<'a> {
             .with_min_len(64)
             .map_init(
                 || Sampler::new(self.map, min_weight),
-                |s, (&(o, _), &d)| raycast::march(s, trunc, o, d, max_distance_m),
+                |s, (&(o, _), &d)| raycast::march(s, self.occupancy(), trunc, o, d, max_distance_m),
             )
             .collect())
     }
@@ -157,7 +165,11 @@ impl<'a> MapQuery<'a> {
 impl Reconstruction {
     /// Query view of this reconstruction's map (hit tests, distances).
     pub fn query(&self) -> MapQuery<'_> {
-        MapQuery { map: &self.map, truncation_voxels: self.integrator.config().truncation_voxels }
+        MapQuery {
+            map: &self.map,
+            truncation_voxels: self.integrator.config().truncation_voxels,
+            occupancy: OnceLock::new(),
+        }
     }
 }
 

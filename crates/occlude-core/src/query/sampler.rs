@@ -38,6 +38,32 @@ impl Corners {
     }
 }
 
+// Bricks are 8 voxels a side, so a voxel's brick and offset are a shift and a mask
+// (arithmetic shift floors negative coordinates, as `div_euclid` does, at a fraction of
+// its cost: integer division was a tenth of a hit test's time).
+const _: () = assert!(BRICK_SIDE == 8);
+
+/// Brick holding a global voxel.
+#[inline]
+pub(crate) fn brick_of(v: IVec3) -> BrickKey {
+    BrickKey(IVec3::new(v.x >> 3, v.y >> 3, v.z >> 3))
+}
+
+/// Offset of a global voxel inside its brick.
+#[inline]
+fn local(v: IVec3) -> IVec3 {
+    IVec3::new(v.x & 7, v.y & 7, v.z & 7)
+}
+
+/// `floor` by conversion (libm's `floorf` is a call without SSE4.1; this is a tenth of
+/// the cost). Exact for |x| < 2^31 (far beyond the
+/// addressable map; larger values saturate and find no brick).
+#[inline]
+pub(crate) fn floor(g: Vec3) -> IVec3 {
+    let i = g.as_ivec3();
+    i - IVec3::new((g.x < i.x as f32) as i32, (g.y < i.y as f32) as i32, (g.z < i.z as f32) as i32)
+}
+
 pub(crate) struct Sampler<'a> {
     map: &'a TsdfMap,
     inv_voxel: f32,
@@ -75,18 +101,11 @@ impl<'a> Sampler<'a> {
         s
     }
 
-    /// Whether the brick is allocated.
-    #[inline]
-    pub fn has_brick(&mut self, key: BrickKey) -> bool {
-        self.slot(key).is_some()
-    }
-
     /// Normalised TSDF of a voxel, if observed with enough weight.
     #[inline]
     fn voxel(&mut self, v: IVec3) -> Option<f32> {
-        let key = BrickKey(v.div_euclid(IVec3::splat(BRICK_SIDE)));
-        let slot = self.slot(key)?;
-        let l = v.rem_euclid(IVec3::splat(BRICK_SIDE));
+        let slot = self.slot(brick_of(v))?;
+        let l = local(v);
         let word = self.map.pool.brick(slot)[(l.x + 8 * (l.y + 8 * l.z)) as usize];
         ((word >> 16) >= self.min_raw).then(|| voxel::tsdf(word))
     }
@@ -94,14 +113,13 @@ impl<'a> Sampler<'a> {
     /// The 8 voxels around a world point, if all are valid.
     pub fn corners(&mut self, p: Vec3) -> Option<Corners> {
         let g = self.to_grid(p);
-        let base = g.floor();
-        let frac = g - base;
-        let b = base.as_ivec3();
+        let b = floor(g);
+        let frac = g - b.as_vec3();
         let mut values = [0.0f32; 8];
-        let l = b.rem_euclid(IVec3::splat(BRICK_SIDE));
+        let l = local(b);
         if l.max_element() < BRICK_SIDE - 1 {
             // The whole cell lies in one brick: one lookup.
-            let slot = self.slot(BrickKey(b.div_euclid(IVec3::splat(BRICK_SIDE))))?;
+            let slot = self.slot(brick_of(b))?;
             let vox = self.map.pool.brick(slot);
             for (c, val) in values.iter_mut().enumerate() {
                 let (x, y, z) = (l.x + (c as i32 & 1), l.y + (c as i32 >> 1 & 1), l.z + (c as i32 >> 2));

@@ -1,0 +1,88 @@
+//! Hit-test throughput: the query test scene fused at 2 cm from 24 orbit views, then
+//! every pixel of 4 held-out 640×480 views cast as one batch, several times; prints the
+//! median rays per second (all threads and one thread) and the hit rate.
+//!
+//! `cargo run --release -p occlude-sim --example query_bench [-- --repeats N]`
+#![allow(clippy::unwrap_used, clippy::expect_used)]
+
+use glam::Vec3;
+use occlude_core::{FusionConfig, MapConfig, Reconstruction};
+use occlude_sim::scene::{Shape, ShapeScene};
+use occlude_sim::sensor::{DepthCamera, NoiseModel};
+use occlude_sim::trajectory::orbit;
+use std::time::Instant;
+
+fn main() {
+    let args: Vec<String> = std::env::args().collect();
+    let repeats = args
+        .iter()
+        .position(|a| a == "--repeats")
+        .and_then(|i| args.get(i + 1))
+        .map(|s| s.parse::<usize>().expect("--repeats N"))
+        .unwrap_or(5);
+    let scene = ShapeScene {
+        shapes: vec![
+            Shape::Box { center: Vec3::new(0.0, -0.5, 0.0), half: Vec3::new(1.5, 0.5, 1.5), yaw: 0.0 },
+            Shape::Box { center: Vec3::new(-0.35, 0.2, 0.1), half: Vec3::new(0.2, 0.2, 0.25), yaw: 0.4 },
+            Shape::Sphere { center: Vec3::new(0.35, 0.3, -0.1), radius: 0.25 },
+        ],
+    };
+    let cam = DepthCamera { noise: NoiseModel::None, max_range_m: 10.0, ..DepthCamera::kinect() };
+    let target = Vec3::new(0.0, 0.2, 0.0);
+    let mut recon = Reconstruction::new(MapConfig::with_voxel_size(0.02), FusionConfig::default()).unwrap();
+    for (i, tp) in orbit(target, 1.4, 1.1, 24, 30.0, 1.0).iter().enumerate() {
+        let (frame, _) = cam.capture(&scene, tp.pose, tp.t_s, 0, i as u64);
+        recon.integrate(&frame).unwrap();
+    }
+    let k = cam.intrinsics;
+    let mut rays = Vec::new();
+    for tp in orbit(target, 1.4, 1.1, 48, 30.0, 1.0).iter().skip(1).step_by(12) {
+        for v in 0..k.height {
+            for u in 0..k.width {
+                rays.push((tp.pose.translation, tp.pose.rotation * k.unproject(u as f32, v as f32)));
+            }
+        }
+    }
+    let q = recon.query();
+    let run = |pool: &rayon::ThreadPool| {
+        let mut rates = Vec::new();
+        let mut hits = 0;
+        let mut cpu = Vec::new();
+        for _ in 0..repeats {
+            let (t0, c0) = (Instant::now(), cpu_s());
+            let out = pool.install(|| q.raycast_batch(&rays, 10.0, 0.0)).unwrap();
+            rates.push(rays.len() as f64 / t0.elapsed().as_secs_f64());
+            cpu.push((cpu_s() - c0) / rays.len() as f64);
+            hits = out.iter().filter(|h| h.is_some()).count();
+        }
+        rates.sort_by(f64::total_cmp);
+        cpu.sort_by(f64::total_cmp);
+        (rates[rates.len() / 2], cpu[cpu.len() / 2], hits)
+    };
+    let all = rayon::ThreadPoolBuilder::new().build().unwrap();
+    let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+    let (r_all, _, hits) = run(&all);
+    let (r_one, c_one, _) = run(&one);
+    println!(
+        "{} rays ({:.1} % hit), {} bricks at 2 cm: {:.2} M rays/s on {} threads, {:.2} M rays/s on 1 thread, \
+         {:.2} us CPU per ray (medians of {repeats}; the CPU time is what a loaded machine distorts least)",
+        rays.len(),
+        100.0 * hits as f64 / rays.len() as f64,
+        recon.map.brick_count(),
+        r_all / 1e6,
+        all.current_num_threads(),
+        r_one / 1e6,
+        c_one * 1e6,
+    );
+}
+
+/// Process CPU time (user + system), seconds, from `/proc/self/stat` (Linux; 0 elsewhere).
+fn cpu_s() -> f64 {
+    let stat = std::fs::read_to_string("/proc/self/stat").unwrap_or_default();
+    // After the parenthesised command name come the state, then fields 4..; utime and
+    // stime (fields 14 and 15) are the 12th and 13th there, in ticks of 1/100 s (USER_HZ).
+    let rest = stat.rsplit_once(')').map(|(_, r)| r).unwrap_or("");
+    let f: Vec<&str> = rest.split_whitespace().collect();
+    let tick = |i: usize| f.get(i).and_then(|x| x.parse::<f64>().ok()).unwrap_or(0.0);
+    (tick(11) + tick(12)) / 100.0
+}
