@@ -46,20 +46,6 @@ struct WorldRun {
     mesh: Mesh,
 }
 
-/// The mesh as it stands (unwelded; the ghost metric sums triangle areas).
-fn current_mesh(b: &mut Backend) -> Result<Mesh> {
-    Ok(match b {
-        Backend::Cpu(r) => r.mesher.merged(),
-        Backend::Gpu(g) => {
-            let mut m = Mesh::default();
-            for (_, s) in g.sector_meshes()? {
-                m.append(&s);
-            }
-            m
-        }
-    })
-}
-
 /// `DynamicWorld::run` plus `DynamicWorld::static_metrics` on a [`Backend`]: scan at
 /// 30 Hz, re-mesh after every frame, ghost area per frame, time-to-clear per vacated
 /// spot, static quality away from where the movers went.
@@ -83,7 +69,8 @@ fn scan(
         backend.update_mesh()?;
         if with_movers {
             let view = View { intrinsics: &camera.intrinsics, world_from_camera: &pose, clean_depth: &clean };
-            ghosts.observe(world, t, &current_mesh(backend)?, &truth, view);
+            // Unwelded: the ghost metric sums triangle areas.
+            ghosts.observe(world, t, &backend.merged_unwelded()?, &truth, view);
         }
     }
     let (ghost_series, time_to_clear_s) = ghosts.finish(world);

@@ -78,6 +78,20 @@ impl Backend {
             Backend::Gpu(r) => r.mesh(),
         }
     }
+    /// Every sector mesh concatenated in sector order, not welded (border vertices
+    /// duplicated; read back from the GPU on the GPU backend).
+    pub fn merged_unwelded(&mut self) -> Result<Mesh, GpuError> {
+        match self {
+            Backend::Cpu(r) => Ok(r.mesher.merged()),
+            Backend::Gpu(g) => {
+                let mut m = Mesh::default();
+                for (_, s) in g.sector_meshes()? {
+                    m.append(&s);
+                }
+                Ok(m)
+            }
+        }
+    }
     /// The authoritative map (keys, slots, sectors; on the GPU backend its voxel words
     /// are only current after `GpuReconstruction::sync_voxels_to_map`).
     pub fn map(&self) -> &TsdfMap {
