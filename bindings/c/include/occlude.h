@@ -775,7 +775,7 @@ OCCLUDE_API
 enum OccludeStatus occlude_engine_totals(struct OccludeEngine *handle,
                                          struct OccludeEngineTotals *out);
 
-// Percentiles of all tick durations so far, ms.
+// Percentiles of the last 4096 tick durations, ms (`count`: how many ticks they cover).
 //
 // # Safety
 // `out` writable.

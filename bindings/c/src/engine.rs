@@ -467,7 +467,7 @@ pub unsafe extern "C" fn occlude_engine_tick(
                 write_sized(report, OccludeTickReport::default(), "report")?;
             }
             let r = st.engine.tick(budget_ms);
-            st.tick_errors = r.errors.join("\n");
+            st.tick_errors = r.errors.iter().map(ToString::to_string).collect::<Vec<_>>().join("\n");
             if !report.is_null() {
                 write_sized(report, OccludeTickReport::from(&r), "report")?;
             }

@@ -37,7 +37,7 @@ pub unsafe extern "C" fn occlude_engine_totals(
     unsafe { with_engine(handle, |st| write_sized(out, st.engine.totals().into(), "out")) }
 }
 
-/// Percentiles of all tick durations so far, ms.
+/// Percentiles of the last 4096 tick durations, ms (`count`: how many ticks they cover).
 ///
 /// # Safety
 /// `out` writable.

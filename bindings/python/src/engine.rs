@@ -941,7 +941,7 @@ impl PyEngine {
         to_dict(py, &t)
     }
 
-    /// Percentiles of all tick durations so far, ms: `{"p50", "p95", "p99", "max", "count"}`.
+    /// Percentiles of the last 4096 tick durations, ms: `{"p50", "p95", "p99", "max", "count"}`.
     fn tick_timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let p = self.with(py, |e| e.tick_percentiles())?;
         let d = PyDict::new(py);

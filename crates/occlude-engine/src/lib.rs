@@ -38,7 +38,9 @@ pub use backend::{
     SectorVoxels,
 };
 pub use config::{BackPressure, EngineConfig};
-pub use engine::{DrawItem, Engine, EngineMemory, EngineTotals, LodStats, TickReport};
+pub use engine::{
+    DrawItem, Engine, EngineMemory, EngineTotals, LodStats, TickError, TickReport, TickStage, TICK_HISTORY,
+};
 pub use error::{EngineError, Result};
 pub use events::{MeshEvent, MeshEventKind};
 pub use lod::{LodConfig, Pyramid};

@@ -156,7 +156,7 @@ fn out_of_device_memory_fails_over_to_the_cpu_without_losing_anything() {
     c.tick(f64::INFINITY);
     assert!(r.failed_over, "{:?}", r.errors);
     assert_eq!((r.sectors_lost, r.frames_fused, r.frames_failed), (0, 1, 0), "{:?}", r.errors);
-    assert!(r.errors.iter().any(|e| e.contains("out of device memory")), "{:?}", r.errors);
+    assert!(r.errors.iter().any(|e| e.to_string().contains("out of device memory")), "{:?}", r.errors);
     assert_eq!(g.backend().name(), "cpu");
     assert!(g.fallback_reason().is_some_and(|m| m.contains("continuing on the CPU")));
     assert_ne!(g.content_digest().unwrap(), digest, "the faulted frame was fused after all");
@@ -207,7 +207,7 @@ fn device_loss_fails_over_keeping_the_cold_tiers_and_a_consistent_map() {
     assert!(r.failed_over, "{:?}", r.errors);
     assert_eq!(g.backend().name(), "cpu");
     assert!(r.sectors_lost > 0 && r.sectors_lost <= hot.len(), "lost {} of {}", r.sectors_lost, hot.len());
-    assert!(r.errors.iter().any(|e| e.contains("device lost")), "{:?}", r.errors);
+    assert!(r.errors.iter().any(|e| e.to_string().contains("device lost")), "{:?}", r.errors);
     let removed: Vec<_> = g
         .drain_events()
         .into_iter()

@@ -115,7 +115,7 @@ fn device_loss_in_a_tick_loses_only_the_frames_since_the_mirror_point() {
     assert_eq!((r.frames_fused, r.frames_failed), (1, 0), "{:?}", r.errors);
     assert_eq!(r.sectors_recovered, snapshot.len());
     assert_eq!(r.frames_lost, 2);
-    assert!(r.errors.iter().any(|e| e.contains("at most 2 frame(s) lost")), "{:?}", r.errors);
+    assert!(r.errors.iter().any(|e| e.to_string().contains("at most 2 frame(s) lost")), "{:?}", r.errors);
     assert_eq!(
         g.content_digest().unwrap(),
         cpu_run(&[&frames[0], &frames[1], &frames[2], &frames[5]]).content_digest().unwrap()

@@ -115,7 +115,7 @@ fn device_lost_is_reported_map_untouched_then_saved_and_continued_on_cpu() {
     e.submit(frames[3].clone()).unwrap();
     let r = e.tick(f64::INFINITY);
     assert_eq!((r.frames_fused, r.frames_failed), (0, 1));
-    assert!(r.errors.iter().any(|m| m.contains("device lost")), "{:?}", r.errors);
+    assert!(r.errors.iter().any(|m| m.to_string().contains("device lost")), "{:?}", r.errors);
     assert_eq!(e.content_digest().unwrap(), before, "a lost device changed the map");
     // Meshing fails too (reported, nothing published from a dead device).
     let meshes = e.meshed_sectors();
@@ -175,7 +175,7 @@ fn out_of_memory_on_restore_keeps_the_sector_cold_and_intact() {
     // (fusing it would fork the sectors it could not bring back); nothing is lost.
     e.submit(frames[0].clone()).unwrap();
     let r = e.tick(f64::INFINITY);
-    assert!(r.errors.iter().any(|m| m.contains("out of device memory")), "{:?}", r.errors);
+    assert!(r.errors.iter().any(|m| m.to_string().contains("out of device memory")), "{:?}", r.errors);
     assert_eq!((r.frames_fused, r.frames_failed), (0, 1));
     assert_eq!(e.content_digest().unwrap(), digest);
     // With the fault gone every cold sector comes back bit-exact, and the next frame
