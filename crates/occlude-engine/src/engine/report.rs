@@ -328,3 +328,37 @@ impl serde::Serialize for TickError {
         s.collect_str(self)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn tick_errors_keep_stage_and_fault_and_serialise_as_messages() {
+        let lost = TickError::Frame {
+            camera_id: 3,
+            error: Arc::new(EngineError::Backend { backend: "gpu", message: "device lost".into() }),
+            device_fault: true,
+        };
+        let skipped = TickError::FrameSkipped { camera_id: 4 };
+        let spill = TickError::Stage {
+            stage: TickStage::Spill,
+            error: Arc::new(EngineError::Store("disk full".into())),
+            device_fault: false,
+        };
+        assert_eq!((lost.stage(), lost.is_device_fault()), (TickStage::Fusion, true));
+        assert!(matches!(lost.error(), Some(EngineError::Backend { .. })));
+        assert_eq!((skipped.is_device_fault(), skipped.error().is_none()), (false, true));
+        assert_eq!(spill.stage(), TickStage::Spill);
+        let r = TickReport { errors: vec![lost, skipped, spill], ..Default::default() };
+        let v = serde_json::to_value(&r).expect("json");
+        assert_eq!(
+            v["errors"],
+            serde_json::json!([
+                "frame from camera 3: backend gpu: device lost",
+                "frame from camera 4 skipped: sectors it touches could not be restored",
+                "spilling to disk: sector store: disk full",
+            ])
+        );
+    }
+}
