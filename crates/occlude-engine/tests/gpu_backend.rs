@@ -157,6 +157,9 @@ fn out_of_device_memory_fails_over_to_the_cpu_without_losing_anything() {
     assert!(r.failed_over, "{:?}", r.errors);
     assert_eq!((r.sectors_lost, r.frames_fused, r.frames_failed), (0, 1, 0), "{:?}", r.errors);
     assert!(r.errors.iter().any(|e| e.to_string().contains("out of device memory")), "{:?}", r.errors);
+    // The typed errors say what happened: a device fault in fusion, then the move.
+    assert!(r.errors.iter().any(|e| e.is_device_fault() && e.stage() == occlude_engine::TickStage::Fusion));
+    assert!(r.errors.iter().any(|e| matches!(e, occlude_engine::TickError::FailedOver { sectors_lost: 0, .. })));
     assert_eq!(g.backend().name(), "cpu");
     assert!(g.fallback_reason().is_some_and(|m| m.contains("continuing on the CPU")));
     assert_ne!(g.content_digest().unwrap(), digest, "the faulted frame was fused after all");
