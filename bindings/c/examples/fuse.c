@@ -121,6 +121,21 @@ int main(void) {
     return 1;
   }
 
+  /* Hit tests: rays from a camera position towards the wall land on it, with the normal
+     pointing back at the camera. */
+  float origins[6] = {0.0f, 0.0f, -0.7f, 0.1f, -0.05f, -0.7f};
+  float dirs[6] = {0.0f, 0.0f, 1.0f, 0.1f, 0.0f, 1.0f};
+  OccludeRayHit hits[2];
+  CHECK(occlude_raycast(recon, origins, dirs, 2, 5.0f, 1.0f, hits));
+  for (int i = 0; i < 2; ++i) {
+    printf("ray %d: hit %u at z = %.4f m, distance %.4f m, normal z %.3f\n", i, hits[i].hit, hits[i].position.z,
+           hits[i].distance_m, hits[i].normal.z);
+    if (!hits[i].hit || fabsf(hits[i].position.z - (float)WALL_Z) > 0.1f * cfg.voxel_size_m || hits[i].normal.z > -0.9f) {
+      fprintf(stderr, "hit test missed the wall\n");
+      return 1;
+    }
+  }
+
   /* Bad input: a non-rigid pose is rejected with its own code and a message. */
   double bad_pose[16] = {2, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1};
   OccludeMemory before, after;

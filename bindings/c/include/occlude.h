@@ -456,6 +456,30 @@ typedef struct OccludeTiming {
   uint64_t count;
 } OccludeTiming;
 
+// One hit test's result.
+typedef struct OccludeRayHit {
+  // 1 when the ray met a surface within range, else 0 (the other fields are then 0).
+  uint32_t hit;
+  // Distance from the origin along the normalised direction, metres.
+  float distance_m;
+  // Hit point on the surface (trilinear zero crossing), world frame, metres.
+  struct OccludeVec3 position;
+  // Unit surface normal pointing into free space (towards the ray's origin side).
+  struct OccludeVec3 normal;
+  // Sector whose mesh shows the hit.
+  struct OccludeSectorKey sector;
+} OccludeRayHit;
+
+// One distance query's result.
+typedef struct OccludeDistance {
+  // 1 when the point lies inside the observed truncation band, else 0 (unknown).
+  uint32_t known;
+  // Signed distance to the surface, metres: positive in free space.
+  float distance_m;
+  // Unit direction of increasing distance.
+  struct OccludeVec3 gradient;
+} OccludeDistance;
+
 // Map configuration plus fusion parameters; get the defaults from
 // `occlude_config_default` (after setting `struct_size`) and change what you need.
 typedef struct OccludeConfig {
@@ -842,6 +866,40 @@ OCCLUDE_API
 enum OccludeStatus occlude_engine_inject_fault(struct OccludeEngine *handle,
                                                uint32_t fault,
                                                uint32_t *injected_out);
+
+// Cast `count` rays (`origins` and `directions`: 3 floats each; directions of any
+// non-zero length) against the map and write one `OccludeRayHit` per ray to `hits`, in
+// order. Only voxels fused with at least `min_weight` (1 = observed once; 0 accepts any
+// observed voxel) count; `max_distance_m` may be `INFINITY`. A NaN or zero direction, a
+// non-finite origin or a bad parameter is `OCCLUDE_STATUS_INVALID_ARGUMENT` naming the
+// ray's index, and writes nothing. An empty map gives no hits. Runs on all cores.
+//
+// # Safety
+// `handle` from `occlude_create`/`occlude_load`; `origins`/`directions` valid for
+// `3 * count` floats; `hits` valid for `count` writes.
+OCCLUDE_API
+enum OccludeStatus occlude_raycast(struct OccludeReconstruction *handle,
+                                   const float *origins,
+                                   const float *directions,
+                                   size_t count,
+                                   float max_distance_m,
+                                   float min_weight,
+                                   struct OccludeRayHit *hits);
+
+// Signed distance at `count` points (3 floats each) inside the truncation band: one
+// `OccludeDistance` per point in `out`, `known = 0` where the point is not in observed
+// space within the band. A non-finite point is `OCCLUDE_STATUS_INVALID_ARGUMENT`
+// naming its index, and writes nothing.
+//
+// # Safety
+// `handle` from `occlude_create`/`occlude_load`; `points_xyz` valid for `3 * count`
+// floats; `out` valid for `count` writes.
+OCCLUDE_API
+enum OccludeStatus occlude_distance(struct OccludeReconstruction *handle,
+                                    const float *points_xyz,
+                                    size_t count,
+                                    float min_weight,
+                                    struct OccludeDistance *results);
 
 // Fill `*config` with the defaults (the Rust `MapConfig::default()` and
 // `FusionConfig::default()`). Set `config->struct_size = sizeof *config` first: at most

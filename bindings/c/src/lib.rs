@@ -1,7 +1,8 @@
 //! C ABI for Occlude: two opaque handles, `OccludeReconstruction` (the synchronous
 //! pipeline: fuse, re-mesh on demand, copy meshes out) and `OccludeEngine` (the real-time
 //! engine: queued input from many cameras, `tick(budget)`, mesh events, memory tiers,
-//! save/load, GPU or CPU backend). The header `include/occlude.h` is generated from
+//! save/load, GPU or CPU backend), with hit tests and distances on a reconstruction
+//! (`query.rs`). The header `include/occlude.h` is generated from
 //! these modules by cbindgen (`build.rs`) and checked against the committed copy by a
 //! test.
 //!
@@ -23,6 +24,7 @@ mod engine;
 mod engine_info;
 mod engine_types;
 mod ffi;
+mod query;
 mod reconstruction;
 mod status;
 
@@ -30,5 +32,6 @@ pub use engine::*;
 pub use engine_info::*;
 pub use engine_types::*;
 pub use ffi::{OccludeIntrinsics, OccludeMeshView, OccludeSectorKey, OccludeTiming, OccludeVec3};
+pub use query::*;
 pub use reconstruction::*;
 pub use status::{occlude_last_error, occlude_status_string, occlude_version, OccludeStatus};

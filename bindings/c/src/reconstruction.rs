@@ -171,7 +171,7 @@ pub struct OccludeMemory {
 /// Opaque reconstruction handle: create with `occlude_create`, free with `occlude_destroy`.
 /// A handle may be used from any thread, but from one thread at a time (not locked).
 pub struct OccludeReconstruction {
-    recon: occlude_core::Reconstruction,
+    pub(crate) recon: occlude_core::Reconstruction,
     /// Sectors that currently have a mesh, as announced to the caller.
     announced: BTreeSet<SectorKey>,
     /// Events of the last `occlude_update_mesh`.
@@ -197,7 +197,7 @@ impl std::fmt::Debug for OccludeReconstruction {
 ///
 /// # Safety
 /// `handle` must be null or a live pointer from `occlude_create`, not used concurrently.
-unsafe fn with_handle(
+pub(crate) unsafe fn with_handle(
     handle: *mut OccludeReconstruction,
     f: impl FnOnce(&mut OccludeReconstruction) -> Result<(), Fail>,
 ) -> OccludeStatus {

@@ -297,3 +297,81 @@ fn reconstruction_saves_and_loads_map_files() {
     }
     std::fs::remove_dir_all(&dir).unwrap();
 }
+
+#[test]
+fn hit_tests_and_distances_on_a_wall() {
+    let h = create();
+    // A wall at z = 0 seen from z = -1 m.
+    let depth = vec![1.0f32; (W * H) as usize];
+    let mut stats = OccludeIntegrateStats::default();
+    let origins = [0.05f32, -0.03, -1.0, 0.0, 0.0, -1.0, 0.0, 0.0, -1.0];
+    let dirs = [0.0f32, 0.0, 2.0, 0.0, 0.0, -1.0, 0.0, 0.0, 1.0];
+    let mut hits = [OccludeRayHit::default(); 3];
+    // SAFETY: all buffers sized as declared.
+    unsafe {
+        // Before anything is fused: no hits, no error.
+        assert_eq!(
+            occlude_raycast(h, origins.as_ptr(), dirs.as_ptr(), 3, 5.0, 1.0, hits.as_mut_ptr()),
+            OccludeStatus::Ok
+        );
+        assert!(hits.iter().all(|r| r.hit == 0));
+        assert_eq!(
+            occlude_integrate_depth_f32(h, depth.as_ptr(), 4 * depth.len(), 0, &K, POSE.as_ptr(), 0.0, 0, &mut stats),
+            OccludeStatus::Ok
+        );
+        assert_eq!(
+            occlude_raycast(h, origins.as_ptr(), dirs.as_ptr(), 3, 5.0, 1.0, hits.as_mut_ptr()),
+            OccludeStatus::Ok
+        );
+    }
+    // Ray 0 meets the wall 1 m ahead with the normal towards the camera; ray 1 looks
+    // away; ray 2 hits straight on.
+    assert_eq!(hits[0].hit, 1);
+    assert!(hits[0].position.z.abs() < 1e-3 && (hits[0].distance_m - 1.0).abs() < 1e-3, "{:?}", hits[0]);
+    assert!(hits[0].normal.z < -0.999, "{:?}", hits[0]);
+    assert_eq!(hits[1], OccludeRayHit::default());
+    assert_eq!(hits[2].hit, 1);
+    let points = [0.0f32, 0.0, -0.03, 0.0, 0.0, -0.5];
+    let mut dist = [OccludeDistance::default(); 2];
+    // SAFETY: as above.
+    unsafe {
+        assert_eq!(occlude_distance(h, points.as_ptr(), 2, 1.0, dist.as_mut_ptr()), OccludeStatus::Ok);
+    }
+    assert_eq!(dist[0].known, 1);
+    assert!((dist[0].distance_m - 0.03).abs() < 0.002 && dist[0].gradient.z < -0.99, "{:?}", dist[0]);
+    assert_eq!(dist[1].known, 0, "outside the band is unknown");
+
+    // Bad input: a zero direction names its ray and writes nothing; null buffers and
+    // bad parameters are invalid arguments.
+    let bad_dirs = [0.0f32, 0.0, 1.0, 0.0, 0.0, 0.0];
+    let mut two = [OccludeRayHit { hit: 7, ..OccludeRayHit::default() }; 2];
+    let nan_point = [f32::NAN, 0.0, 0.0];
+    // SAFETY: as above; null pointers are the point of the test.
+    unsafe {
+        assert_eq!(
+            occlude_raycast(h, origins.as_ptr(), bad_dirs.as_ptr(), 2, 5.0, 1.0, two.as_mut_ptr()),
+            OccludeStatus::InvalidArgument
+        );
+        assert!(last_error().contains("ray 1"), "{}", last_error());
+        assert!(two.iter().all(|r| r.hit == 7), "nothing written on error");
+        assert_eq!(
+            occlude_raycast(h, null(), dirs.as_ptr(), 1, 5.0, 1.0, hits.as_mut_ptr()),
+            OccludeStatus::InvalidArgument
+        );
+        assert_eq!(
+            occlude_raycast(h, origins.as_ptr(), dirs.as_ptr(), 1, 5.0, 1.0, null_mut()),
+            OccludeStatus::InvalidArgument
+        );
+        assert_eq!(
+            occlude_raycast(h, origins.as_ptr(), dirs.as_ptr(), 1, -1.0, 1.0, hits.as_mut_ptr()),
+            OccludeStatus::InvalidArgument
+        );
+        assert_eq!(occlude_distance(h, nan_point.as_ptr(), 1, 1.0, dist.as_mut_ptr()), OccludeStatus::InvalidArgument);
+        assert!(last_error().contains("point 0"), "{}", last_error());
+        assert_eq!(
+            occlude_raycast(null_mut(), origins.as_ptr(), dirs.as_ptr(), 1, 5.0, 1.0, hits.as_mut_ptr()),
+            OccludeStatus::InvalidArgument
+        );
+        assert_eq!(occlude_destroy(h), OccludeStatus::Ok);
+    }
+}
