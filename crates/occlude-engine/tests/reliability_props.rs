@@ -305,6 +305,9 @@ fn apply(e: &mut Engine, op: &Op, dir: &std::path::Path, step: usize) {
             assert!(r.memory.accounted_ram_bytes < usize::MAX / 2);
         }
         Op::Evict(i) => {
+            // Residency moves finish a frame being fused in slices first: that is new
+            // fusion, not the move, so the content is compared from after it.
+            e.finish_fusion();
             let res = e.resident_sectors();
             if !res.is_empty() {
                 let before = e.content_digest().unwrap();
@@ -321,6 +324,9 @@ fn apply(e: &mut Engine, op: &Op, dir: &std::path::Path, step: usize) {
             }
         }
         Op::SpillAll => {
+            // As for eviction (a frame, a zero-budget tick that starts slicing it, then a
+            // spill was the case that showed it).
+            e.finish_fusion();
             let before = e.content_digest().unwrap();
             e.spill_all().unwrap();
             assert_eq!(e.content_digest().unwrap(), before, "spill changed the content");
