@@ -436,6 +436,7 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                 ])?;
                 let theirs = TriMesh::load(&mesh_path)?;
                 let theirs = occlude_core::Mesh {
+                    colours: Vec::new(),
                     normals: vec![Vec3::Z; theirs.positions.len()],
                     indices: theirs.triangles.iter().flatten().copied().collect(),
                     positions: theirs.positions,

@@ -114,6 +114,7 @@ pub fn eval(a: EvalArgs) -> Result<()> {
         coverage.observe(&f.intrinsics, &f.world_from_camera, &metres, a.max_depth, 0.01);
     }
     let mesh = Mesh {
+        colours: Vec::new(),
         normals: vec![glam::Vec3::Z; recon.positions.len()],
         positions: recon.positions,
         indices: recon.triangles.iter().flatten().copied().collect(),

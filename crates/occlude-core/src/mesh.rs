@@ -24,6 +24,9 @@ pub struct Mesh {
     pub normals: Vec<Vec3>,
     /// Triangles, counter-clockwise seen from free space.
     pub indices: Vec<u32>,
+    /// Per-vertex sRGB colour, one per position, or empty when the reconstruction has no
+    /// colour layer (see [`crate::colour`]).
+    pub colours: Vec<[u8; 3]>,
 }
 
 impl Mesh {
@@ -31,9 +34,24 @@ impl Mesh {
     pub fn triangle_count(&self) -> usize {
         self.indices.len() / 3
     }
-    /// Append another mesh.
+    /// Whether every vertex carries a colour (false for a mesh without vertices).
+    pub fn has_colours(&self) -> bool {
+        !self.positions.is_empty() && self.colours.len() == self.positions.len()
+    }
+    /// Append another mesh. Colours survive only when both meshes have them (or one has no
+    /// vertex): a half-coloured mesh would mislead every consumer.
     pub fn append(&mut self, other: &Mesh) {
         let base = self.positions.len() as u32;
+        let colours = match (self.positions.is_empty(), other.positions.is_empty()) {
+            (_, true) => self.has_colours(),
+            (true, false) => other.has_colours(),
+            (false, false) => self.has_colours() && other.has_colours(),
+        };
+        if colours {
+            self.colours.extend_from_slice(&other.colours);
+        } else {
+            self.colours.clear();
+        }
         self.positions.extend_from_slice(&other.positions);
         self.normals.extend_from_slice(&other.normals);
         self.indices.extend(other.indices.iter().map(|i| i + base));
@@ -43,11 +61,15 @@ impl Mesh {
         let mut map: FxHashMap<[u32; 3], u32> = FxHashMap::default();
         let mut out = Mesh::default();
         let mut remap = Vec::with_capacity(self.positions.len());
-        for (p, n) in self.positions.iter().zip(&self.normals) {
+        let colours = self.has_colours();
+        for (i, (p, n)) in self.positions.iter().zip(&self.normals).enumerate() {
             let key = [p.x.to_bits(), p.y.to_bits(), p.z.to_bits()];
             let id = *map.entry(key).or_insert_with(|| {
                 out.positions.push(*p);
                 out.normals.push(*n);
+                if colours {
+                    out.colours.push(self.colours[i]);
+                }
                 (out.positions.len() - 1) as u32
             });
             remap.push(id);
@@ -57,7 +79,9 @@ impl Mesh {
     }
     /// Bytes held by the vertex and index buffers.
     pub fn bytes(&self) -> usize {
-        (self.positions.capacity() + self.normals.capacity()) * 12 + self.indices.capacity() * 4
+        (self.positions.capacity() + self.normals.capacity()) * 12
+            + self.indices.capacity() * 4
+            + self.colours.capacity() * 3
     }
     /// Total triangle area, m².
     pub fn area_m2(&self) -> f64 {

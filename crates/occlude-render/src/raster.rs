@@ -212,6 +212,7 @@ mod tests {
         let cam = Camera::new(k, Pose::IDENTITY);
         // A tilted quad across the whole view.
         let m = Mesh {
+            colours: Vec::new(),
             positions: vec![
                 Vec3::new(-5.0, -5.0, 2.0),
                 Vec3::new(5.0, -5.0, 2.0),
@@ -239,6 +240,7 @@ mod tests {
         let cam = Camera::new(k, Pose::IDENTITY);
         // A floor-like triangle starting behind the camera.
         let m = Mesh {
+            colours: Vec::new(),
             positions: vec![Vec3::new(-10.0, 1.0, -5.0), Vec3::new(10.0, 1.0, -5.0), Vec3::new(0.0, 1.0, 20.0)],
             normals: vec![Vec3::Y; 3],
             indices: vec![0, 1, 2],

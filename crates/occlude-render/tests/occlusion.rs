@@ -268,6 +268,7 @@ fn wall_setup() -> (Camera, Occluder, Hologram) {
     let k = Intrinsics { width: 96, height: 72, fx: 80.0, fy: 80.0, cx: 47.5, cy: 35.5 };
     let cam = Camera::new(k, Pose::IDENTITY);
     let wall = Mesh {
+        colours: Vec::new(),
         positions: vec![
             Vec3::new(-2.0, -2.0, 3.0),
             Vec3::new(2.0, -2.0, 3.0),

@@ -312,6 +312,7 @@ pub fn encode(msg: &Message) -> Result<Vec<u8>, EncodeError> {
         }
         Message::SectorMesh(s) => {
             let mesh = Mesh {
+                colours: Vec::new(),
                 positions: s.positions.iter().map(|p| Vec3::from(*p)).collect(),
                 normals: s.normals.iter().map(|n| Vec3::new(n[0] as f32, n[1] as f32, n[2] as f32) / 127.0).collect(),
                 indices: s.indices.clone(),
@@ -597,6 +598,7 @@ mod tests {
     #[test]
     fn engine_mesh_encodes_with_quantised_normals_and_cap() {
         let mesh = Mesh {
+            colours: Vec::new(),
             positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],
             normals: vec![Vec3::Z, -Vec3::Z, Vec3::new(0.6, 0.8, 0.0)],
             indices: vec![0, 1, 2],

@@ -18,6 +18,7 @@ use tungstenite::WebSocket;
 fn event(kind: MeshEventKind, x: i32, version: u64) -> MeshEvent {
     let mesh = (kind != MeshEventKind::Removed).then(|| {
         Arc::new(Mesh {
+            colours: Vec::new(),
             positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y, Vec3::ONE],
             normals: vec![Vec3::Z; 4],
             indices: vec![0, 1, 2, 2, 1, 3],

@@ -92,7 +92,12 @@ impl DynamicWorld {
     /// The mesh without triangles within `margin_m` of the swept volume: what the
     /// static scene's accuracy is measured on (ghosts are the ghost metric's business).
     pub fn static_part_of(&self, mesh: &Mesh, margin_m: f32) -> Mesh {
-        let mut out = Mesh { positions: mesh.positions.clone(), normals: mesh.normals.clone(), indices: Vec::new() };
+        let mut out = Mesh {
+            positions: mesh.positions.clone(),
+            normals: mesh.normals.clone(),
+            indices: Vec::new(),
+            colours: Vec::new(),
+        };
         for t in mesh.indices.chunks_exact(3) {
             let c =
                 (mesh.positions[t[0] as usize] + mesh.positions[t[1] as usize] + mesh.positions[t[2] as usize]) / 3.0;

@@ -240,7 +240,12 @@ mod tests {
     #[test]
     fn degenerate_input_gives_no_planes_and_hull_is_convex() {
         assert!(detect_planes(&Mesh::default(), &PlaneConfig::default()).is_empty());
-        let mesh = Mesh { positions: vec![Vec3::ZERO; 3], normals: vec![Vec3::Y; 3], indices: vec![0, 1, 2] };
+        let mesh = Mesh {
+            positions: vec![Vec3::ZERO; 3],
+            normals: vec![Vec3::Y; 3],
+            indices: vec![0, 1, 2],
+            colours: Vec::new(),
+        };
         assert!(detect_planes(&mesh, &PlaneConfig { up: Vec3::ZERO, ..Default::default() }).is_empty());
         assert!(detect_planes(&mesh, &PlaneConfig { up: Vec3::NAN, ..Default::default() }).is_empty());
         assert!(detect_planes(&mesh, &PlaneConfig { cell_m: 0.0, ..Default::default() }).is_empty());

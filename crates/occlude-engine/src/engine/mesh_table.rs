@@ -235,7 +235,12 @@ mod tests {
     use glam::{IVec3, Vec3};
 
     fn triangle() -> Mesh {
-        Mesh { positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y], normals: vec![Vec3::Z; 3], indices: vec![0, 1, 2] }
+        Mesh {
+            positions: vec![Vec3::ZERO, Vec3::X, Vec3::Y],
+            normals: vec![Vec3::Z; 3],
+            indices: vec![0, 1, 2],
+            colours: Vec::new(),
+        }
     }
 
     #[test]
