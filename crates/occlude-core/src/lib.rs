@@ -30,6 +30,7 @@
 
 pub mod atomic;
 pub mod backend;
+pub mod colour;
 pub mod config;
 pub mod error;
 pub mod export;
@@ -48,6 +49,7 @@ pub mod types;
 pub mod voxel;
 
 pub use backend::{Backend, BackendMemory, CpuBackend, CpuSectorMesher, InjectedFault, MarchingCubes};
+pub use colour::{ColourCamera, ColourImage, ColourLayer, ColourView};
 pub use config::{DynamicConfig, FusionConfig, MapConfig, Weighting};
 pub use error::{Error, Result};
 pub use fusion::{IntegrateStats, Integrator};

@@ -1,6 +1,7 @@
 //! The CPU reconstruction pipeline in one value: map + integrator + mesher, with
 //! per-stage timings. The engine crate builds scheduling and residency on top of it.
 
+use crate::colour::{ColourLayer, ColourView};
 use crate::config::{FusionConfig, MapConfig};
 use crate::error::{Error, Result};
 use crate::fusion::{IntegrateStats, Integrator};
@@ -49,6 +50,9 @@ pub struct Reconstruction {
     pub frames: usize,
     /// Invalid pixels skipped so far.
     pub invalid_samples: usize,
+    /// The colour layer: `None` (nothing held, meshes without colour) until the first
+    /// [`Reconstruction::integrate_with_colour`]. Not saved by [`Reconstruction::save`].
+    pub colour: Option<ColourLayer>,
 }
 
 impl Reconstruction {
@@ -61,12 +65,29 @@ impl Reconstruction {
             times: StageTimes::default(),
             frames: 0,
             invalid_samples: 0,
+            colour: None,
         })
     }
     /// Fuse a depth frame (the map is untouched on error).
     pub fn integrate<'f>(&mut self, frame: impl Into<crate::types::DepthView<'f>>) -> Result<IntegrateStats> {
         let s = self.integrator.integrate_depth(&mut self.map, frame)?;
         self.record(&s);
+        Ok(s)
+    }
+    /// Fuse a depth frame and its colour image (registered to it, or with its own camera:
+    /// see [`crate::colour`]); the first call creates the colour layer. Both are checked
+    /// before anything changes. Timed as `fusion.colour` beside `fusion`.
+    pub fn integrate_with_colour<'f>(
+        &mut self,
+        frame: impl Into<crate::types::DepthView<'f>>,
+        colour: &ColourView<'_>,
+    ) -> Result<IntegrateStats> {
+        let frame = frame.into();
+        colour.validate(&frame.intrinsics)?;
+        let s = self.integrate(frame)?;
+        let layer = self.colour.get_or_insert_with(ColourLayer::new);
+        let c = layer.fuse(&self.map, &frame, colour, self.integrator.config())?;
+        self.times.record("fusion.colour", c.ms);
         Ok(s)
     }
     /// Fuse a point cloud (the map is untouched on error).
@@ -88,9 +109,16 @@ impl Reconstruction {
         self.times.record("meshing", up.ms);
         up
     }
-    /// The whole mesh, welded across sector borders.
+    /// The whole mesh, welded across sector borders, with per-vertex colour when there
+    /// is a colour layer.
     pub fn mesh(&self) -> Mesh {
-        self.mesher.merged().welded()
+        self.painted(self.mesher.merged().welded())
+    }
+    fn painted(&self, mut mesh: Mesh) -> Mesh {
+        if let Some(c) = &self.colour {
+            c.paint(&self.map, &mut mesh);
+        }
+        mesh
     }
     /// The whole mesh with level of detail seen from `viewpoint` (world frame, metres):
     /// each sector is meshed at the level [`LodConfig::next_level`] gives for its distance
@@ -105,7 +133,7 @@ impl Reconstruction {
             return Err(Error::InvalidConfig(format!("lod viewpoint must be finite, got {viewpoint:?}")));
         }
         let levels = lod::levels_from(&self.map, config, viewpoint);
-        Ok(lod::mesh_map_lod(&self.map, &levels, self.integrator.config().min_weight_for_mesh))
+        Ok(self.painted(lod::mesh_map_lod(&self.map, &levels, self.integrator.config().min_weight_for_mesh)))
     }
     /// Save the map (voxels, map and fusion config, frame count) atomically in the map
     /// file format the engine also reads and writes (see [`crate::persist`]). Meshes are

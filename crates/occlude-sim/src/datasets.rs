@@ -31,6 +31,10 @@
 //!   `{"fx", "fy", "cx", "cy", "width", "height"}`, which then takes precedence. Lines
 //!   starting with `#` are comments in all TUM text files.
 //!
+//! **Colour.** [`Dataset::load_colour`] decodes a frame's colour image (JPEG or PNG, see
+//! [`read_colour_image`]) as 8-bit RGB registered to its depth image; depth-only users never
+//! open it.
+//!
 //! Every malformed file gives a [`DatasetError`] naming the file, and the 1-based line for
 //! text files; a dataset with no usable frame is an error too.
 //!
@@ -73,12 +77,12 @@
 //! it reports must resolve, symbolic links followed, inside the dataset folder (the folder
 //! itself may be a link; link the whole folder rather than parts of it). Violations are
 //! [`DatasetError::OutsideDataset`] naming the list file and line, or the file. Only
-//! regular files are read, text files up to [`MAX_TEXT_FILE_BYTES`] and images up to
-//! [`MAX_DEPTH_PNG_FILE_BYTES`], so no name can make a reader consume a device such as
+//! regular files are read, text files up to [`MAX_TEXT_FILE_BYTES`], depth images up to
+//! [`MAX_DEPTH_PNG_FILE_BYTES`] and colour images up to [`MAX_COLOUR_FILE_BYTES`], so no name can make a reader consume a device such as
 //! `/dev/zero`, block on a FIFO or exhaust memory. The one designed exception: a Replica
 //! scene folder opened directly may take `cam_params.json` from its parent.
 
-use occlude_core::{DepthData, DepthFrame, Intrinsics, PixelCentre, Pose};
+use occlude_core::{ColourImage, DepthData, DepthFrame, Intrinsics, PixelCentre, Pose};
 use std::fmt;
 use std::path::{Path, PathBuf};
 use std::str::FromStr;
@@ -96,6 +100,13 @@ pub const MAX_DEPTH_PNG_PIXELS: u64 = 1 << 26;
 /// Largest depth PNG file [`read_depth_png`] reads, bytes (twice the raw size of the
 /// largest image it decodes).
 pub const MAX_DEPTH_PNG_FILE_BYTES: u64 = 4 * MAX_DEPTH_PNG_PIXELS;
+
+/// Largest colour image [`read_colour_image`] decodes, pixels (8192 × 8192).
+pub const MAX_COLOUR_PIXELS: u64 = 1 << 26;
+
+/// Largest colour image file [`read_colour_image`] reads, bytes (a little more than the raw
+/// RGB of the largest image it decodes, which no JPEG or PNG of it exceeds).
+pub const MAX_COLOUR_FILE_BYTES: u64 = 4 * MAX_COLOUR_PIXELS;
 
 /// Largest text or JSON file (intrinsics, poses, trajectories, file lists) a reader reads,
 /// bytes.
@@ -316,6 +327,121 @@ impl Dataset {
             camera_id: 0,
         })
     }
+}
+
+impl Dataset {
+    /// Decode the colour image of frame `i` (position in `frames`), `None` when the frame
+    /// has none. The image must have the depth image's size: every supported layout ships
+    /// colour registered to depth (same intrinsics), or, for 7-Scenes, colour that its own
+    /// fusion pipeline treats as registered although the Kinect's two cameras are a few
+    /// centimetres apart (no calibration ships with it), so expect colour to be offset by
+    /// up to a few pixels at depth edges there.
+    pub fn load_colour(&self, i: usize) -> Result<Option<ColourImage>> {
+        let f = self.frames.get(i).ok_or(DatasetError::FrameOutOfRange { index: i, count: self.frames.len() })?;
+        let Some(path) = &f.color_path else { return Ok(None) };
+        Root::new(&self.root)?.check(path)?;
+        let img = read_colour_image(path)?;
+        if (img.width, img.height) != (self.intrinsics.width, self.intrinsics.height) {
+            return Err(DatasetError::Invalid {
+                path: path.clone(),
+                message: format!(
+                    "colour image is {}x{}, but it must be registered to the {}x{} depth image",
+                    img.width, img.height, self.intrinsics.width, self.intrinsics.height
+                ),
+            });
+        }
+        Ok(Some(img))
+    }
+}
+
+/// Read a colour image, JPEG or PNG (told apart by their signatures, not the name), as
+/// 8-bit RGB: grey images are widened, alpha dropped, 16-bit PNG samples cut to their high
+/// byte. Only a regular file of at most [`MAX_COLOUR_FILE_BYTES`] is read, and images over
+/// [`MAX_COLOUR_PIXELS`] are refused before anything is allocated for them.
+pub fn read_colour_image(path: &Path) -> Result<ColourImage> {
+    let bytes = read_regular_file(path, "colour image", MAX_COLOUR_FILE_BYTES)?;
+    read_colour_image_bytes(&bytes, path)
+}
+
+/// [`read_colour_image`] on a file held in memory; `path` is only used in error messages.
+pub fn read_colour_image_bytes(bytes: &[u8], path: &Path) -> Result<ColourImage> {
+    let invalid = |message: String| DatasetError::Invalid { path: path.to_path_buf(), message };
+    if bytes.starts_with(b"\x89PNG\r\n\x1a\n") {
+        read_colour_png(bytes, path)
+    } else if bytes.starts_with(&[0xff, 0xd8]) {
+        read_colour_jpeg(bytes, path)
+    } else {
+        Err(invalid("not a JPEG or PNG colour image (unknown signature)".into()))
+    }
+}
+
+fn check_colour_size(w: u64, h: u64, path: &Path) -> Result<()> {
+    if w == 0 || h == 0 || w * h > MAX_COLOUR_PIXELS {
+        return Err(DatasetError::Invalid {
+            path: path.to_path_buf(),
+            message: format!("image claims {w}x{h} pixels; a colour image may have 1 to {MAX_COLOUR_PIXELS}"),
+        });
+    }
+    Ok(())
+}
+
+fn read_colour_jpeg(bytes: &[u8], path: &Path) -> Result<ColourImage> {
+    use zune_jpeg::zune_core::{bytestream::ZCursor, colorspace::ColorSpace, options::DecoderOptions};
+    let invalid = |message: String| DatasetError::Invalid { path: path.to_path_buf(), message };
+    // The decoder's own limits also bound a height the header leaves open (DNL).
+    let side = 1usize << 13;
+    let options =
+        DecoderOptions::default().set_max_width(side).set_max_height(side).jpeg_set_out_colorspace(ColorSpace::RGB);
+    let mut decoder = zune_jpeg::JpegDecoder::new_with_options(ZCursor::new(bytes), options);
+    decoder.decode_headers().map_err(|e| invalid(format!("not a readable JPEG: {e:?}")))?;
+    let info = decoder.info().ok_or_else(|| invalid("JPEG without a frame header".into()))?;
+    let (w, h) = (info.width as u64, info.height as u64);
+    check_colour_size(w, h, path)?;
+    let rgb = decoder.decode().map_err(|e| invalid(format!("corrupt JPEG data: {e:?}")))?;
+    // The height may only be known after decoding (DNL): take the decoder's final word.
+    let info = decoder.info().ok_or_else(|| invalid("JPEG without a frame header".into()))?;
+    let (w, h) = (info.width as u32, info.height as u32);
+    if rgb.len() != w as usize * h as usize * 3 {
+        return Err(invalid(format!("JPEG decoded to {} bytes, not the {w}x{h} RGB it claims", rgb.len())));
+    }
+    Ok(ColourImage { width: w, height: h, rgb })
+}
+
+fn read_colour_png(bytes: &[u8], path: &Path) -> Result<ColourImage> {
+    let invalid = |message: String| DatasetError::Invalid { path: path.to_path_buf(), message };
+    let mut decoder = png::Decoder::new(std::io::Cursor::new(bytes));
+    decoder.set_transformations(png::Transformations::EXPAND | png::Transformations::STRIP_16);
+    let mut reader = decoder.read_info().map_err(|e| invalid(format!("not a readable PNG: {e}")))?;
+    let (hw, hh) = reader.info().size();
+    check_colour_size(hw as u64, hh as u64, path)?;
+    let (color, depth) = reader.output_color_type();
+    let channels = match color {
+        png::ColorType::Grayscale => 1,
+        png::ColorType::GrayscaleAlpha => 2,
+        png::ColorType::Rgb => 3,
+        png::ColorType::Rgba => 4,
+        png::ColorType::Indexed => return Err(invalid("palette PNG was not expanded".into())),
+    };
+    if depth != png::BitDepth::Eight {
+        return Err(invalid(format!("PNG samples are {} bits after expansion, expected 8", depth as u8)));
+    }
+    let mut buf = vec![0u8; reader.output_buffer_size()];
+    let info = reader.next_frame(&mut buf).map_err(|e| invalid(format!("corrupt PNG data: {e}")))?;
+    let (w, h) = (info.width as usize, info.height as usize);
+    let row_bytes = w * channels;
+    if info.line_size < row_bytes || buf.len() < info.line_size * h {
+        return Err(invalid("PNG rows are shorter than the image width".into()));
+    }
+    let mut rgb = Vec::with_capacity(w * h * 3);
+    for row in buf.chunks_exact(info.line_size).take(h) {
+        for px in row[..row_bytes].chunks_exact(channels) {
+            match channels {
+                1 | 2 => rgb.extend_from_slice(&[px[0]; 3]),
+                _ => rgb.extend_from_slice(&px[..3]),
+            }
+        }
+    }
+    Ok(ColourImage { width: info.width, height: info.height, rgb })
 }
 
 /// Read a 16-bit single-channel PNG: `(width, height, row-major samples)`. Only a
@@ -1144,6 +1270,111 @@ mod tests {
         // The scene folder itself works too.
         let ds2 = Dataset::open(DatasetFormat::Replica, &dir.join("office0")).expect("scene dir");
         assert_eq!(ds2.frames, ds.frames);
+    }
+
+    #[test]
+    fn real_colour_images_decode_registered_to_depth() {
+        let Some(d) = data_dir() else { return };
+        for (format, dir, size) in [
+            (DatasetFormat::SevenScenes, "7scenes-redkitchen", (640, 480)),
+            (DatasetFormat::Replica, "replica-office0", (1200, 680)),
+            (DatasetFormat::Icl, "icl-nuim-livingroom1", (640, 480)),
+        ] {
+            let ds = Dataset::open(format, &d.join(dir)).expect("dataset");
+            let img = ds.load_colour(0).expect("decodes").expect("has colour");
+            assert_eq!((img.width, img.height), size, "{format}");
+            assert_eq!(img.rgb.len(), size.0 as usize * size.1 as usize * 3);
+            // Real photographs/renders: the channels differ somewhere and are not flat.
+            let mean = |c: usize| {
+                img.rgb.iter().skip(c).step_by(3).map(|&v| v as f64).sum::<f64>() / img.rgb.len() as f64 * 3.0
+            };
+            let (r, g, b) = (mean(0), mean(1), mean(2));
+            assert!(r > 10.0 && r < 245.0 && (r - b).abs() + (r - g).abs() > 1.0, "{format}: {r} {g} {b}");
+        }
+        let ds = Dataset::open(DatasetFormat::SevenScenes, &d.join("7scenes-redkitchen")).expect("7scenes");
+        assert!(matches!(ds.load_colour(300), Err(DatasetError::FrameOutOfRange { .. })));
+    }
+
+    fn png_bytes(
+        w: u32,
+        h: u32,
+        color: png::ColorType,
+        depth: png::BitDepth,
+        data: &[u8],
+        palette: Option<&[u8]>,
+    ) -> Vec<u8> {
+        let mut out = Vec::new();
+        let mut enc = png::Encoder::new(&mut out, w, h);
+        enc.set_color(color);
+        enc.set_depth(depth);
+        if let Some(p) = palette {
+            enc.set_palette(p.to_vec());
+        }
+        enc.write_header().expect("header").write_image_data(data).expect("data");
+        out
+    }
+
+    #[test]
+    fn colour_pngs_of_every_layout_become_rgb() {
+        use png::{BitDepth, ColorType};
+        let p = Path::new("c.png");
+        let rgb = png_bytes(2, 1, ColorType::Rgb, BitDepth::Eight, &[1, 2, 3, 4, 5, 6], None);
+        assert_eq!(read_colour_image_bytes(&rgb, p).expect("rgb").rgb, [1, 2, 3, 4, 5, 6]);
+        let rgba = png_bytes(2, 1, ColorType::Rgba, BitDepth::Eight, &[1, 2, 3, 9, 4, 5, 6, 9], None);
+        assert_eq!(read_colour_image_bytes(&rgba, p).expect("rgba").rgb, [1, 2, 3, 4, 5, 6]);
+        let grey16 = png_bytes(2, 1, ColorType::Grayscale, BitDepth::Sixteen, &[0x12, 0x34, 0xfe, 0x00], None);
+        assert_eq!(read_colour_image_bytes(&grey16, p).expect("grey").rgb, [0x12, 0x12, 0x12, 0xfe, 0xfe, 0xfe]);
+        let indexed = png_bytes(2, 1, ColorType::Indexed, BitDepth::Eight, &[1, 0], Some(&[7, 8, 9, 10, 11, 12]));
+        assert_eq!(read_colour_image_bytes(&indexed, p).expect("palette").rgb, [10, 11, 12, 7, 8, 9]);
+        let img = read_colour_image_bytes(&rgb, p).expect("rgb");
+        assert_eq!((img.width, img.height, img.pixel(1, 0)), (2, 1, Some([4, 5, 6])));
+    }
+
+    #[test]
+    fn bad_colour_files_are_typed_errors() {
+        let p = Path::new("bad.jpg");
+        let invalid = |bytes: &[u8]| matches!(read_colour_image_bytes(bytes, p), Err(DatasetError::Invalid { .. }));
+        assert!(invalid(b"GIF89a...."), "unknown signature");
+        assert!(invalid(&[0xff, 0xd8, 0xff, 0xd9]), "a JPEG with no frame");
+        assert!(invalid(&[0xff, 0xd8, 0x00, 0x01, 0x02, 0x03, 0x04]), "garbage after SOI");
+        // A baseline JPEG header claiming 65535 × 65535 pixels is refused before decoding.
+        let huge = [
+            0xff, 0xd8, 0xff, 0xc0, 0x00, 0x11, 0x08, 0xff, 0xff, 0xff, 0xff, 0x03, 0x01, 0x11, 0x00, 0x02, 0x11, 0x00,
+            0x03, 0x11, 0x00, 0xff, 0xd9,
+        ];
+        assert!(invalid(&huge), "oversized JPEG");
+        // A PNG header claiming 2^15 × 2^15 pixels (more than MAX_COLOUR_PIXELS).
+        let mut big = png_bytes(1, 1, png::ColorType::Rgb, png::BitDepth::Eight, &[0, 0, 0], None);
+        big[16..20].copy_from_slice(&(1u32 << 15).to_be_bytes());
+        big[20..24].copy_from_slice(&(1u32 << 15).to_be_bytes());
+        assert!(read_colour_image_bytes(&big, Path::new("big.png")).is_err(), "oversized PNG");
+        // Truncated real data never panics: an error, or a full-size image.
+        if let Some(d) = data_dir() {
+            let bytes = std::fs::read(d.join("7scenes-redkitchen/frame-000000.color.jpg")).expect("jpg");
+            for cut in [3, 100, bytes.len() / 2, bytes.len() - 2] {
+                match read_colour_image_bytes(&bytes[..cut], p) {
+                    Ok(img) => assert_eq!(img.rgb.len(), 640 * 480 * 3, "cut at {cut}"),
+                    Err(e) => assert!(matches!(e, DatasetError::Invalid { .. }), "cut at {cut}: {e}"),
+                }
+            }
+        }
+        // A colour image of another size than the depth is an error for a dataset.
+        let dir = temp_dir("colour-size");
+        write(&dir.join("camera-intrinsics.txt"), "585 0 320\n0 585 240\n0 0 1\n");
+        write_png16(
+            &dir.join("frame-000000.depth.png"),
+            640,
+            480,
+            1000,
+            png::ColorType::Grayscale,
+            png::BitDepth::Sixteen,
+        );
+        write(&dir.join("frame-000000.pose.txt"), IDENTITY_ROWS);
+        write_png16(&dir.join("frame-000000.color.png"), 8, 8, 0, png::ColorType::Rgb, png::BitDepth::Eight);
+        let ds = Dataset::open(DatasetFormat::SevenScenes, &dir).expect("open");
+        let e = ds.load_colour(0).expect_err("wrong size");
+        assert!(e.to_string().contains("registered"), "{e}");
+        std::fs::remove_dir_all(&dir).ok();
     }
 
     #[test]
