@@ -143,6 +143,21 @@ pub(crate) unsafe fn slice<'a, T>(ptr: *const T, len: usize, what: &str) -> Resu
     Ok(unsafe { std::slice::from_raw_parts(ptr, len) })
 }
 
+/// Borrow `len` writable elements at `ptr` (caller-owned out arrays), rejecting null.
+///
+/// # Safety
+/// `ptr` must be null or valid for writes of `len` elements, aliased by nothing else.
+pub(crate) unsafe fn slice_mut<'a, T>(ptr: *mut T, len: usize, what: &str) -> Result<&'a mut [T], Fail> {
+    if len == 0 {
+        return Ok(&mut []);
+    }
+    if ptr.is_null() {
+        return Err(invalid(format!("{what} is null")));
+    }
+    // SAFETY: non-null and valid for `len` writes per the caller's contract.
+    Ok(unsafe { std::slice::from_raw_parts_mut(ptr, len) })
+}
+
 /// Write through an optional out pointer.
 ///
 /// # Safety

@@ -2,7 +2,7 @@
 //! (`occlude_core::query`), caller arrays in and out, one call per batch so the per-call
 //! cost (indexing which bricks exist) is paid once.
 
-use crate::ffi::{slice, OccludeSectorKey, OccludeVec3};
+use crate::ffi::{slice, slice_mut, OccludeSectorKey, OccludeVec3};
 use crate::reconstruction::{with_handle, OccludeReconstruction};
 use crate::status::{invalid, Fail, OccludeStatus};
 use glam::Vec3;
@@ -51,21 +51,6 @@ unsafe fn points(ptr: *const f32, count: usize, what: &str) -> Result<Vec<Vec3>,
     Ok(flat.chunks_exact(3).map(|c| Vec3::new(c[0], c[1], c[2])).collect())
 }
 
-/// Borrow `count` writable results.
-///
-/// # Safety
-/// `ptr` null or valid for `count` writes.
-unsafe fn out<'a, T>(ptr: *mut T, count: usize, what: &str) -> Result<&'a mut [T], Fail> {
-    if count == 0 {
-        return Ok(&mut []);
-    }
-    if ptr.is_null() {
-        return Err(invalid(format!("{what} is null")));
-    }
-    // SAFETY: non-null and valid for `count` writes per the caller's contract.
-    Ok(unsafe { std::slice::from_raw_parts_mut(ptr, count) })
-}
-
 /// Cast `count` rays (`origins` and `directions`: 3 floats each; directions of any
 /// non-zero length) against the map and write one `OccludeRayHit` per ray to `hits`, in
 /// order. Only voxels fused with at least `min_weight` (1 = observed once; 0 accepts any
@@ -91,7 +76,7 @@ pub unsafe extern "C" fn occlude_raycast(
         with_handle(handle, |h| {
             let o = points(origins, count, "origins")?;
             let d = points(directions, count, "directions")?;
-            let out = out(hits, count, "hits")?;
+            let out = slice_mut(hits, count, "hits")?;
             let rays: Vec<(Vec3, Vec3)> = o.into_iter().zip(d).collect();
             let found = h.recon.query().raycast_batch(&rays, max_distance_m, min_weight).map_err(query_fail)?;
             for (slot, r) in out.iter_mut().zip(found) {
@@ -131,7 +116,7 @@ pub unsafe extern "C" fn occlude_distance(
     unsafe {
         with_handle(handle, |h| {
             let p = points(points_xyz, count, "points")?;
-            let out = out(results, count, "results")?;
+            let out = slice_mut(results, count, "results")?;
             let found = h.recon.query().distance_batch(&p, min_weight).map_err(query_fail)?;
             for (slot, r) in out.iter_mut().zip(found) {
                 *slot = match r {

@@ -20,6 +20,24 @@ def default_data():
     return pathlib.Path(root) / "7scenes-redkitchen"
 
 
+def progress(items, what):
+    """tqdm's bar when it is installed, else a one-line counter on stderr."""
+    try:
+        from tqdm import tqdm
+
+        yield from tqdm(items, desc=what, unit="frame")
+        return
+    except ImportError:
+        pass
+    n = len(items)
+    for i, item in enumerate(items, 1):
+        yield item
+        if i == n or i % 10 == 0:
+            sys.stderr.write(f"\r{what}: {i}/{n} frames")
+            sys.stderr.flush()
+    sys.stderr.write("\n")
+
+
 def main():
     args = sys.argv[1:]
     data = pathlib.Path(args[0]) if args else default_data()
@@ -30,7 +48,7 @@ def main():
         sys.exit(f"no 7-Scenes frames (frame-*.depth.png) in {data}: pass DATA_DIR or set OCCLUDE_DATA")
     K = np.loadtxt(data / "camera-intrinsics.txt")
     recon = occlude.Reconstruction(voxel_size=0.02)
-    for png in frames:
+    for png in progress(frames, "fusing"):
         pose = np.loadtxt(png.replace("depth.png", "pose.txt"))
         recon.integrate_depth(np.array(Image.open(png)), K, pose, 0.001)
     recon.update_mesh()

@@ -276,6 +276,90 @@ static class EngineTest
             try { rec.CopyMergedMesh(new float[3], null, idx, out vw, out iw); }
             catch (OccludeException x) { small = x.Status; }
             Check(small == Status.BufferSize, "too small a buffer is BUFFER_SIZE");
+
+            // Hit tests against the kitchen's own depth: rays through a grid of pixels of the
+            // last fused frame must stop where that frame measured the surface.
+            const int Last = 9;
+            var pose = poses[Last];
+            var org = new List<float>();
+            var dir = new List<float>();
+            var expect = new List<double>();
+            for (int v = 20; v < H; v += 40)
+                for (int u = 20; u < W; u += 40)
+                {
+                    int mm = depth[Last][v * StrideSamples + u];
+                    if (mm == 0 || mm >= 4000) continue;
+                    double x = (u - 320.0) / 585.0, y = (v - 240.0) / 585.0;
+                    for (int r = 0; r < 3; r++)
+                    {
+                        org.Add((float)pose[4 * r + 3]);
+                        dir.Add((float)(pose[4 * r] * x + pose[4 * r + 1] * y + pose[4 * r + 2]));
+                    }
+                    expect.Add(0.001 * mm * Math.Sqrt(x * x + y * y + 1.0));
+                }
+            var hits = rec.Raycast(org.ToArray(), dir.ToArray(), 8f);
+            var err = new List<double>();
+            int facing = 0;
+            var above = new List<float>();
+            var below = new List<float>();
+            for (int i = 0; i < hits.Length; i++)
+            {
+                if (hits[i].Hit == 0) continue;
+                err.Add(Math.Abs(hits[i].DistanceM - expect[i]));
+                var hn = hits[i].Normal;
+                if (hn.X * dir[3 * i] + hn.Y * dir[3 * i + 1] + hn.Z * dir[3 * i + 2] < 0) facing++;
+                var hp = hits[i].Position;
+                above.AddRange(new[] { hp.X + 0.01f * hn.X, hp.Y + 0.01f * hn.Y, hp.Z + 0.01f * hn.Z });
+                below.AddRange(new[] { hp.X - 0.01f * hn.X, hp.Y - 0.01f * hn.Y, hp.Z - 0.01f * hn.Z });
+            }
+            err.Sort();
+            double medianErr = err.Count > 0 ? err[err.Count / 2] : double.NaN;
+            Console.WriteLine("hit tests: " + err.Count + " of " + hits.Length + " rays hit, median |hit - measured depth| = "
+                + (1000 * medianErr).ToString("F1") + " mm");
+            // Misses are pixels on depth edges and near the border that few frames saw.
+            Check(hits.Length > 150 && err.Count >= 0.8 * hits.Length, "rays through measured pixels hit the map");
+            Check(medianErr < 0.01, "hits lie on the measured surface (median within half a voxel)");
+            Check(facing >= 0.9 * err.Count, "hit normals face the camera");
+            var da = rec.Distance(above.ToArray());
+            var db = rec.Distance(below.ToArray());
+            int goodAbove = 0, goodBelow = 0;
+            for (int i = 0; i < da.Length; i++)
+            {
+                if (da[i].Known == 1 && da[i].DistanceM > 0f && da[i].DistanceM < 0.02f) goodAbove++;
+                if (db[i].Known == 1 && db[i].DistanceM < 0f && db[i].DistanceM > -0.02f) goodBelow++;
+            }
+            Console.WriteLine("distances 1 cm off the hits: " + goodAbove + " / " + goodBelow + " of " + da.Length
+                + " in front / behind as expected (first: " + da[0].Known + " " + da[0].DistanceM + ", " + db[0].Known + " " + db[0].DistanceM + ")");
+            // Thin structures and edges (the band is projective) account for the rest.
+            Check(goodAbove >= 0.8 * da.Length && goodBelow >= 0.8 * db.Length,
+                "1 cm off the surface along the normal: distance about +1 cm in front, -1 cm behind");
+            Status badRay = Status.Ok;
+            try { rec.Raycast(new float[6], new float[] { 0, 0, 1, 0, 0, 0 }); }
+            catch (OccludeException x) { badRay = x.Status; }
+            Check(badRay == Status.InvalidArgument, "a zero direction is refused");
+
+            // Level of detail around the last camera: coarser far away, never empty.
+            int lv, li;
+            rec.BuildLodMesh(new Vec3f { X = (float)pose[3], Y = (float)pose[7], Z = (float)pose[11] }, 0.8f, 1.6f, out lv, out li);
+            var lp = new float[3 * lv];
+            var lidx = new int[li];
+            rec.CopyLodMesh(lp, null, lidx, out vw, out iw);
+            Check(li > 0 && li < ni && iw == li, "the LoD mesh is smaller than the full mesh (" + li / 3 + " of " + ni / 3 + " triangles)");
+
+            // Save and load: the loaded map meshes to the same mesh.
+            var mapPath = Path.Combine(scratch, "csharp-reconstruction.occl");
+            rec.Save(mapPath);
+            using (var loaded = Reconstruction.Load(mapPath))
+            {
+                Check(loaded.UpdateMesh() > 0, "the loaded map meshes");
+                int lnv, lni;
+                loaded.MergedMeshSize(out lnv, out lni);
+                Check(lnv == nv && lni == ni, "the loaded map gives the same mesh");
+                var hits2 = loaded.Raycast(org.ToArray(), dir.ToArray(), 8f);
+                bool same = true;
+                for (int i = 0; i < hits.Length; i++) same &= hits2[i].Hit == hits[i].Hit && hits2[i].DistanceM == hits[i].DistanceM;
+                Check(same, "the loaded map answers hit tests identically");
+            }
         }
     }
 }

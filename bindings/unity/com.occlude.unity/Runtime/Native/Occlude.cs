@@ -160,6 +160,29 @@ namespace Occlude
         }
     }
 
+    /// <summary>One hit test's result (OccludeRayHit).</summary>
+    [StructLayout(LayoutKind.Sequential)]
+    public struct RayHit
+    {
+        /// <summary>1 when the ray met a surface within range (the other fields are 0 otherwise).</summary>
+        public uint Hit;
+        /// <summary>Distance from the origin along the normalised direction, metres.</summary>
+        public float DistanceM;
+        public Vec3f Position, Normal;
+        public SectorKey Sector;
+    }
+
+    /// <summary>One signed-distance result (OccludeDistance).</summary>
+    [StructLayout(LayoutKind.Sequential)]
+    public struct DistanceResult
+    {
+        /// <summary>1 when the point lies in observed space within the truncation band.</summary>
+        public uint Known;
+        /// <summary>Signed distance to the surface, metres: positive in free space.</summary>
+        public float DistanceM;
+        public Vec3f Gradient;
+    }
+
     [StructLayout(LayoutKind.Sequential)]
     public struct IntegrateStats
     {
@@ -339,6 +362,12 @@ namespace Occlude
         [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_merged_mesh_size(ReconstructionHandle r, out UIntPtr vertexCount, out UIntPtr indexCount);
         [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_copy_merged_mesh(ReconstructionHandle r, float* positions, float* normals, UIntPtr vertexCapacity, uint* indices, UIntPtr indexCapacity, out UIntPtr verticesWritten, out UIntPtr indicesWritten);
         [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_save_mesh(ReconstructionHandle r, byte[] path);
+        [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_save(ReconstructionHandle r, byte[] path);
+        [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_load(byte[] path, out ReconstructionHandle recon);
+        [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_raycast(ReconstructionHandle r, float* origins, float* directions, UIntPtr count, float maxDistanceM, float minWeight, RayHit* hits);
+        [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_distance(ReconstructionHandle r, float* pointsXyz, UIntPtr count, float minWeight, DistanceResult* results);
+        [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_build_lod_mesh(ReconstructionHandle r, float* viewpoint, float distance1M, float distance2M, out UIntPtr vertexCount, out UIntPtr indexCount);
+        [DllImport(Lib, CallingConvention = CC)] public static extern Status occlude_copy_lod_mesh(ReconstructionHandle r, float* positions, float* normals, UIntPtr vertexCapacity, uint* indices, UIntPtr indexCapacity, out UIntPtr verticesWritten, out UIntPtr indicesWritten);
 
         /// <summary>NUL-terminated UTF-8 bytes of a string (for paths).</summary>
         public static byte[] Utf8(string s)
@@ -703,6 +732,84 @@ namespace Occlude
         {
             config.StructSize = (uint)Marshal.SizeOf(typeof(Config));
             OccludeException.Check(Native.occlude_create(ref config, out h));
+        }
+
+        Reconstruction(ReconstructionHandle handle) { h = handle; }
+
+        /// <summary>Load a map file written by Save (or by Engine.Save); configuration from the file.</summary>
+        public static Reconstruction Load(string path)
+        {
+            ReconstructionHandle r;
+            OccludeException.Check(Native.occlude_load(Native.Utf8(path), out r));
+            return new Reconstruction(r);
+        }
+
+        /// <summary>Save the map atomically, in the format Engine.Load reads too.</summary>
+        public void Save(string path) { OccludeException.Check(Native.occlude_save(h, Native.Utf8(path))); }
+
+        /// <summary>Hit tests: origins and directions hold 3 floats per ray (directions of any
+        /// non-zero length); one RayHit per ray, in order. Only voxels fused with at least
+        /// minWeight count; maxDistanceM may be float.PositiveInfinity. A bad ray throws
+        /// (InvalidArgument, naming its index) and writes nothing.</summary>
+        public RayHit[] Raycast(float[] origins, float[] directions, float maxDistanceM = float.PositiveInfinity, float minWeight = 1f)
+        {
+            if (origins == null || directions == null) throw new ArgumentNullException(origins == null ? "origins" : "directions");
+            if (origins.Length % 3 != 0 || origins.Length != directions.Length)
+                throw new ArgumentException("origins and directions must hold 3 floats per ray, as many of each");
+            int n = origins.Length / 3;
+            var hits = new RayHit[n];
+            fixed (float* o = origins)
+            fixed (float* d = directions)
+            fixed (RayHit* out_ = hits)
+            {
+                OccludeException.Check(Native.occlude_raycast(h, o, d, (UIntPtr)(uint)n, maxDistanceM, minWeight, out_));
+            }
+            return hits;
+        }
+
+        /// <summary>Signed distances at points (3 floats each) inside the truncation band;
+        /// Known = 0 where a point is not in observed space within the band.</summary>
+        public DistanceResult[] Distance(float[] pointsXyz, float minWeight = 1f)
+        {
+            if (pointsXyz == null) throw new ArgumentNullException("pointsXyz");
+            if (pointsXyz.Length % 3 != 0) throw new ArgumentException("pointsXyz must hold 3 floats per point");
+            int n = pointsXyz.Length / 3;
+            var res = new DistanceResult[n];
+            fixed (float* p = pointsXyz)
+            fixed (DistanceResult* out_ = res)
+            {
+                OccludeException.Check(Native.occlude_distance(h, p, (UIntPtr)(uint)n, minWeight, out_));
+            }
+            return res;
+        }
+
+        /// <summary>Mesh with distance LoD around a viewpoint (level 1 beyond distance1M,
+        /// level 2 beyond distance2M); copy it with CopyLodMesh.</summary>
+        public void BuildLodMesh(Vec3f viewpoint, float distance1M, float distance2M, out int vertices, out int indices)
+        {
+            UIntPtr v, i;
+            float* vp = stackalloc float[3];
+            vp[0] = viewpoint.X; vp[1] = viewpoint.Y; vp[2] = viewpoint.Z;
+            OccludeException.Check(Native.occlude_build_lod_mesh(h, vp, distance1M, distance2M, out v, out i));
+            vertices = (int)v.ToUInt64();
+            indices = (int)i.ToUInt64();
+        }
+
+        /// <summary>Copy the mesh of the last BuildLodMesh (as CopyMergedMesh).</summary>
+        public void CopyLodMesh(float[] positions, float[] normals, int[] indices, out int vertices, out int indexCount)
+        {
+            if (positions == null || indices == null) throw new ArgumentNullException(positions == null ? "positions" : "indices");
+            if (normals != null && normals.Length < positions.Length) throw new ArgumentException("normals shorter than positions");
+            UIntPtr vw, iw;
+            fixed (float* p = positions)
+            fixed (float* n = normals)
+            fixed (int* i = indices)
+            {
+                OccludeException.Check(Native.occlude_copy_lod_mesh(h, p, n, (UIntPtr)(uint)(positions.Length / 3),
+                    (uint*)i, (UIntPtr)(uint)indices.Length, out vw, out iw));
+            }
+            vertices = (int)vw.ToUInt64();
+            indexCount = (int)iw.ToUInt64();
         }
 
         public void Dispose() { h.Dispose(); }
