@@ -48,7 +48,7 @@ pub fn load_map(path: &Path) -> Result<(TsdfMap, FusionConfig)> {
         let sector = codec::decode(blob)?;
         for (key, voxels) in sector.bricks.iter().zip(sector.voxels.chunks_exact(BRICK_VOXELS)) {
             let (slot, _) = map.allocate(*key);
-            map.pool.brick_mut(slot).copy_from_slice(voxels);
+            map.slot_voxels_mut(slot).copy_from_slice(voxels);
         }
     }
     Ok((map, header.fusion))

@@ -270,8 +270,7 @@ impl Backend for CpuBackend {
         self.map.write_sector_voxels(data).map_err(persist_err)
     }
     fn remove_sector(&mut self, key: SectorKey) -> bool {
-        let Some(sec) = self.map.sector(key) else { return false };
-        let keys: Vec<BrickKey> = sec.bricks.iter().map(|&s| self.map.pool.keys[s as usize]).collect();
+        let keys: Vec<BrickKey> = self.map.sector_brick_keys(key).collect();
         if keys.is_empty() {
             return false;
         }
@@ -285,8 +284,7 @@ impl Backend for CpuBackend {
     }
     fn memory(&self) -> BackendMemory {
         let m = self.map.memory();
-        // Pool length, not capacity: reserved but untouched capacity is not resident.
-        let touched = self.map.pool.voxels.len() * 4;
+        let touched = self.map.touched_voxel_bytes();
         BackendMemory {
             host_bytes: touched + m.overhead_bytes,
             live_voxel_bytes: m.live_voxels_bytes,
@@ -296,11 +294,7 @@ impl Backend for CpuBackend {
         }
     }
     fn reserve_voxel_bytes(&mut self, bytes: usize) {
-        let words = bytes / 4;
-        let v = &mut self.map.pool.voxels;
-        if words > v.capacity() {
-            v.reserve_exact(words - v.len());
-        }
+        self.map.reserve_voxel_bytes(bytes);
     }
 }
 

@@ -232,7 +232,7 @@ impl ColourLayer {
                 }
             }
         }
-        let cap = map.pool.capacity();
+        let cap = map.slot_capacity();
         self.rgb.resize(cap * BRICK_VOXELS, [0; 3]);
         self.weight.resize(cap * BRICK_VOXELS, 0);
         self.owner.resize(cap, None);
@@ -258,7 +258,7 @@ impl ColourLayer {
                 if fresh {
                     weight.fill(0);
                 }
-                colour_brick(rgb, weight, map.pool.brick(slot), key, &geometry, trunc, near, &dc, depth_m, colour, cfg)
+                colour_brick(rgb, weight, map.slot_voxels(slot), key, &geometry, trunc, near, &dc, depth_m, colour, cfg)
             })
             .collect();
         Ok(ColourStats {

@@ -6,7 +6,7 @@
 use crate::config::{FusionConfig, Weighting};
 use crate::error::{Error, Result};
 use crate::keys::{BrickKey, BRICK_SIDE, BRICK_VOXELS};
-use crate::map::TsdfMap;
+use crate::map::{BrickIndex, TsdfMap};
 use crate::types::{DepthSamples, DepthView, PointCloud};
 use crate::voxel;
 use glam::{IVec3, Mat3, Vec3};
@@ -111,7 +111,11 @@ impl Integrator {
     /// [`Integrator::masked_depth_m`] holds the masked depth image; a GPU backend uploads
     /// both and runs the same kernel there. The returned stats have `integrate_ms` and
     /// `bricks_changed` zero. On error the map is unchanged.
-    pub fn allocate_depth<'f>(&mut self, map: &mut TsdfMap, frame: impl Into<DepthView<'f>>) -> Result<IntegrateStats> {
+    pub fn allocate_depth<'f>(
+        &mut self,
+        map: &mut BrickIndex,
+        frame: impl Into<DepthView<'f>>,
+    ) -> Result<IntegrateStats> {
         let frame = frame.into();
         let t0 = Instant::now();
         frame.validate()?;
@@ -199,7 +203,7 @@ impl Integrator {
             let cstride = stride * 2;
             let crow: Vec<usize> = (0..h).step_by(cstride).collect();
             let per = crow.len().div_ceil(chunks).max(1);
-            let map_ref: &TsdfMap = map;
+            let map_ref: &BrickIndex = map;
             self.row_keys.par_iter_mut().enumerate().for_each(|(ci, out)| {
                 out.clear();
                 let mut recent = [u64::MAX; 64];
@@ -311,7 +315,7 @@ impl Integrator {
         if self.pending.is_some() {
             self.fuse_pending(map, usize::MAX);
         }
-        let stats = self.allocate_depth(map, frame)?;
+        let stats = map.allocate_with(|index| self.allocate_depth(index, frame))?;
         let k = frame.intrinsics;
         let cam = frame.world_from_camera.inverse();
         let proj = Projection {
@@ -366,17 +370,16 @@ impl Integrator {
         let trunc = cfg.truncation_m(map.config());
         let end = self.cursor.saturating_add(max_bricks.max(1)).min(self.slots.len());
         let slice = &self.slots[self.cursor..end];
-        let cap = map.pool.capacity();
         if dynamic {
-            self.change_until.resize(cap, 0);
+            self.change_until.resize(map.slot_capacity(), 0);
         }
         let depth = &self.depth_m;
         let (depth_min3, until, frame) = (&self.depth_min3, &self.change_until, self.frame_index);
-        let keys = &map.pool.keys;
+        let index = map.index();
         let live: Vec<(u32, BrickKey)> =
-            slice.iter().copied().filter(|&(s, key)| (s as usize) < cap && keys[s as usize] == key).collect();
+            slice.iter().copied().filter(|&(s, key)| index.slot_key(s) == Some(key)).collect();
         let slots: Vec<u32> = live.iter().map(|&(s, _)| s).collect();
-        let bricks = split_bricks(&mut map.pool.voxels, &slots);
+        let bricks = split_bricks(map.voxels_mut(), &slots);
         // (changed, triggered) per brick, in slot order.
         let results: Vec<(bool, bool)> = bricks
             .into_par_iter()
@@ -415,7 +418,7 @@ impl Integrator {
             // reset for a while, so remnants seen later (past a depth edge) clear too.
             // Applied once the whole frame is in, exactly as an unsliced frame.
             let until = frame.wrapping_add(cfg.dynamic.change_window_frames);
-            self.change_until.resize(map.pool.capacity(), 0);
+            self.change_until.resize(map.slot_capacity(), 0);
             for &key in &self.triggered_keys {
                 for dz in -1..=1 {
                     for dy in -1..=1 {
@@ -465,7 +468,7 @@ impl Integrator {
         let pairs = &self.pairs;
         let points = &cloud.points;
         let slots: Vec<u32> = groups.iter().map(|g| g.0).collect();
-        let bricks: Vec<(&mut [u32], BrickKey, usize, usize)> = split_bricks(&mut map.pool.voxels, &slots)
+        let bricks: Vec<(&mut [u32], BrickKey, usize, usize)> = split_bricks(map.voxels_mut(), &slots)
             .into_iter()
             .zip(&groups)
             .map(|(vox, &(_, s, e))| (vox, pairs[s].0, s, e))

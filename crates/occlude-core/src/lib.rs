@@ -55,7 +55,7 @@ pub use error::{Error, Result};
 pub use fusion::{IntegrateStats, Integrator};
 pub use keys::{BrickKey, SectorKey, VoxelIndex};
 pub use lod::{LodConfig, MeshJob, MeshedSector};
-pub use map::{Consumer, MapMemory, TsdfMap};
+pub use map::{BrickIndex, Consumer, MapMemory, TsdfMap};
 pub use mesh::{Mesh, MeshUpdate, Mesher};
 pub use pipeline::{MemoryReport, Reconstruction, SaveReport};
 pub use pose_check::{PoseConventionCheck, PoseVerdict};

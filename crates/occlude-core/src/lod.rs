@@ -783,7 +783,7 @@ mod tests {
                     let key = BrickKey(IVec3::new(bx, by, bz));
                     let (slot, _) = map.allocate(key);
                     let o = key.origin_voxel().0;
-                    let vox = map.pool.brick_mut(slot);
+                    let vox = map.slot_voxels_mut(slot);
                     for i in 0..512 {
                         let g = o + IVec3::new(i % 8, (i / 8) % 8, i / 64);
                         let d = ((g.as_vec3() * vs - c).length() - r) / 0.1;

@@ -387,9 +387,7 @@ fn join_runs(mut parts: Vec<(Mesh, Vec<u32>)>) -> Mesh {
 /// The sector's brick keys, sorted (the order vertices are numbered in).
 fn sorted_bricks(map: &TsdfMap, key: SectorKey, out: &mut Vec<BrickKey>) {
     out.clear();
-    if let Some(sector) = map.sector(key) {
-        out.extend(sector.bricks.iter().map(|&sl| map.pool.keys[sl as usize]));
-    }
+    out.extend(map.sector_brick_keys(key));
     out.sort_unstable();
 }
 
@@ -636,7 +634,7 @@ mod tests {
                     let key = BrickKey(IVec3::new(bx, by, bz));
                     let (slot, _) = map.allocate(key);
                     let o = key.origin_voxel().0;
-                    let vox = map.pool.brick_mut(slot);
+                    let vox = map.slot_voxels_mut(slot);
                     for z in 0..8 {
                         for y in 0..8 {
                             for x in 0..8 {
@@ -709,7 +707,7 @@ mod tests {
             let key = BrickKey(c);
             let (slot, _) = map.allocate(key);
             let kind = rng.below(6);
-            let vox = map.pool.brick_mut(slot);
+            let vox = map.slot_voxels_mut(slot);
             for v in vox.iter_mut() {
                 let r = rng.next();
                 let t = match kind {

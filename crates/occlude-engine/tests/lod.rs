@@ -23,7 +23,7 @@ fn fill(map: &mut TsdfMap, lo: Vec3, hi: Vec3, f: impl Fn(Vec3, IVec3) -> (f32, 
                 let key = BrickKey(IVec3::new(bx, by, bz));
                 let (slot, _) = map.allocate(key);
                 let o = key.origin_voxel().0;
-                let vox = map.pool.brick_mut(slot);
+                let vox = map.slot_voxels_mut(slot);
                 for z in 0..8 {
                     for y in 0..8 {
                         for x in 0..8 {

@@ -70,10 +70,7 @@ impl GpuBackend {
 
     fn sector_brick_keys(&self, key: SectorKey) -> Vec<BrickKey> {
         let map = &self.recon.map;
-        let mut v: Vec<BrickKey> = map
-            .sector(key)
-            .map(|s| s.bricks.iter().map(|&sl| map.pool.keys[sl as usize]).collect())
-            .unwrap_or_default();
+        let mut v: Vec<BrickKey> = map.sector_brick_keys(key).collect();
         v.sort_unstable();
         v
     }
@@ -248,7 +245,7 @@ impl Backend for GpuBackend {
         let live = self.recon.map.brick_count() * BRICK_VOXELS * 4;
         // The map keeps a host mirror of the voxel array (slot-indexed, touched), so the
         // live voxels count against the RAM budget too.
-        let touched = self.recon.map.pool.voxels.len() * 4;
+        let touched = self.recon.map.touched_voxel_bytes();
         BackendMemory {
             host_bytes: touched + g.cpu.overhead_bytes,
             live_voxel_bytes: live,

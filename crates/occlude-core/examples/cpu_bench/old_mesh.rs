@@ -38,11 +38,13 @@ fn gi(x: i32, y: i32, z: i32) -> usize {
 
 fn mesh_sector_with(map: &TsdfMap, key: SectorKey, min_w: f32, s: &mut Scratch) -> Mesh {
     let mut mesh = Mesh::default();
-    let Some(sector) = map.sector(key) else { return mesh };
+    if map.sector(key).is_none() {
+        return mesh;
+    }
     let n = map.config().sector_bricks;
     let vs = map.voxel_size_m();
     let sector_origin = key.origin_brick(n).0 * BRICK_SIDE;
-    let mut bricks: Vec<BrickKey> = sector.bricks.iter().map(|&sl| map.pool.keys[sl as usize]).collect();
+    let mut bricks: Vec<BrickKey> = map.sector_brick_keys(key).collect();
     bricks.sort_unstable();
     s.verts.clear();
     let table = tri_table();

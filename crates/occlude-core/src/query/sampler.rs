@@ -106,7 +106,7 @@ impl<'a> Sampler<'a> {
     fn voxel(&mut self, v: IVec3) -> Option<f32> {
         let slot = self.slot(brick_of(v))?;
         let l = local(v);
-        let word = self.map.pool.brick(slot)[(l.x + 8 * (l.y + 8 * l.z)) as usize];
+        let word = self.map.slot_voxels(slot)[(l.x + 8 * (l.y + 8 * l.z)) as usize];
         ((word >> 16) >= self.min_raw).then(|| voxel::tsdf(word))
     }
 
@@ -120,7 +120,7 @@ impl<'a> Sampler<'a> {
         if l.max_element() < BRICK_SIDE - 1 {
             // The whole cell lies in one brick: one lookup.
             let slot = self.slot(brick_of(b))?;
-            let vox = self.map.pool.brick(slot);
+            let vox = self.map.slot_voxels(slot);
             for (c, val) in values.iter_mut().enumerate() {
                 let (x, y, z) = (l.x + (c as i32 & 1), l.y + (c as i32 >> 1 & 1), l.z + (c as i32 >> 2));
                 let word = vox[(x + 8 * (y + 8 * z)) as usize];

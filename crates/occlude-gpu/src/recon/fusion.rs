@@ -21,9 +21,10 @@ impl GpuReconstruction {
     pub fn integrate<'f>(&mut self, frame: impl Into<occlude_core::DepthView<'f>>) -> Result<IntegrateStats, GpuError> {
         let frame = frame.into();
         let t0 = Instant::now();
-        let mut stats = self.integrator.allocate_depth(&mut self.map, frame)?;
+        let integrator = &mut self.integrator;
+        let mut stats = self.map.allocate_with(|index| integrator.allocate_depth(index, frame))?;
         let t1 = Instant::now();
-        self.ensure_slots(self.map.pool.capacity())?;
+        self.ensure_slots(self.map.slot_capacity())?;
         let cfg = self.fusion;
         let dynamic = cfg.dynamic.enabled();
         let mut visited = std::mem::take(&mut self.scratch.keys);
@@ -38,7 +39,7 @@ impl GpuReconstruction {
             // As the CPU integrator: count the frame, then flag the bricks inside a window.
             self.frame_index = self.frame_index.wrapping_add(1);
             let f = self.frame_index;
-            self.change_until.resize(self.map.pool.capacity(), 0);
+            self.change_until.resize(self.map.slot_capacity(), 0);
             for s in &mut self.scratch.slots {
                 let until = self.change_until[*s as usize];
                 if until >= f && until != 0 {
@@ -212,7 +213,7 @@ impl GpuReconstruction {
         s.points.clear();
         s.points.extend(cloud.points.iter().map(|p| [p.x, p.y, p.z, 0.0]));
         let t1 = Instant::now();
-        self.ensure_slots(self.map.pool.capacity())?;
+        self.ensure_slots(self.map.slot_capacity())?;
         self.refresh_slots(&visited);
         let d = &self.ctx;
         let s = &self.scratch;

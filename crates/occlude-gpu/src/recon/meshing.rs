@@ -106,12 +106,8 @@ impl GpuReconstruction {
         for &sk in &dirty {
             let first = bricks.len() as u32;
             let mut keys: Vec<BrickKey> = Vec::new();
-            if let Some(sec) = self.map.sector(sk) {
-                keys.extend(sec.bricks.iter().map(|&s| self.map.pool.keys[s as usize]));
-                versions.push(sec.version);
-            } else {
-                versions.push(0);
-            }
+            keys.extend(self.map.sector_brick_keys(sk));
+            versions.push(self.map.sector(sk).map_or(0, |sec| sec.version));
             keys.sort_unstable();
             for key in keys {
                 let slot = self.map.slot(key).expect("sector bricks are allocated");

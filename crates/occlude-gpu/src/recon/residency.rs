@@ -92,7 +92,7 @@ impl GpuReconstruction {
     /// Download the GPU voxel pool (slot-indexed, `capacity × 512` words, the CPU pool's
     /// layout).
     pub fn download_voxels(&mut self) -> Result<Vec<u32>, GpuError> {
-        let n = self.map.pool.capacity() as u64 * SLOT_BYTES;
+        let n = self.map.slot_capacity() as u64 * SLOT_BYTES;
         if n == 0 {
             return Ok(Vec::new());
         }
@@ -143,7 +143,7 @@ impl GpuReconstruction {
         let v = self.read_bricks(&keys)?;
         for (i, k) in keys.iter().enumerate() {
             if let Some(slot) = self.map.slot(*k) {
-                self.map.pool.brick_mut(slot).copy_from_slice(&v[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS]);
+                self.map.slot_voxels_mut(slot).copy_from_slice(&v[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS]);
             }
         }
         Ok(())
@@ -160,11 +160,11 @@ impl GpuReconstruction {
             )));
         }
         let slots: Vec<u32> = keys.iter().map(|&k| self.map.allocate(k).0).collect();
-        self.ensure_slots(self.map.pool.capacity())?;
+        self.ensure_slots(self.map.slot_capacity())?;
         for (i, (&k, &slot)) in keys.iter().zip(&slots).enumerate() {
             let words = &voxels[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS];
             // The CPU mirror gets the words too (cheap, and keeps it meaningful).
-            self.map.pool.brick_mut(slot).copy_from_slice(words);
+            self.map.slot_voxels_mut(slot).copy_from_slice(words);
             self.gpu_keys[slot as usize] = Some(k);
             let q = &self.ctx;
             q.write(&self.bufs.slot_keys, slot as u64 * 16, bytemuck::cast_slice(&[k.0.x, k.0.y, k.0.z, 0]));
@@ -203,8 +203,11 @@ impl GpuReconstruction {
     /// Copy the GPU voxels into the CPU map (for persistence, the CPU mesher, tests).
     pub fn sync_voxels_to_map(&mut self) -> Result<(), GpuError> {
         let v = self.download_voxels()?;
-        let n = v.len().min(self.map.pool.voxels.len());
-        self.map.pool.voxels[..n].copy_from_slice(&v[..n]);
+        let live: Vec<u32> = self.map.index().live_slots().map(|(s, _)| s).collect();
+        for s in live {
+            let at = s as usize * BRICK_VOXELS;
+            self.map.slot_voxels_mut(s).copy_from_slice(&v[at..at + BRICK_VOXELS]);
+        }
         Ok(())
     }
 
