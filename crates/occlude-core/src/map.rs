@@ -321,7 +321,7 @@ impl TsdfMap {
     }
     /// Run `f` on the index to allocate bricks (a frame's band), then size the voxel
     /// storage to match. `f` must not remove bricks (their slots would keep voxels).
-    pub fn allocate_with<R>(&mut self, f: impl FnOnce(&mut BrickIndex) -> R) -> R {
+    pub(crate) fn allocate_with<R>(&mut self, f: impl FnOnce(&mut BrickIndex) -> R) -> R {
         let live = self.index.brick_count();
         let r = f(&mut self.index);
         debug_assert!(self.index.brick_count() >= live, "allocate_with removed bricks");

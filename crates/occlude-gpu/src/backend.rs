@@ -5,7 +5,7 @@ use crate::recon::GpuReconstruction;
 use crate::GpuError;
 use occlude_core::stats::StageTimes;
 use occlude_core::{
-    FusionConfig, IntegrateStats, MapConfig, MemoryReport, Mesh, MeshUpdate, PointCloud, Reconstruction, TsdfMap,
+    BrickIndex, FusionConfig, IntegrateStats, MapConfig, MemoryReport, Mesh, MeshUpdate, PointCloud, Reconstruction,
 };
 
 /// A reconstruction on the CPU or the GPU.
@@ -92,12 +92,12 @@ impl Backend {
             }
         }
     }
-    /// The authoritative map (keys, slots, sectors; on the GPU backend its voxel words
-    /// are only current after `GpuReconstruction::sync_voxels_to_map`).
-    pub fn map(&self) -> &TsdfMap {
+    /// The brick index (keys, slots, sectors); the voxels are in the map (CPU) or on the
+    /// GPU (`GpuReconstruction::read_map` reads them back).
+    pub fn map(&self) -> &BrickIndex {
         match self {
-            Backend::Cpu(r) => &r.map,
-            Backend::Gpu(r) => &r.map,
+            Backend::Cpu(r) => r.map.index(),
+            Backend::Gpu(r) => r.index(),
         }
     }
     /// Per-stage timings.

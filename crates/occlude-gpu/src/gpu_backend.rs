@@ -150,14 +150,14 @@ impl Backend for GpuBackend {
             let mut need: Vec<BrickKey> = coarse.iter().flat_map(|j| self.apron_bricks(j.key)).collect();
             need.sort_unstable();
             need.dedup();
-            self.recon.sync_bricks_to_map(&need).map_err(gpu_err)?;
+            let host = self.recon.host_map_of(&need).map_err(gpu_err)?;
             let sync_ms = t.elapsed().as_secs_f64() * 1e3 / coarse.len() as f64;
             for j in &coarse {
                 // The GPU's full-resolution buffers of this sector are stale now.
                 self.recon.release_sector_mesh(j.key);
                 self.recon.map.clear_dirty(j.key, Consumer::Mesh);
             }
-            let map = &self.recon.map;
+            let map = &host;
             let min_w = self.min_weight;
             let meshed: Vec<(SectorKey, Mesh, f64)> = coarse
                 .par_iter()
@@ -243,11 +243,9 @@ impl Backend for GpuBackend {
     fn memory(&self) -> BackendMemory {
         let g = self.recon.memory();
         let live = self.recon.map.brick_count() * BRICK_VOXELS * 4;
-        // The map keeps a host mirror of the voxel array (slot-indexed, touched), so the
-        // live voxels count against the RAM budget too.
-        let touched = self.recon.map.touched_voxel_bytes();
+        // The host holds only the brick index; the voxels live on the GPU.
         BackendMemory {
-            host_bytes: touched + g.cpu.overhead_bytes,
+            host_bytes: g.cpu.overhead_bytes,
             live_voxel_bytes: live,
             overhead_bytes: g.cpu.overhead_bytes,
             device_bytes: g.gpu_total_bytes() as usize,

@@ -1,6 +1,6 @@
 //! Occlude GPU backend on wgpu: TSDF fusion (depth frames and point clouds) and
 //! marching-cubes meshing as WGSL compute kernels, with the voxels and the meshes kept on
-//! the GPU. The CPU [`occlude_core::TsdfMap`] stays authoritative for brick keys and slots
+//! the GPU. A CPU [`occlude_core::BrickIndex`] (no voxels) stays authoritative for brick keys and slots
 //! (allocation runs on the CPU with the core's band logic); the GPU holds the voxel words
 //! in one storage buffer at the same slot indices. Sector meshes are written by the GPU
 //! into pooled buffers and can be drawn from them directly; a readback API serves export.

@@ -1,4 +1,4 @@
-//! `GpuReconstruction`: the CPU map for keys and slots, the GPU for voxels and meshes.
+//! `GpuReconstruction`: a CPU brick index for keys and slots, the GPU for voxels and meshes.
 //! Split by concern: GPU resources and their upkeep (`resources`), fusion (`fusion`),
 //! meshing (`meshing`), sector and voxel IO for export and residency (`residency`), GPU
 //! timestamps and stage timings (`timing`).
@@ -16,7 +16,7 @@ use crate::pool::{MeshBufferConfig, MeshEntry, MeshPool};
 use crate::{GpuCounters, GpuError};
 use occlude_core::keys::BRICK_VOXELS;
 use occlude_core::stats::StageTimes;
-use occlude_core::{BrickKey, FusionConfig, Integrator, MapConfig, MemoryReport, SectorKey, TsdfMap};
+use occlude_core::{BrickIndex, BrickKey, FusionConfig, Integrator, MapConfig, MemoryReport, SectorKey};
 use resources::{BindGroups, Buffers, Pipelines, Scratch};
 use rustc_hash::FxHashMap;
 use timing::Timestamps;
@@ -30,8 +30,7 @@ const NEIGHBOURS: usize = 27;
 /// buffers this reconstruction holds.
 #[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
 pub struct GpuMemoryReport {
-    /// CPU side (the authoritative map's bookkeeping; its voxel array is unused by the
-    /// GPU path except after [`GpuReconstruction::sync_voxels_to_map`]).
+    /// CPU side: the brick index's bookkeeping (no voxels: they live on the GPU only).
     pub cpu: MemoryReport,
     /// GPU voxel pool (capacity × 2 KiB).
     pub gpu_voxels_bytes: u64,
@@ -83,9 +82,9 @@ struct SectorMesh {
 /// TSDF fusion and meshing on the GPU, mirroring [`occlude_core::Reconstruction`].
 #[derive(Debug)]
 pub struct GpuReconstruction {
-    /// The authoritative map for brick keys, slots and sector dirty bits. Its voxel array
-    /// is not kept current (the voxels live on the GPU); see [`Self::sync_voxels_to_map`].
-    pub map: TsdfMap,
+    /// The authoritative brick index: keys, slots, sector versions and dirty bits. No host
+    /// voxels; [`Self::read_map`] and [`Self::host_map_of`] read them back.
+    pub(crate) map: BrickIndex,
     integrator: Integrator,
     fusion: FusionConfig,
     /// Stage timings: `fusion` (= `fusion.allocate` + `fusion.integrate`, wall time incl.
@@ -132,7 +131,7 @@ impl GpuReconstruction {
     /// Build on an already opened device.
     /// Build on an already opened device.
     pub fn with_context(ctx: GpuContext, map: MapConfig, fusion: FusionConfig) -> Result<Self, GpuError> {
-        let map = TsdfMap::new(map)?;
+        let map = BrickIndex::new(map)?;
         let integrator = Integrator::new(fusion)?;
         let pipes = Pipelines::new(&ctx.device);
         let bufs = Buffers::new(&ctx);
@@ -162,6 +161,10 @@ impl GpuReconstruction {
         })
     }
 
+    /// The brick index (keys, slots, sectors, versions, dirty bits).
+    pub fn index(&self) -> &BrickIndex {
+        &self.map
+    }
     /// The chosen adapter.
     pub fn adapter_info(&self) -> &wgpu::AdapterInfo {
         &self.ctx.info

@@ -92,12 +92,12 @@ fn weight_i(v: u32) -> i32 {
 /// Slot-indexed voxel words of the CPU map and of the GPU pool, brick by brick in key
 /// order (both backends allocate the same keys).
 fn words_by_key(cpu: &Reconstruction, g: &mut GpuReconstruction) -> (Vec<u32>, Vec<u32>) {
-    assert_eq!(cpu.map.brick_keys(), g.map.brick_keys(), "both backends allocate the same bricks");
+    assert_eq!(cpu.map.brick_keys(), g.index().brick_keys(), "both backends allocate the same bricks");
     let gw = g.download_voxels().unwrap();
     let (mut a, mut b) = (Vec::new(), Vec::new());
     for key in cpu.map.brick_keys() {
         a.extend_from_slice(cpu.map.brick(key).unwrap());
-        let s = g.map.slot(key).unwrap() as usize;
+        let s = g.index().slot(key).unwrap() as usize;
         b.extend_from_slice(&gw[s * 512..(s + 1) * 512]);
     }
     (a, b)

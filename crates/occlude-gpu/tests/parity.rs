@@ -66,12 +66,12 @@ fn room_frames(n: usize) -> Vec<occlude_core::DepthFrame> {
 /// Per-voxel comparison of the GPU voxels against the CPU map: (compared, mismatched,
 /// max tsdf diff among matched, max weight diff among matched).
 fn compare_voxels(cpu: &Reconstruction, g: &mut GpuReconstruction) -> (usize, usize, f32, f32) {
-    assert_eq!(cpu.map.brick_keys(), g.map.brick_keys(), "both backends allocate the same bricks");
+    assert_eq!(cpu.map.brick_keys(), g.index().brick_keys(), "both backends allocate the same bricks");
     let words = g.download_voxels().unwrap();
     let (mut n, mut bad, mut dt, mut dw) = (0, 0, 0.0f32, 0.0f32);
     for key in cpu.map.brick_keys() {
         let c = cpu.map.brick(key).unwrap();
-        let s = g.map.slot(key).unwrap() as usize;
+        let s = g.index().slot(key).unwrap() as usize;
         let gv = &words[s * 512..(s + 1) * 512];
         for (a, b) in c.iter().zip(gv) {
             if *a == 0 && *b == 0 {
@@ -238,8 +238,7 @@ fn mesh_matches_cpu_on_identical_voxels_and_end_to_end() {
     }
     let gm = g.mesh().unwrap();
     // Identical voxels: the GPU's own TSDF meshed by the CPU mesher.
-    g.sync_voxels_to_map().unwrap();
-    let oracle = Mesher::mesh_all(&g.map, fusion.min_weight_for_mesh).welded();
+    let oracle = Mesher::mesh_all(&g.read_map().unwrap(), fusion.min_weight_for_mesh).welded();
     assert_mesh_parity("mesh on identical voxels", &oracle, &gm, voxel);
     assert_eq!(oracle.triangle_count(), gm.triangle_count(), "same voxels give the same triangle count");
     assert_eq!(oracle.positions.len(), gm.positions.len(), "welding finds the same vertices");
@@ -299,8 +298,7 @@ fn overflow_is_detected_and_remeshed_before_publishing() {
     }
     // The published meshes equal the CPU mesher on the same voxels: nothing truncated.
     let gm = g.mesh().unwrap();
-    g.sync_voxels_to_map().unwrap();
-    let oracle = Mesher::mesh_all(&g.map, fusion.min_weight_for_mesh).welded();
+    let oracle = Mesher::mesh_all(&g.read_map().unwrap(), fusion.min_weight_for_mesh).welded();
     assert_eq!(gm.triangle_count(), oracle.triangle_count());
     // More frames: sectors past 80 % fill move up a class; still exact.
     for f in &frames[1..] {
@@ -308,8 +306,7 @@ fn overflow_is_detected_and_remeshed_before_publishing() {
         g.update_mesh().unwrap();
     }
     let gm = g.mesh().unwrap();
-    g.sync_voxels_to_map().unwrap();
-    let oracle = Mesher::mesh_all(&g.map, fusion.min_weight_for_mesh).welded();
+    let oracle = Mesher::mesh_all(&g.read_map().unwrap(), fusion.min_weight_for_mesh).welded();
     assert_eq!(gm.triangle_count(), oracle.triangle_count());
     eprintln!("growth: {:?}", g.stats());
     for k in g.sector_keys() {

@@ -21,8 +21,7 @@ impl GpuReconstruction {
     pub fn integrate<'f>(&mut self, frame: impl Into<occlude_core::DepthView<'f>>) -> Result<IntegrateStats, GpuError> {
         let frame = frame.into();
         let t0 = Instant::now();
-        let integrator = &mut self.integrator;
-        let mut stats = self.map.allocate_with(|index| integrator.allocate_depth(index, frame))?;
+        let mut stats = self.integrator.allocate_depth(&mut self.map, frame)?;
         let t1 = Instant::now();
         self.ensure_slots(self.map.slot_capacity())?;
         let cfg = self.fusion;

@@ -8,7 +8,7 @@ use crate::layout::GpuVertex;
 use crate::GpuError;
 use glam::Vec3;
 use occlude_core::keys::BRICK_VOXELS;
-use occlude_core::{BrickKey, Mesh, SectorKey};
+use occlude_core::{BrickKey, Mesh, SectorKey, TsdfMap};
 
 impl GpuReconstruction {
     /// Drawable buffers of a sector: (vertices as [`GpuVertex`], u32 indices, index count).
@@ -136,17 +136,19 @@ impl GpuReconstruction {
         Ok(bytemuck::cast_slice(&bytes).to_vec())
     }
 
-    /// Copy the given bricks' GPU voxels into the CPU map's pool (so CPU consumers can
-    /// read just those bricks; cheaper than [`Self::sync_voxels_to_map`]).
-    pub fn sync_bricks_to_map(&mut self, keys: &[BrickKey]) -> Result<(), GpuError> {
+    /// A host map of just the given bricks (unallocated keys are skipped), read back in one
+    /// batched copy: what a CPU consumer of a few bricks needs (the LoD mesher reads a
+    /// sector and its one-brick ring). Its slots differ from the GPU's; keys, voxels and
+    /// the sectors of these bricks are the same.
+    pub fn host_map_of(&self, keys: &[BrickKey]) -> Result<TsdfMap, GpuError> {
         let keys: Vec<BrickKey> = keys.iter().copied().filter(|&k| self.map.slot(k).is_some()).collect();
         let v = self.read_bricks(&keys)?;
-        for (i, k) in keys.iter().enumerate() {
-            if let Some(slot) = self.map.slot(*k) {
-                self.map.slot_voxels_mut(slot).copy_from_slice(&v[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS]);
-            }
+        let mut host = TsdfMap::new(*self.map.config())?;
+        for (k, words) in keys.iter().zip(v.chunks_exact(BRICK_VOXELS)) {
+            let (slot, _) = host.allocate(*k);
+            host.slot_voxels_mut(slot).copy_from_slice(words);
         }
-        Ok(())
+        Ok(host)
     }
 
     /// Allocate bricks and upload their voxel words (`keys.len() × 512`, key order) into
@@ -163,8 +165,6 @@ impl GpuReconstruction {
         self.ensure_slots(self.map.slot_capacity())?;
         for (i, (&k, &slot)) in keys.iter().zip(&slots).enumerate() {
             let words = &voxels[i * BRICK_VOXELS..(i + 1) * BRICK_VOXELS];
-            // The CPU mirror gets the words too (cheap, and keeps it meaningful).
-            self.map.slot_voxels_mut(slot).copy_from_slice(words);
             self.gpu_keys[slot as usize] = Some(k);
             let q = &self.ctx;
             q.write(&self.bufs.slot_keys, slot as u64 * 16, bytemuck::cast_slice(&[k.0.x, k.0.y, k.0.z, 0]));
@@ -200,15 +200,10 @@ impl GpuReconstruction {
         }
     }
 
-    /// Copy the GPU voxels into the CPU map (for persistence, the CPU mesher, tests).
-    pub fn sync_voxels_to_map(&mut self) -> Result<(), GpuError> {
-        let v = self.download_voxels()?;
-        let live: Vec<u32> = self.map.index().live_slots().map(|(s, _)| s).collect();
-        for s in live {
-            let at = s as usize * BRICK_VOXELS;
-            self.map.slot_voxels_mut(s).copy_from_slice(&v[at..at + BRICK_VOXELS]);
-        }
-        Ok(())
+    /// The whole map read back into a host [`TsdfMap`] (for the CPU mesher, tests, tools):
+    /// see [`Self::host_map_of`].
+    pub fn read_map(&self) -> Result<TsdfMap, GpuError> {
+        self.host_map_of(&self.map.brick_keys())
     }
 
     /// Drop the free buffers in the mesh pools.
