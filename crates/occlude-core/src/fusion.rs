@@ -11,7 +11,7 @@ use crate::types::{DepthSamples, DepthView, PointCloud};
 use crate::voxel;
 use glam::{IVec3, Mat3, Vec3};
 use rayon::prelude::*;
-use rustc_hash::FxHashSet;
+use rustc_hash::{FxHashMap, FxHashSet};
 use std::time::Instant;
 
 /// What one integration call did.
@@ -56,6 +56,7 @@ pub struct Integrator {
     band: FxHashSet<BrickKey>,
     sorted: Vec<BrickKey>,
     pairs: Vec<(BrickKey, u32)>,
+    grouping: Grouping,
 }
 
 /// A depth frame allocated but not fully integrated yet.
@@ -97,6 +98,7 @@ impl Integrator {
             band: FxHashSet::default(),
             sorted: Vec::new(),
             pairs: Vec::new(),
+            grouping: Grouping::default(),
         })
     }
 
@@ -445,7 +447,7 @@ impl Integrator {
         let o = cloud.origin;
         let t0 = Instant::now();
         let valid = cloud_brick_pairs(map.config(), &cfg, cloud, &mut self.pairs)?;
-        self.pairs.sort_unstable();
+        group_by_brick(&mut self.pairs, &mut self.grouping);
         let mut allocated = 0;
         let mut groups: Vec<(u32, usize, usize)> = Vec::new();
         let mut start = 0;
@@ -500,6 +502,55 @@ impl Integrator {
             integrate_ms: t1.elapsed().as_secs_f64() * 1e3,
         })
     }
+}
+
+/// Scratch of [`group_by_brick`].
+#[derive(Debug, Default)]
+struct Grouping {
+    ids: FxHashMap<u64, u32>,
+    /// Distinct bricks in order of first appearance, with their pair counts.
+    bricks: Vec<(BrickKey, u32)>,
+    order: Vec<u32>,
+    next: Vec<u32>,
+    group: Vec<u32>,
+    out: Vec<(BrickKey, u32)>,
+}
+
+/// Reorder (brick, point) pairs listed in ascending point order into ascending brick
+/// order, points ascending within a brick: exactly what sorting them gives, for one hash
+/// lookup per pair and a sort of the distinct bricks only (a counting sort).
+fn group_by_brick(pairs: &mut Vec<(BrickKey, u32)>, g: &mut Grouping) {
+    g.ids.clear();
+    g.bricks.clear();
+    g.group.clear();
+    for &(key, _) in pairs.iter() {
+        let next = g.bricks.len() as u32;
+        let id = *g.ids.entry(key.packed()).or_insert(next);
+        if id == next {
+            g.bricks.push((key, 0));
+        }
+        g.bricks[id as usize].1 += 1;
+        g.group.push(id);
+    }
+    g.order.clear();
+    g.order.extend(0..g.bricks.len() as u32);
+    let bricks = &g.bricks;
+    g.order.sort_unstable_by_key(|&i| bricks[i as usize].0);
+    g.next.clear();
+    g.next.resize(bricks.len(), 0);
+    let mut at = 0;
+    for &i in &g.order {
+        g.next[i as usize] = at;
+        at += bricks[i as usize].1;
+    }
+    g.out.clear();
+    g.out.resize(pairs.len(), (BrickKey(IVec3::ZERO), 0));
+    for (&pair, &id) in pairs.iter().zip(&g.group) {
+        let slot = &mut g.next[id as usize];
+        g.out[*slot as usize] = pair;
+        *slot += 1;
+    }
+    std::mem::swap(pairs, &mut g.out);
 }
 
 /// Disjoint mutable bricks of the pool for strictly ascending `slots`, in that order:
@@ -595,27 +646,30 @@ fn integrate_brick(
     let (hx, hy, hz) = (lin(ax), lin(ay), lin(az));
     let h0 = lin(pc0);
     let constant_weight = matches!(cfg.weighting, Weighting::Constant);
+    let (width, min_depth) = (p.width as i32, cfg.min_depth_m);
+    let max_w = cfg.max_weight;
     let mut changed = false;
-    let (mut zs, mut us, mut vs_) = ([0.0f32; 8], [0.0f32; 8], [0.0f32; 8]);
+    let mut zs = [0.0f32; 8];
     let mut ds = [0.0f32; 8];
+    let mut pix = [0usize; 8];
+    let mut seen = [false; 8];
     for z in 0..8 {
         for y in 0..8 {
             let h = h0 + hz * z as f32 + hy * y as f32;
-            // Project the row of 8 voxels in straight-line code the compiler vectorises.
+            // Project the row of 8 voxels lane by lane in straight-line code (non-short-
+            // circuit tests, casts that need no saturation), so the compiler keeps it in
+            // SIMD registers; only the depth loads stay scalar.
             for i in 0..8 {
                 let c = h + hx * i as f32;
                 zs[i] = c.z;
                 let inv = 1.0 / c.z;
-                us[i] = c.x * inv;
-                vs_[i] = c.y * inv;
+                let (u, v) = (c.x * inv, c.y * inv);
+                seen[i] = (c.z > min_depth) & (u >= -0.5) & (v >= -0.5) & (u < wmax) & (v < hmax);
+                // Only read where `seen`: then u + 0.5 and v + 0.5 lie in [0, size).
+                pix[i] = trunc_small(v + 0.5).wrapping_mul(width).wrapping_add(trunc_small(u + 0.5)) as usize;
             }
             for i in 0..8 {
-                let (u, v) = (us[i], vs_[i]);
-                ds[i] = if zs[i] > cfg.min_depth_m && u >= -0.5 && v >= -0.5 && u < wmax && v < hmax {
-                    depth[(v + 0.5) as usize * p.width + (u + 0.5) as usize]
-                } else {
-                    0.0
-                };
+                ds[i] = if seen[i] { depth[pix[i]] } else { 0.0 };
             }
             let row = &mut vox[8 * y + 64 * z..][..8];
             if carve {
@@ -625,19 +679,55 @@ fn integrate_brick(
             // Branch-free update: every voxel computes its fused value and keeps it only
             // when it saw valid depth within the band (mispredicted branches on the
             // band test used to cost more than the arithmetic).
+            let mut diff = false;
             for i in 0..8 {
                 let (d, old) = (ds[i], row[i]);
                 let sdf = d - zs[i];
                 let w = if constant_weight { 1.0 } else { observation_weight(d, cfg.weighting) };
-                let fused = voxel::fuse(old, (sdf * inv_trunc).min(1.0), w, cfg.max_weight);
-                let keep = d > 0.0 && sdf >= -trunc;
+                let fused = fuse_word(old, (sdf * inv_trunc).min(1.0), w, max_w);
+                let keep = (d > 0.0) & (sdf >= -trunc);
                 let new = if keep { fused } else { old };
-                changed |= new != old;
+                diff |= new != old;
                 row[i] = new;
             }
+            changed |= diff;
         }
     }
     changed
+}
+
+/// `x as i32` for |x| < 2²² (and NaN → 0): truncation by float adds and a bit
+/// reinterpretation, which vectorise on baseline x86-64, where the saturating `as`
+/// cast does not.
+#[inline(always)]
+fn trunc_small(x: f32) -> i32 {
+    const ROUND: f32 = 8_388_608.0; // 2²³: adding it rounds [0, 2²³) to an integer
+    const BIAS: f32 = 12_582_912.0; // 1.5·2²³: an integer plus it has the integer in its low bits
+    let a = x.abs();
+    let r = (a + ROUND) - ROUND;
+    let f = r - if r > a { 1.0 } else { 0.0 };
+    let i = ((f + BIAS).to_bits() as i32).wrapping_sub(BIAS.to_bits() as i32);
+    let i = if x < 0.0 { i.wrapping_neg() } else { i };
+    if x.is_nan() {
+        0
+    } else {
+        i
+    }
+}
+
+/// [`voxel::fuse`] with its rounding done by [`trunc_small`] (its operands are at most
+/// 2¹⁶ in magnitude): the same arithmetic, the same bits (tested), but vectorisable.
+#[inline(always)]
+fn fuse_word(v: u32, obs_tsdf: f32, obs_weight: f32, max_weight: f32) -> u32 {
+    let round = |x: f32| trunc_small(x + 0.5f32.copysign(x));
+    let w0 = (v >> 16) as f32;
+    let t0 = (v as u16 as i16) as f32;
+    let wo = obs_weight * voxel::WEIGHT_SCALE;
+    let w1 = w0 + wo;
+    let t1 = t0 + (obs_tsdf * voxel::TSDF_SCALE - t0) * (wo / w1);
+    let t = round(t1.clamp(-voxel::TSDF_SCALE, voxel::TSDF_SCALE)) as u32 & 0xffff;
+    let w = round(w1.min(max_weight * voxel::WEIGHT_SCALE)) as u32;
+    t | (w << 16)
 }
 
 /// Row update with space carving: free-space voxels lose weight instead of being fused.
@@ -807,17 +897,22 @@ fn integrate_ray_in_brick(
     let w = observation_weight(r, cfg.weighting);
     let inv_trunc = 1.0 / trunc;
     let mut changed = false;
-    traverse_grid(a / vs + 0.5, b / vs + 0.5, |c| {
+    let mut entered = false;
+    traverse_cells(a / vs + 0.5, b / vs + 0.5, |c| {
         let l = c - base;
         if l.min_element() < 0 || l.max_element() >= BRICK_SIDE {
-            return;
+            // Cells run monotonically along each axis, so a ray that has left the brick
+            // never comes back: stop there.
+            return !entered;
         }
+        entered = true;
         let centre = c.as_vec3() * vs;
         let sdf = r - (centre - o).dot(dir);
         let i = crate::keys::brick_local_index(l.x as usize, l.y as usize, l.z as usize);
         let new = voxel::fuse(vox[i], (sdf * inv_trunc).clamp(-1.0, 1.0), w, cfg.max_weight);
         changed |= new != vox[i];
         vox[i] = new;
+        true
     });
     changed
 }
@@ -825,8 +920,23 @@ fn integrate_ray_in_brick(
 /// Visit every unit cell of the integer grid that the segment `a → b` (grid units)
 /// crosses, in order (Amanatides–Woo).
 pub fn traverse_grid(a: Vec3, b: Vec3, mut f: impl FnMut(IVec3)) {
-    let mut cell = a.floor().as_ivec3();
-    let end = b.floor().as_ivec3();
+    walk_cells(a.floor().as_ivec3(), b.floor().as_ivec3(), a, b, |c| {
+        f(c);
+        true
+    });
+}
+
+/// [`traverse_grid`] for finite points inside the map extent (floor without libm calls,
+/// exact there), stopping early where `f` returns false.
+fn traverse_cells(a: Vec3, b: Vec3, f: impl FnMut(IVec3) -> bool) {
+    let floor = |p: Vec3| IVec3::new(fast_floor(p.x), fast_floor(p.y), fast_floor(p.z));
+    walk_cells(floor(a), floor(b), a, b, f);
+}
+
+/// The traversal from cell `start` (holding `a`) to cell `end` (holding `b`).
+#[inline(always)]
+fn walk_cells(start: IVec3, end: IVec3, a: Vec3, b: Vec3, mut f: impl FnMut(IVec3) -> bool) {
+    let mut cell = start;
     let d = b - a;
     let step = IVec3::new(d.x.signum() as i32, d.y.signum() as i32, d.z.signum() as i32);
     let next_boundary = |a: f32, c: i32, s: i32| if s > 0 { (c + 1) as f32 - a } else { a - c as f32 };
@@ -839,8 +949,7 @@ pub fn traverse_grid(a: Vec3, b: Vec3, mut f: impl FnMut(IVec3)) {
     );
     let max_steps = (end - cell).abs().element_sum() + 1;
     for _ in 0..=max_steps {
-        f(cell);
-        if cell == end {
+        if !f(cell) || cell == end {
             break;
         }
         if t_max.x < t_max.y && t_max.x < t_max.z {
@@ -905,12 +1014,13 @@ pub fn cloud_brick_pairs(
         // Brick grid coordinates: voxel centres at integers, bricks of 8 voxels.
         let to_grid = |x: Vec3| (x / vs + 0.5) / BRICK_SIDE as f32;
         let mut last = None;
-        traverse_grid(to_grid(a), to_grid(b), |c| {
+        traverse_cells(to_grid(a), to_grid(b), |c| {
             let key = BrickKey(c);
             if last != Some(key) {
                 pairs.push((key, i as u32));
                 last = Some(key);
             }
+            true
         });
     }
     if valid == 0 {
@@ -937,6 +1047,57 @@ mod tests {
     use super::*;
     use crate::config::DynamicConfig;
     use crate::types::{DepthData, DepthFrame};
+
+    #[test]
+    fn vectorisable_rounding_gives_the_casts_bits() {
+        // trunc_small == `as i32` on |x| < 2²² (checked exhaustively once over every such
+        // f32; here a stride over them and the neighbourhood of every half-integer).
+        let check = |x: f32| assert_eq!(trunc_small(x), x as i32, "{x} ({:#x})", x.to_bits());
+        for bits in (0..0x4A80_0000u32).step_by(997) {
+            check(f32::from_bits(bits));
+            check(-f32::from_bits(bits));
+        }
+        for k in -70_000..70_000 {
+            let h = k as f32 + 0.5;
+            for b in [h.to_bits() - 1, h.to_bits(), h.to_bits() + 1] {
+                check(f32::from_bits(b));
+            }
+        }
+        assert_eq!(trunc_small(f32::NAN), 0);
+        // fuse_word == voxel::fuse over the word and observation ranges the kernel sees.
+        for t0 in (i16::MIN..=i16::MAX).step_by(7) {
+            for w0 in [0u32, 1, 255, 256, 3000, 16_383, 16_384, 65_535] {
+                let v = (t0 as u16 as u32) | (w0 << 16);
+                for obs in [-1.0f32, -0.37, -1e-4, 0.0, 0.001, 0.5, 0.99997, 1.0] {
+                    for (ow, max_w) in [(1.0f32, 64.0f32), (0.05, 255.0), (4.0, 1.0), (0.3, 64.0), (1.0, 255.99)] {
+                        assert_eq!(fuse_word(v, obs, ow, max_w), voxel::fuse(v, obs, ow, max_w), "{v:#x} {obs} {ow}");
+                    }
+                }
+            }
+        }
+    }
+
+    #[test]
+    fn grouping_by_brick_equals_sorting() {
+        let mut state = 7u64;
+        let mut pairs = Vec::new();
+        for point in 0..3000u32 {
+            state = state.wrapping_mul(6_364_136_223_846_793_005).wrapping_add(1_442_695_040_888_963_407);
+            let c =
+                IVec3::new((state >> 33) as i32 % 9 - 4, (state >> 45) as i32 % 5 - 2, (state >> 55) as i32 % 3 - 1);
+            for k in 0..1 + (state >> 20) as i32 % 3 {
+                pairs.push((BrickKey(c + IVec3::new(k, 0, 0)), point));
+            }
+        }
+        let mut sorted = pairs.clone();
+        sorted.sort_unstable();
+        let mut g = Grouping::default();
+        group_by_brick(&mut pairs, &mut g);
+        assert_eq!(pairs, sorted);
+        let mut twice = sorted.clone();
+        group_by_brick(&mut twice, &mut g);
+        assert_eq!(twice, sorted, "scratch reused");
+    }
 
     #[test]
     fn traversal_is_connected_and_ends() {

@@ -163,8 +163,18 @@ fn value(w: u32) -> f32 {
 #[derive(Debug)]
 struct Scratch {
     block: Vec<u32>,
-    flags: Vec<u8>,
+    /// Per row (y, z) of a brick's 9³ cube corners (index `y + 9 z`): bit x set where
+    /// the voxel is valid, and where it is valid and inside.
+    valid: [u16; 81],
+    inside: [u16; 81],
+    /// Vertex ids of the current brick's private edges (see [`private_edge`]), current
+    /// where `stamps` holds `stamp`: no clearing per brick, no hashing.
+    private_ids: Vec<u32>,
+    stamps: Vec<u32>,
+    stamp: u32,
+    /// Vertex ids of edges another brick of the sector may also find, by edge key.
     verts: FxHashMap<u32, u32>,
+    slots: SlotCache,
     bricks: Vec<BrickKey>,
 }
 
@@ -172,10 +182,74 @@ impl Default for Scratch {
     fn default() -> Self {
         Scratch {
             block: vec![NONE; G * G * G],
-            flags: vec![0; 9 * 9 * 9],
+            valid: [0; 81],
+            inside: [0; 81],
+            private_ids: vec![0; PRIVATE_EDGES],
+            stamps: vec![0; PRIVATE_EDGES],
+            stamp: 0,
             verts: FxHashMap::default(),
+            slots: SlotCache::default(),
             bricks: Vec::new(),
         }
+    }
+}
+
+impl Scratch {
+    /// Start a brick: forget its predecessor's private edges.
+    fn next_brick(&mut self) {
+        self.stamp = self.stamp.wrapping_add(1);
+        if self.stamp == 0 {
+            self.stamps.fill(0);
+            self.stamp = 1;
+        }
+    }
+}
+
+/// Edge slots of one brick's cubes: owners 0..=8 per axis, three axes.
+const PRIVATE_EDGES: usize = 9 * 9 * 9 * 3;
+
+/// Whether the edge of `owner` (brick-local, 0..=8) along `axis` belongs to this brick
+/// alone: another brick's cubes hold it only where a coordinate across the edge is 0 or
+/// 8 (a brick face), so interior edges need no sector-wide lookup.
+#[inline]
+fn private_edge(owner: IVec3, axis: usize) -> bool {
+    let inner = |c: i32| (1..=7).contains(&c);
+    inner(owner[(axis + 1) % 3]) && inner(owner[(axis + 2) % 3])
+}
+
+/// Slots of the bricks of one sector and a one-brick margin around it, each looked up
+/// in the map's hash once per call instead of once per brick that reads it.
+#[derive(Debug, Default)]
+struct SlotCache {
+    origin: IVec3,
+    side: i32,
+    slots: Vec<u32>,
+}
+
+const UNKNOWN: u32 = u32::MAX;
+const ABSENT: u32 = u32::MAX - 1;
+
+impl SlotCache {
+    fn reset(&mut self, key: SectorKey, sector_bricks: i32) {
+        self.origin = key.origin_brick(sector_bricks).0 - 1;
+        self.side = sector_bricks + 2;
+        self.slots.clear();
+        self.slots.resize((self.side * self.side * self.side) as usize, UNKNOWN);
+    }
+    /// Voxels of a brick, if allocated (keys beyond the margin go to the map directly).
+    #[inline]
+    fn brick<'m>(&mut self, map: &'m TsdfMap, key: BrickKey) -> Option<&'m [u32]> {
+        let l = key.0 - self.origin;
+        if l.min_element() < 0 || l.max_element() >= self.side {
+            return map.brick(key);
+        }
+        let i = (l.x + self.side * (l.y + self.side * l.z)) as usize;
+        let mut s = self.slots[i];
+        if s == UNKNOWN {
+            s = map.slot(key).unwrap_or(ABSENT);
+            self.slots[i] = s;
+        }
+        (s != ABSENT).then(|| map.slot_voxels(s))
     }
 }
 
@@ -412,30 +486,32 @@ fn mesh_bricks(
     let table = tri_table();
     let side = (n * BRICK_SIDE + 1) as u32;
     let min_raw = min_raw_weight(min_w);
+    s.slots.reset(key, n);
     for &bk in bricks {
-        if (preskip && !may_have_triangles(map, bk, min_raw)) || !gather(map, bk, min_raw, &mut s.block, &mut s.flags) {
+        if preskip && !may_have_triangles(map, &mut s.slots, bk, min_raw) {
             continue;
         }
-        let b = &s.block;
-        let f = &s.flags;
+        if !gather(map, &mut s.slots, bk, min_raw, &mut s.block, &mut s.valid, &mut s.inside) {
+            continue;
+        }
+        s.next_brick();
+        let Scratch { block: b, valid, inside, private_ids, stamps, stamp, verts, .. } = &mut *s;
         let origin = bk.origin_voxel().0;
-        // Corner offsets into the 9³ flag grid, in corner order.
-        const FO: [usize; 8] = [0, 1, 9, 10, 81, 82, 90, 91];
-        for z in 0..8 {
-            for y in 0..8 {
-                for x in 0..8 {
-                    let base = x as usize + 9 * (y as usize + 9 * z as usize);
-                    // flags: bit 0 = inside (tsdf < 0), bit 1 = valid.
-                    let mut all = FLAG_VALID;
-                    let mut case = 0usize;
-                    for (c, &o) in FO.iter().enumerate() {
-                        let fl = f[base + o];
-                        all &= fl;
-                        case |= ((fl & FLAG_INSIDE) as usize) << c;
-                    }
-                    if all == 0 || case == 0 || case == 255 {
-                        continue;
-                    }
+        for z in 0..8i32 {
+            for y in 0..8i32 {
+                // Classify the row's 8 cubes at once from the corner rows' bit masks: a
+                // cube counts when its 8 corners are valid and not all of one sign.
+                let r = |dy: i32, dz: i32| (y + dy + 9 * (z + dz)) as usize;
+                let (i00, i10, i01, i11) = (inside[r(0, 0)], inside[r(1, 0)], inside[r(0, 1)], inside[r(1, 1)]);
+                let v = valid[r(0, 0)] & valid[r(1, 0)] & valid[r(0, 1)] & valid[r(1, 1)];
+                let any = i00 | i10 | i01 | i11;
+                let all = i00 & i10 & i01 & i11;
+                let mut active = v & (v >> 1) & (any | (any >> 1)) & !(all & (all >> 1)) & 0xff;
+                while active != 0 {
+                    let x = active.trailing_zeros() as i32;
+                    active &= active - 1;
+                    let pair = |m: u16| ((m >> x) & 3) as usize;
+                    let case = pair(i00) | pair(i10) << 2 | pair(i01) << 4 | pair(i11) << 6;
                     let mut vals = [0.0f32; 8];
                     for (c, val) in vals.iter_mut().enumerate() {
                         let o = corner_offset(c as u8);
@@ -453,7 +529,16 @@ fn mesh_bricks(
                         let axis = edge_axis(e);
                         let vkey = ((l.z * side + l.y) * side + l.x) * 3 + axis as u32;
                         let next_id = mesh.positions.len() as u32;
-                        let id = *s.verts.entry(vkey).or_insert(next_id);
+                        let id = if private_edge(owner, axis) {
+                            let pi = (owner.x + 9 * (owner.y + 9 * owner.z)) as usize * 3 + axis;
+                            if stamps[pi] != *stamp {
+                                stamps[pi] = *stamp;
+                                private_ids[pi] = next_id;
+                            }
+                            private_ids[pi]
+                        } else {
+                            *verts.entry(vkey).or_insert(next_id)
+                        };
                         if id == next_id {
                             if let Some(v) = vkeys.as_deref_mut() {
                                 // Only a vertex owned by a voxel on the brick's faces
@@ -536,8 +621,8 @@ fn signs(vox: &[u32], min_raw: u32, hi: [usize; 3]) -> u8 {
 /// its minimum corner in it), or (b) those 9³ voxels hold valid voxels of one sign only
 /// (the condition under which [`gather`] returns false), found here without filling the
 /// 11³ block or looking up the −x/−y/−z neighbours.
-fn may_have_triangles(map: &TsdfMap, key: BrickKey, min_raw: u32) -> bool {
-    let Some(own) = map.brick(key) else { return false };
+fn may_have_triangles(map: &TsdfMap, slots: &mut SlotCache, key: BrickKey, min_raw: u32) -> bool {
+    let Some(own) = slots.brick(map, key) else { return false };
     let mut seen = signs(own, min_raw, [7, 7, 7]);
     if seen == 0 {
         return false;
@@ -547,7 +632,7 @@ fn may_have_triangles(map: &TsdfMap, key: BrickKey, min_raw: u32) -> bool {
             return true;
         }
         let off = IVec3::new(d & 1, (d >> 1) & 1, (d >> 2) & 1);
-        if let Some(vox) = map.brick(BrickKey(key.0 + off)) {
+        if let Some(vox) = slots.brick(map, BrickKey(key.0 + off)) {
             let hi = |a: i32| if a == 1 { 0 } else { 7 };
             seen |= signs(vox, min_raw, [hi(off.x), hi(off.y), hi(off.z)]);
         }
@@ -557,10 +642,18 @@ fn may_have_triangles(map: &TsdfMap, key: BrickKey, min_raw: u32) -> bool {
 
 /// Fill the 11³ block around a brick (voxels −1..=9) with packed words, [`NONE`] where a
 /// voxel is unallocated or under the weight threshold (converted to TSDF values only
-/// where a vertex needs them), and the 9³ corner flags (inside, valid)
-/// for the cubes. Returns false when the brick plus its +1 apron has no sign change, so
+/// where a vertex needs them), and the bit masks of the 9³ cube corners (valid, inside)
+/// per row. Returns false when the brick plus its +1 apron has no sign change, so
 /// it cannot produce triangles.
-fn gather(map: &TsdfMap, key: BrickKey, min_raw: u32, block: &mut [u32], flags: &mut [u8]) -> bool {
+fn gather(
+    map: &TsdfMap,
+    slots: &mut SlotCache,
+    key: BrickKey,
+    min_raw: u32,
+    block: &mut [u32],
+    valid: &mut [u16; 81],
+    inside: &mut [u16; 81],
+) -> bool {
     block.fill(NONE);
     let range = |d: i32| -> (i32, i32) {
         match d {
@@ -573,7 +666,7 @@ fn gather(map: &TsdfMap, key: BrickKey, min_raw: u32, block: &mut [u32], flags: 
         for by in -1..=1i32 {
             for bx in -1..=1i32 {
                 let nk = BrickKey(key.0 + IVec3::new(bx, by, bz));
-                let Some(vox) = map.brick(nk) else { continue };
+                let Some(vox) = slots.brick(map, nk) else { continue };
                 // Local voxel coords of the neighbour that fall in −1..=9.
                 let (x0, x1) = range(bx);
                 let (y0, y1) = range(by);
@@ -591,25 +684,24 @@ fn gather(map: &TsdfMap, key: BrickKey, min_raw: u32, block: &mut [u32], flags: 
         }
     }
     // Integer tests on the words: inside is the i16 TSDF's sign bit.
-    let (mut neg, mut nonneg) = (0u8, 0u8);
+    let (mut neg, mut nonneg) = (0u16, 0u16);
     for z in 0..9 {
         for y in 0..9 {
-            let row = &block[gi(0, y, z)..gi(0, y, z) + 9];
-            let out = &mut flags[9 * (y as usize + 9 * z as usize)..][..9];
-            for (fl, &w) in out.iter_mut().zip(row) {
-                let valid = (w != NONE) as u8;
-                let inside = ((w >> 15) & 1) as u8;
-                neg |= valid & inside;
-                nonneg |= valid & (inside ^ 1);
-                *fl = valid * (FLAG_VALID | inside);
+            let (mut vm, mut im) = (0u16, 0u16);
+            for (x, &w) in block[gi(0, y, z)..][..9].iter().enumerate() {
+                let v = (w != NONE) as u16;
+                vm |= v << x;
+                im |= (v & ((w >> 15) & 1) as u16) << x;
             }
+            let r = (y + 9 * z) as usize;
+            valid[r] = vm;
+            inside[r] = im;
+            neg |= im;
+            nonneg |= vm & !im;
         }
     }
-    neg & nonneg != 0
+    neg != 0 && nonneg != 0
 }
-
-const FLAG_INSIDE: u8 = 1;
-const FLAG_VALID: u8 = 2;
 
 /// Convenience: the full mesh of a map, welded across sector borders.
 pub fn extract_mesh(map: &TsdfMap, min_weight_for_mesh: f32) -> Mesh {
@@ -747,12 +839,14 @@ mod tests {
         let mut s = Scratch::default();
         let mut skipped = 0;
         for bk in map.brick_keys() {
-            if !may_have_triangles(map, bk, min_raw) {
+            s.slots.reset(map.sector_of(bk), map.config().sector_bricks);
+            if !may_have_triangles(map, &mut s.slots, bk, min_raw) {
                 skipped += 1;
                 // Either the brick has no valid voxel, or its 9³ cube corners lack a sign.
                 let own_valid = map.brick(bk).is_some_and(|v| signs(v, min_raw, [7, 7, 7]) != 0);
                 if own_valid {
-                    assert!(!gather(map, bk, min_raw, &mut s.block, &mut s.flags), "{bk:?} skipped, has a sign change");
+                    let has_change = gather(map, &mut s.slots, bk, min_raw, &mut s.block, &mut s.valid, &mut s.inside);
+                    assert!(!has_change, "{bk:?} skipped, has a sign change");
                 }
                 let mut alone = Mesh::default();
                 mesh_bricks(map, map.sector_of(bk), &[bk], min_w, &mut s, &mut alone, None, false);
