@@ -2,8 +2,8 @@
 //! TSDF and addressed by the same brick slots, so a reconstruction without colour holds
 //! none of it and fuses exactly as before.
 //!
-//! A colour frame is fused after its depth frame, by a separate pass over the bricks the
-//! depth frame visited ([`crate::Integrator::visited_keys`]): each voxel near the fused
+//! A colour frame is fused after its depth frame, by a separate pass over the
+//! allocated bricks near the frame's measured surface: each voxel near the fused
 //! surface projects into the depth image like the TSDF kernel does (nearest pixel), and
 //! where that pixel's measurement puts the voxel inside the truncation band, the colour
 //! seen there joins the voxel's running average with the TSDF's observation weight and
@@ -25,7 +25,7 @@ use std::time::Instant;
 /// Only voxels whose fused TSDF puts them within this many voxels of the surface take
 /// colour: a vertex's trilinear lookup reads the 8 voxels of its cell, all within √3
 /// voxels of it, and skipping the rest of the band keeps the pass cheap.
-pub const COLOUR_BAND_VOXELS: f32 = 2.0;
+pub const COLOUR_BAND_VOXELS: f32 = 1.5;
 
 /// Colour of a mesh vertex no colour observation reaches (mid grey).
 pub const UNSEEN_COLOUR: [u8; 3] = [128, 128, 128];
@@ -134,8 +134,10 @@ pub struct ColourLayer {
     /// Brick each slot's colours belong to. A map slot freed and reused by another brick
     /// no longer matches, so its stale colours are cleared before use and never read.
     owner: Vec<Option<BrickKey>>,
-    /// Scratch: the frame's depth in metres, the bricks near its surface.
+    /// Scratch: the frame's depth in metres, the bricks near its surface (per row chunk,
+    /// then all).
     depth_m: Vec<f32>,
+    row_keys: Vec<Vec<BrickKey>>,
     keys: Vec<BrickKey>,
 }
 
@@ -202,35 +204,48 @@ impl ColourLayer {
         }
         let geometry = *map.config();
         let vs = geometry.voxel_size_m;
-        // Bricks holding voxels within the colour band of a measured surface point, from
-        // every 2nd pixel (points ≤ 2 voxels apart at the ranges the allocation stride
-        // covers; the ±band box bridges the gaps).
+        // Bricks holding voxels within the colour band of a measured surface point, from the
+        // pixels the TSDF's allocation samples (every `allocation_stride_px`-th; the ±band
+        // box bridges the gaps between their surface points at the ranges that stride is
+        // meant for). Rows in parallel, each chunk into its own reused list.
         let (w, h) = (depth_k.width as usize, depth_k.height as usize);
-        self.keys.clear();
-        let mut recent = [u64::MAX; 64];
-        for v in (0..h).step_by(2) {
-            for u in (0..w).step_by(2) {
-                let d = self.depth_m[v * w + u];
-                if d <= 0.0 {
-                    continue;
-                }
-                let g = world_from_camera.transform_point(depth_k.unproject(u as f32, v as f32) * d) / vs;
-                let lo_b = (g - COLOUR_BAND_VOXELS).ceil().as_ivec3().div_euclid(IVec3::splat(BRICK_SIDE));
-                let hi_b = (g + COLOUR_BAND_VOXELS).floor().as_ivec3().div_euclid(IVec3::splat(BRICK_SIDE));
-                for z in lo_b.z..=hi_b.z {
-                    for y in lo_b.y..=hi_b.y {
-                        for x in lo_b.x..=hi_b.x {
-                            let key = BrickKey(IVec3::new(x, y, z));
-                            let packed = key.packed();
-                            let slot = &mut recent[(packed.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 58) as usize];
-                            if *slot != packed {
-                                *slot = packed;
-                                self.keys.push(key);
+        let stride = cfg.allocation_stride_px.max(1) as usize;
+        let rows: Vec<usize> = (0..h).step_by(stride).collect();
+        let chunks = (rayon::current_num_threads() * 4).max(1);
+        let per = rows.len().div_ceil(chunks).max(1);
+        self.row_keys.resize_with(chunks, Vec::new);
+        let depth_m = &self.depth_m;
+        self.row_keys.par_iter_mut().enumerate().for_each(|(ci, out)| {
+            out.clear();
+            let mut recent = [u64::MAX; 64];
+            for &v in rows.iter().skip(ci * per).take(per) {
+                for u in (0..w).step_by(stride) {
+                    let d = depth_m[v * w + u];
+                    if d <= 0.0 {
+                        continue;
+                    }
+                    let g = world_from_camera.transform_point(depth_k.unproject(u as f32, v as f32) * d) / vs;
+                    let lo_b: IVec3 = (g - COLOUR_BAND_VOXELS).ceil().as_ivec3() >> 3i32;
+                    let hi_b: IVec3 = (g + COLOUR_BAND_VOXELS).floor().as_ivec3() >> 3i32;
+                    for z in lo_b.z..=hi_b.z {
+                        for y in lo_b.y..=hi_b.y {
+                            for x in lo_b.x..=hi_b.x {
+                                let key = BrickKey(IVec3::new(x, y, z));
+                                let packed = key.packed();
+                                let slot = &mut recent[(packed.wrapping_mul(0x9e37_79b9_7f4a_7c15) >> 58) as usize];
+                                if *slot != packed {
+                                    *slot = packed;
+                                    out.push(key);
+                                }
                             }
                         }
                     }
                 }
             }
+        });
+        self.keys.clear();
+        for keys in &self.row_keys {
+            self.keys.extend_from_slice(keys);
         }
         let cap = map.slot_capacity();
         self.rgb.resize(cap * BRICK_VOXELS, [0; 3]);
@@ -239,7 +254,6 @@ impl ColourLayer {
         let mut slots: Vec<(u32, BrickKey)> = self.keys.iter().filter_map(|&k| map.slot(k).map(|s| (s, k))).collect();
         slots.sort_unstable_by_key(|&(s, _)| s);
         slots.dedup_by_key(|&mut (s, _)| s);
-        let depth_m = &self.depth_m;
         let cam = world_from_camera.inverse();
         let dc = DepthCam { rot: cam.rotation, trans: cam.translation, k: *depth_k };
         let trunc = cfg.truncation_m(&geometry);
@@ -250,6 +264,7 @@ impl ColourLayer {
         let weight = split_slots(&mut self.weight, &slot_ids);
         // A fresh brick or a reused slot starts from "never coloured".
         let fresh: Vec<bool> = slots.iter().map(|&(s, key)| self.owner[s as usize].replace(key) != Some(key)).collect();
+        let depth_m = &self.depth_m;
         let counts: Vec<usize> = rgb
             .into_par_iter()
             .zip(weight)
@@ -364,24 +379,29 @@ fn colour_brick(
 ) -> usize {
     let vs = geometry.voxel_size_m;
     let origin = key.origin_voxel().0.as_vec3() * vs;
+    // Camera-space position of voxel (x, y, z) = pc0 + x·ax + y·ay + z·az.
+    let pc0 = dc.rot * origin + dc.trans;
+    let (ax, ay, az) = (dc.rot.x_axis * vs, dc.rot.y_axis * vs, dc.rot.z_axis * vs);
     let k = &dc.k;
     let w = k.width as usize;
     let (wmax, hmax) = (k.width as f32 - 0.5, k.height as f32 - 0.5);
     let max_w = (cfg.max_weight * voxel::WEIGHT_SCALE).min(65535.0);
     let mut count = 0;
     for (i, &word) in tsdf.iter().enumerate() {
-        // Near the fused surface only (a zero word was never observed).
+        // Near the fused surface only (a zero word was never observed). Per voxel rather
+        // than per row: on 7-Scenes most rows hold one or two such voxels, and projecting
+        // whole rows measured slower.
         if word == 0 || ((word as u16 as i16) as i32).abs() > near {
             continue;
         }
-        let (x, y, z) = (i % 8, (i / 8) % 8, i / 64);
-        let p = origin + Vec3::new(x as f32, y as f32, z as f32) * vs;
-        let q = dc.rot * p + dc.trans;
+        let (x, y, z) = ((i & 7) as f32, ((i >> 3) & 7) as f32, (i >> 6) as f32);
+        let q = pc0 + ax * x + ay * y + az * z;
         if q.z <= cfg.min_depth_m {
             continue;
         }
-        let u = k.fx * q.x / q.z + k.cx;
-        let v = k.fy * q.y / q.z + k.cy;
+        let inv = 1.0 / q.z;
+        let u = k.fx * q.x * inv + k.cx;
+        let v = k.fy * q.y * inv + k.cy;
         if !(u >= -0.5 && v >= -0.5 && u < wmax && v < hmax) {
             continue;
         }
