@@ -13,9 +13,10 @@ use occlude_gpu::Backend;
 use occlude_sim::datasets::{replica_poses, write_depth_png, write_replica_cam_params, Dataset, DatasetFormat};
 use occlude_sim::eval::{evaluate, Coverage, MeshScene, SurfaceMetrics};
 use occlude_sim::mesh_io::TriMesh;
+use occlude_sim::scenario;
 use occlude_sim::scene::ShapeScene;
-use occlude_sim::sensor::{DepthCamera, NoiseModel, RaySensor, StereoRig};
-use occlude_sim::trajectory::{orbit, walk};
+use occlude_sim::sensor::{DepthCamera, NoiseModel, RaySensor};
+use occlude_sim::trajectory::orbit;
 use serde::Serialize;
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
@@ -450,22 +451,17 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             let secs = if q { 1.0 } else { 4.0 };
             r.description = format!("synthetic room, stereo rig 2×640×480 at 30 Hz, Kinect noise, {secs} s walk, 2 cm, mesh after every stereo pair");
             let scene = ShapeScene::room();
-            let cam = DepthCamera { noise: NoiseModel::Kinect { dropout: 0.01 }, ..DepthCamera::kinect() };
-            let rig = StereoRig::new(cam);
-            let wp = [
-                Vec3::new(-1.9, 0.0, -1.2),
-                Vec3::new(1.9, 0.0, -1.4),
-                Vec3::new(2.0, 0.0, 1.4),
-                Vec3::new(-1.9, 0.0, 1.6),
-            ];
+            let walk = scenario::RigWalk::new(
+                std::sync::Arc::new(scene.clone()),
+                scenario::kinect(1, true),
+                scenario::room_centre_walk(secs),
+            );
             let mut recon = open_backend(be, MapConfig::with_voxel_size(0.02), fusion_cfg(4.0))?;
             let mut coverage = Coverage::new(&scene, 100_000, 7);
-            for (i, tp) in walk(&wp, 2.4, 30.0, 1.6, 0.0, secs).iter().enumerate() {
-                let head = Pose::look_at(tp.pose.translation, Vec3::new(0.0, 0.3, 0.0), Vec3::Y);
-                for (e, pose) in rig.eye_poses(&head).into_iter().enumerate() {
-                    let (f, clean) = cam.capture(&scene, pose, tp.t_s, e as u32, (2 * i + e) as u64);
-                    recon.integrate(&f)?;
-                    coverage.observe(&cam.intrinsics, &pose, &clean, 4.0, 0.01);
+            for step in walk.steps() {
+                for shot in step.shots {
+                    recon.integrate(&shot.frame)?;
+                    coverage.observe(&walk.camera.intrinsics, &shot.pose, &shot.clean, 4.0, 0.01);
                 }
                 recon.update_mesh()?;
             }

@@ -7,9 +7,8 @@ use clap::{Args, ValueEnum};
 use glam::Vec3;
 use occlude_core::{export, FusionConfig, MapConfig};
 use occlude_sim::eval::{evaluate, Coverage};
-use occlude_sim::scene::ShapeScene;
-use occlude_sim::sensor::{DepthCamera, NoiseModel, StereoRig};
-use occlude_sim::trajectory::walk;
+use occlude_sim::scenario;
+use occlude_sim::scene::{Scene, ShapeScene};
 use std::path::PathBuf;
 
 #[derive(Copy, Clone, Debug, PartialEq, Eq, ValueEnum)]
@@ -95,33 +94,8 @@ pub fn run(a: DemoArgs) -> Result<()> {
         return write(serde_json::to_string_pretty(&r)?);
     }
     let scene = ShapeScene::room();
-    let mut camera = DepthCamera::kinect();
-    camera.intrinsics = camera.intrinsics.downscaled(a.downscale.max(1));
-    camera.noise = match a.noise {
-        Noise::None => NoiseModel::None,
-        Noise::Kinect => NoiseModel::Kinect { dropout: 0.01 },
-    };
-    let rig = StereoRig::new(camera);
-    // A loop around the room at eye height, looking towards its middle with a gentle
-    // sway, so a few seconds cover walls, furniture and floor.
-    let waypoints = [
-        Vec3::new(-1.9, 0.0, -1.2),
-        Vec3::new(1.9, 0.0, -1.4),
-        Vec3::new(2.0, 0.0, 1.4),
-        Vec3::new(-1.9, 0.0, 1.6),
-        Vec3::new(-1.9, 0.0, -1.2),
-    ];
-    let centre = Vec3::new(0.0, 0.3, 0.0);
-    let path: Vec<_> = walk(&waypoints, 2.4, 30.0, 1.6, 0.0, a.seconds)
-        .into_iter()
-        .map(|mut tp| {
-            let sway =
-                Vec3::new((tp.t_s as f32 * 1.3).sin(), 0.3 * (tp.t_s as f32 * 0.9).sin(), (tp.t_s as f32 * 1.1).cos())
-                    * 1.8;
-            tp.pose = occlude_core::Pose::look_at(tp.pose.translation, centre + sway, Vec3::Y);
-            tp
-        })
-        .collect();
+    let walk = scenario::room_scan(a.seconds, a.downscale, a.noise == Noise::Kinect);
+    let camera = walk.camera;
     let fusion = FusionConfig { max_depth_m: 4.0, ..Default::default() };
     let mut recon = open_backend(a.backend, MapConfig::with_voxel_size(a.voxel_size), fusion)?;
     let mut coverage = Coverage::new(&scene, 200_000, 7);
@@ -132,12 +106,11 @@ pub fn run(a: DemoArgs) -> Result<()> {
         a.seconds,
         a.voxel_size * 1e3
     );
-    let pb = progress(path.len() as u64, "scanning");
-    for (i, tp) in path.iter().enumerate() {
-        for (eye, pose) in rig.eye_poses(&tp.pose).into_iter().enumerate() {
-            let (frame, clean) = camera.capture(&scene, pose, tp.t_s, eye as u32, (i * 2 + eye) as u64);
-            recon.integrate(&frame)?;
-            coverage.observe(&camera.intrinsics, &pose, &clean, fusion.max_depth_m, 0.01);
+    let pb = progress(walk.path.len() as u64, "scanning");
+    for step in walk.steps() {
+        for shot in step.shots {
+            recon.integrate(&shot.frame)?;
+            coverage.observe(&camera.intrinsics, &shot.pose, &shot.clean, fusion.max_depth_m, 0.01);
         }
         recon.update_mesh()?;
         pb.inc(1);
@@ -156,7 +129,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
     let truth = crate::preview::render_scene(&scene, &|p| scene.sdf(p), &view_k, &view);
     let ours = crate::preview::render_mesh(&mesh, &view_k, &view);
     // Holograms behind and in front of the real furniture, occluded by the mesh.
-    let composites = occlude_render::write_demo_composites(&mesh, &scene, &a.out)?;
+    let composites = write_ar_composites(&mesh, &scene, &a.out)?;
     println!("  AR composites: {} images in {} (ar_view*_optical.png, …)", composites.len(), a.out.display());
     let png = a.out.join("preview.png");
     crate::preview::save_png(&crate::preview::side_by_side(&truth, &ours), &png)?;
@@ -167,4 +140,16 @@ pub fn run(a: DemoArgs) -> Result<()> {
         report.write_json(r)?;
     }
     Ok(())
+}
+
+/// AR composites of `mesh` with the room's holograms for the left eye at each AR head
+/// pose, 640×480, over a synthetic camera image of `scene` (the truth).
+fn write_ar_composites(mesh: &occlude_core::Mesh, scene: &ShapeScene, out: &std::path::Path) -> Result<Vec<PathBuf>> {
+    let k = scenario::kinect(1, false).intrinsics;
+    let left_eyes: Vec<occlude_render::Camera> =
+        scenario::room_ar_eyes().into_iter().step_by(2).map(|p| occlude_render::Camera::new(k, p)).collect();
+    let colour = |c: &occlude_render::Camera| {
+        occlude_render::image::synthetic_colour(|o, d, t| scene.raycast(o, d, t), |p| scene.sdf(p), c, 20.0).0
+    };
+    Ok(occlude_render::write_composites(mesh, &occlude_render::room_holograms(), &left_eyes, colour, out)?)
 }

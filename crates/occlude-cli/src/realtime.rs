@@ -5,17 +5,16 @@
 
 use crate::report::progress;
 use anyhow::{Context, Result};
-use glam::Vec3;
 use occlude_core::stats::{percentiles, Percentiles};
 use occlude_core::{FusionConfig, SectorKey};
 use occlude_engine::{peak_rss_bytes, Engine, EngineConfig, EngineMemory, MeshEventKind};
 use occlude_sim::building::BuildingScene;
-use occlude_sim::scene::{Scene, ShapeScene};
-use occlude_sim::sensor::{DepthCamera, NoiseModel, StereoRig};
-use occlude_sim::trajectory::{walk, TimedPose};
+use occlude_sim::scenario::{self, RigWalk};
+use occlude_sim::scene::ShapeScene;
 use rustc_hash::FxHashMap;
 use serde::Serialize;
 use std::path::Path;
+use std::sync::Arc;
 use std::time::Instant;
 
 /// Options of an engine run.
@@ -56,7 +55,8 @@ pub struct RealtimeReport {
 }
 
 pub fn run(o: &RealtimeOptions, out: &Path) -> Result<RealtimeReport> {
-    let (scene, path, name): (Box<dyn Scene>, Vec<TimedPose>, &str) = if o.building {
+    let camera = scenario::kinect(o.downscale, true);
+    let (walk, name) = if o.building {
         let b = BuildingScene::office();
         println!(
             "occlude demo --scene building: {:.0} m² floor, {} rooms, {:.0} m walk-through",
@@ -64,22 +64,11 @@ pub fn run(o: &RealtimeOptions, out: &Path) -> Result<RealtimeReport> {
             b.rooms.len(),
             b.walkthrough_length_m()
         );
-        let p = b.walkthrough(1.2, 30.0, o.seconds);
-        (Box::new(b), p, "building")
+        let p = scenario::building_walk(&b, 1.0, 30.0, o.seconds);
+        (RigWalk::new(Arc::new(b), camera, p), "building")
     } else {
-        let wp = [
-            Vec3::new(-1.9, 0.0, -1.2),
-            Vec3::new(1.9, 0.0, -1.4),
-            Vec3::new(2.0, 0.0, 1.4),
-            Vec3::new(-1.9, 0.0, 1.6),
-            Vec3::new(-1.9, 0.0, -1.2),
-        ];
-        (Box::new(ShapeScene::room()), walk(&wp, 1.2, 30.0, 1.6, 0.3, o.seconds), "room")
+        (RigWalk::new(Arc::new(ShapeScene::room()), camera, scenario::room_engine_walk(o.seconds)), "room")
     };
-    let mut camera = DepthCamera::kinect();
-    camera.intrinsics = camera.intrinsics.downscaled(o.downscale.max(1));
-    camera.noise = NoiseModel::Kinect { dropout: 0.01 };
-    let rig = StereoRig::new(camera);
     let mut config = EngineConfig {
         fusion: FusionConfig { max_depth_m: 4.0, ..Default::default() },
         ram_budget_bytes: o.ram_budget_mb << 20,
@@ -111,13 +100,10 @@ pub fn run(o: &RealtimeOptions, out: &Path) -> Result<RealtimeReport> {
     let mut pending: FxHashMap<SectorKey, Instant> = FxHashMap::default();
     let mut latency = Vec::new();
     let (mut max_accounted, mut over_budget) = (0usize, 0usize);
-    let pb = progress(path.len() as u64, "walking");
-    for (i, tp) in path.iter().enumerate() {
-        let eyes = rig.eye_poses(&tp.pose);
-        let frames: Vec<_> =
-            (0..2).map(|e| camera.capture(&*scene, eyes[e], tp.t_s, e as u32, (i * 2 + e) as u64).0).collect();
+    let pb = progress(walk.path.len() as u64, "walking");
+    for step in walk.steps() {
         let submitted = Instant::now();
-        for f in frames {
+        for f in step.into_frames() {
             engine.submit(f)?;
         }
         let r = engine.tick(o.budget_ms);
@@ -152,7 +138,7 @@ pub fn run(o: &RealtimeOptions, out: &Path) -> Result<RealtimeReport> {
     Ok(RealtimeReport {
         command: "demo".into(),
         scene: name.into(),
-        frames_submitted: path.len() * 2,
+        frames_submitted: walk.path.len() * 2,
         frames_fused: totals.frames_fused,
         frames_dropped: totals.frames_dropped,
         budget_ms: o.budget_ms,

@@ -12,7 +12,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use glam::Vec3;
 use occlude_core::{FusionConfig, Intrinsics, MapConfig, Pose, Reconstruction};
-use occlude_render::demo::{room_holograms, room_live_depth, room_views, scan_room};
+use occlude_render::demo::room_holograms;
 use occlude_render::image::{synthetic_colour, write_png};
 use occlude_render::metrics::{error_rgba, truth_depth};
 use occlude_render::{
@@ -21,6 +21,7 @@ use occlude_render::{
 use occlude_sim::datasets::{Dataset, DatasetFormat};
 use occlude_sim::eval::MeshScene;
 use occlude_sim::mesh_io::TriMesh;
+use occlude_sim::scenario::{room_ar_eyes, room_ar_scan, room_live_depth};
 use occlude_sim::scene::{Scene, ShapeScene};
 use occlude_sim::sensor::DepthCamera;
 use occlude_sim::trajectory::orbit;
@@ -274,10 +275,10 @@ fn room_scenario(a: &RenderArgs) -> Result<(Scenario, OcclusionMode)> {
     }
     let scan_k = DepthCamera::kinect().intrinsics.downscaled(a.scan_downscale.max(1));
     eprintln!("scanning the room: {frames} frames {}×{} at {} m", scan_k.width, scan_k.height, a.voxel_size);
-    let recon = scan_room(frames, scan_k, a.voxel_size, !a.clean).context("scanning")?;
+    let recon = room_ar_scan(frames, scan_k, a.voxel_size, !a.clean).context("scanning")?;
     let k = intrinsics(a.width, a.height);
     let cameras: Vec<Camera> = match a.trajectory {
-        Trajectory::Heads => room_views(k),
+        Trajectory::Heads => room_ar_eyes().into_iter().map(|p| Camera::new(k, p)).collect(),
         Trajectory::Orbit => orbit(Vec3::new(0.0, 0.7, 0.0), 2.0, 1.6, a.frames.unwrap_or(8).max(1), 30.0, 1.0)
             .into_iter()
             .map(|tp| Camera::new(k, Pose { ..tp.pose }))
@@ -288,10 +289,12 @@ fn room_scenario(a: &RenderArgs) -> Result<(Scenario, OcclusionMode)> {
     let view = move |i: usize, want_colour: bool| -> Result<ViewData> {
         let camera = cams[i];
         let scene = ShapeScene::room();
-        let truth = truth_depth(&scene, &camera, 50.0);
+        let truth = truth_depth(|o, d, t| scene.raycast(o, d, t), &camera, 50.0);
         // Each eye is one of the rig's depth cameras: its current frame is the live depth.
-        let live = (mode == OcclusionMode::Hybrid).then(|| room_live_depth(&camera, noisy, 90_000 + i as u64));
-        let colour = want_colour.then(|| synthetic_colour(&scene, &camera, 50.0).0);
+        let live = (mode == OcclusionMode::Hybrid)
+            .then(|| room_live_depth(camera.intrinsics, camera.world_from_camera, noisy, 90_000 + i as u64));
+        let colour =
+            want_colour.then(|| synthetic_colour(|o, d, t| scene.raycast(o, d, t), |p| scene.sdf(p), &camera, 50.0).0);
         Ok(ViewData { camera, frame: None, truth, live, colour })
     };
     let scenario = Scenario {
@@ -461,7 +464,7 @@ fn dataset_scenario(a: &RenderArgs, format: DatasetFormat, input: &Path) -> Resu
         let camera = Camera::new(frame.intrinsics, frame.world_from_camera);
         let sensor = depth_metres(&frame);
         let truth = match &gt {
-            Some(scene) => truth_depth(scene as &dyn Scene, &camera, 50.0),
+            Some(scene) => truth_depth(|o, d, t| scene.raycast(o, d, t), &camera, 50.0),
             None => sensor.iter().map(|&z| if z > 0.0 { z } else { f32::NAN }).collect(),
         };
         let colour = want_colour.then(|| depth_shaded(&sensor, far));

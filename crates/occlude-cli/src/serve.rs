@@ -4,8 +4,11 @@
 
 use anyhow::{Context, Result};
 use clap::Args;
+use occlude_core::{FusionConfig, MapConfig};
+use occlude_engine::EngineConfig;
 use occlude_serve::ingest::{self, DeviceSpec, Ingest};
-use occlude_serve::{default_web_dir, live, Hub, Limits, LiveConfig, Server, ServerConfig, StaticFiles};
+use occlude_serve::{default_web_dir, live, Hub, Limits, LiveConfig, LiveStep, Server, ServerConfig, StaticFiles};
+use occlude_sim::scenario;
 use std::net::SocketAddr;
 use std::path::PathBuf;
 use std::sync::atomic::AtomicBool;
@@ -93,15 +96,8 @@ fn device_specs(args: &[String]) -> Result<(Vec<DeviceSpec>, Vec<DeviceSpec>)> {
 
 pub fn run(a: ServeArgs) -> Result<()> {
     let SceneArg::Room = a.scene;
-    let live_config = LiveConfig {
-        seconds: a.seconds,
-        looping: a.looping,
-        voxel_size_m: a.voxel_size,
-        downscale: a.downscale.max(1),
-        tick_budget_ms: a.budget_ms,
-        realtime: !a.fast,
-        noise: true,
-    };
+    let live_config = LiveConfig { looping: a.looping, tick_budget_ms: a.budget_ms, realtime: !a.fast };
+    let map = MapConfig::with_voxel_size(a.voxel_size);
     let files = match a.web_dir.clone().or_else(default_web_dir) {
         Some(dir) => StaticFiles::load(&dir).with_context(|| format!("loading the page from {}", dir.display()))?,
         None => {
@@ -115,20 +111,17 @@ pub fn run(a: ServeArgs) -> Result<()> {
     if !a.ingest && !a.device_tokens.is_empty() {
         anyhow::bail!("--device-token is for --ingest");
     }
-    let hub = Arc::new(Hub::new(
-        live_config.voxel_size_m,
-        live_config.sector_size_m(),
-        occlude_serve::protocol::DEFAULT_MAX_SECTOR_MESSAGE,
-    ));
+    let sector_size_m = map.voxel_size_m * (map.sector_bricks * occlude_core::keys::BRICK_SIDE) as f32;
+    let hub = Arc::new(Hub::new(map.voxel_size_m, sector_size_m, occlude_serve::protocol::DEFAULT_MAX_SECTOR_MESSAGE));
     // A server reachable from other machines always has a token: generate one if needed.
     let (token, generated) = match &a.token {
         Some(t) => (Some(t.clone()), false),
         None if !a.bind.ip().is_loopback() => (Some(occlude_serve::generate_token()?), true),
         None => (None, false),
     };
-    let engine_config = occlude_engine::EngineConfig {
-        map: live_config.map(),
-        fusion: occlude_core::FusionConfig { max_depth_m: a.max_depth, ..Default::default() },
+    let engine_config = EngineConfig {
+        map,
+        fusion: FusionConfig { max_depth_m: a.max_depth, ..Default::default() },
         ..Default::default()
     };
     let devices = if a.ingest {
@@ -161,7 +154,17 @@ pub fn run(a: ServeArgs) -> Result<()> {
             println!("occlude serve: ingest at ws://{addr}/ingest for {}", names.join(", "));
             ingest::spawn_ingest(hub.clone(), d.clone(), engine_config, a.budget_ms, stop.clone())?
         }
-        None => live::spawn_room(hub.clone(), live_config, stop.clone()),
+        None => {
+            // The room walk (depth beyond 4 m ignored); each pass draws fresh noise.
+            let room = scenario::room_scan(a.seconds, a.downscale, true);
+            let seeds_per_pass = 2 * room.path.len() as u64;
+            let steps = move |pass: u64| {
+                room.steps_seeded(pass * seeds_per_pass).map(|s| LiveStep { t_s: s.t_s, frames: s.into_frames() })
+            };
+            let fusion = FusionConfig { max_depth_m: 4.0, ..Default::default() };
+            let config = EngineConfig { fusion, ..engine_config };
+            live::spawn_live(hub.clone(), config, live_config, steps, stop.clone()).context("starting the engine")?
+        }
     };
     let exit_after = a.exit_after.map(std::time::Duration::from_secs_f64);
     let watched = watch(engine, exit_after, &stop, || {

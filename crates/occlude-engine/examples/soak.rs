@@ -15,7 +15,7 @@
 use occlude_core::FusionConfig;
 use occlude_engine::{peak_rss_bytes, Engine, EngineConfig};
 use occlude_sim::building::BuildingScene;
-use occlude_sim::sensor::{DepthCamera, NoiseModel};
+use occlude_sim::scenario;
 use occlude_sim::trajectory::{walk, TimedPose};
 use std::time::Instant;
 
@@ -99,9 +99,7 @@ type Sample = (f64, usize, u64, u64, usize, usize, usize);
 fn main() {
     let a = parse();
     let building = BuildingScene::office();
-    let mut camera = DepthCamera::kinect();
-    camera.intrinsics = camera.intrinsics.downscaled(a.downscale);
-    camera.noise = NoiseModel::Kinect { dropout: 0.01 };
+    let camera = scenario::kinect(a.downscale, true);
     let mut config = EngineConfig {
         fusion: FusionConfig { max_depth_m: 4.0, ..Default::default() },
         ram_budget_bytes: a.ram_mb << 20,

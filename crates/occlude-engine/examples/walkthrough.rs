@@ -9,15 +9,13 @@
 //!     --scene building --voxel 0.02 --budget-ms 8 --ram-budget-mb 1024 --seconds 120
 //! ```
 
-use glam::Vec3;
 use occlude_core::stats::percentiles;
 use occlude_core::FusionConfig;
 use occlude_engine::{peak_rss_bytes, Engine, EngineConfig};
 use occlude_sim::building::BuildingScene;
-use occlude_sim::scene::{Scene, ShapeScene};
-use occlude_sim::sensor::{DepthCamera, NoiseModel, StereoRig};
-use occlude_sim::trajectory::{walk, TimedPose};
-use rayon::prelude::*;
+use occlude_sim::scenario::{self, RigWalk};
+use occlude_sim::scene::ShapeScene;
+use std::sync::Arc;
 use std::time::Instant;
 
 struct Args {
@@ -88,17 +86,10 @@ fn mb(b: usize) -> f64 {
 
 fn main() -> Result<(), Box<dyn std::error::Error>> {
     let a = parse()?;
-    let (scene, path): (Box<dyn Scene>, Vec<TimedPose>) = match a.scene.as_str() {
+    let camera = scenario::kinect(a.downscale, true);
+    let mut walk = match a.scene.as_str() {
         "room" => {
-            let wp = [
-                Vec3::new(-1.8, 0.0, -0.6),
-                Vec3::new(-0.2, 0.0, -1.5),
-                Vec3::new(1.9, 0.0, -0.3),
-                Vec3::new(1.6, 0.0, 1.7),
-                Vec3::new(-0.4, 0.0, 0.2),
-                Vec3::new(-2.2, 0.0, 0.9),
-            ];
-            (Box::new(ShapeScene::room()), walk(&wp, 0.8 * a.speed, a.rate_hz, 1.6, 0.35, a.seconds))
+            RigWalk::new(Arc::new(ShapeScene::room()), camera, scenario::room_tour(a.speed, a.rate_hz, a.seconds))
         }
         "building" => {
             let b = BuildingScene::office();
@@ -109,15 +100,12 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
                 b.shapes.len(),
                 b.walkthrough_length_m()
             );
-            let p = b.walkthrough(1.2 * a.speed, a.rate_hz, a.seconds);
-            (Box::new(b), p)
+            let p = scenario::building_walk(&b, a.speed, a.rate_hz, a.seconds);
+            RigWalk::new(Arc::new(b), camera, p)
         }
         s => return Err(format!("unknown scene {s} (room, building)").into()),
     };
-    let mut camera = DepthCamera::kinect();
-    camera.intrinsics = camera.intrinsics.downscaled(a.downscale.max(1));
-    camera.noise = NoiseModel::Kinect { dropout: 0.01 };
-    let rig = StereoRig::new(camera);
+    walk.eyes = if a.mono { 1 } else { 2 };
     let mut config = EngineConfig {
         fusion: FusionConfig { max_depth_m: 4.0, ..Default::default() },
         ram_budget_bytes: a.ram_mb << 20,
@@ -135,7 +123,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     println!(
         "{} walk: {} steps at {} Hz, {} camera(s) {}×{}, {:.0} mm voxels, budget {} ms, RAM budget {} MiB, {} threads",
         a.scene,
-        path.len(),
+        walk.path.len(),
         a.rate_hz,
         if a.mono { 1 } else { 2 },
         camera.intrinsics.width,
@@ -155,17 +143,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
     let mut csv = String::from(
         "tick,total_ms,fuse_ms,mesh_ms,residency_ms,frames_fused,bricks_fused,sectors_meshed,predicted_mesh_ms\n",
     );
-    for (i, tp) in path.iter().enumerate() {
-        let tr = Instant::now();
-        let eyes = rig.eye_poses(&tp.pose);
-        let n_eyes = if a.mono { 1 } else { 2 };
-        // Both eyes render in parallel (outside the timed tick).
-        let frames: Vec<_> = (0..n_eyes)
-            .into_par_iter()
-            .map(|e| camera.capture(&*scene, eyes[e], tp.t_s, e as u32, (i * 2 + e) as u64).0)
-            .collect();
-        render_s += tr.elapsed().as_secs_f64();
-        for f in frames {
+    for step in walk.steps() {
+        // Rendering is outside the timed tick.
+        render_s += step.render_s;
+        let i = step.index;
+        for f in step.into_frames() {
             engine.submit(f)?;
         }
         let r = engine.tick(a.budget_ms);

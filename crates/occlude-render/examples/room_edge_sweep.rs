@@ -13,9 +13,10 @@
 use glam::Vec3;
 use occlude_core::keys::{brick_local_index, BrickKey, VoxelIndex};
 use occlude_core::{FusionConfig, Intrinsics, MapConfig, Pose, Reconstruction};
-use occlude_render::demo::{room_holograms, room_scan_poses, room_views};
+use occlude_render::demo::room_holograms;
 use occlude_render::metrics::truth_depth;
 use occlude_render::{Camera, CpuRenderer, Occluder, OcclusionMetrics, RenderSettings, ViewInput};
+use occlude_sim::scenario::{room_ar_eyes, room_ar_scan_poses};
 use occlude_sim::scene::{Scene, ShapeScene};
 use occlude_sim::sensor::{DepthCamera, NoiseModel};
 
@@ -68,7 +69,7 @@ fn main() {
         let scan = sensor(kinect(320));
         let fusion = FusionConfig { max_depth_m: 5.0, ..Default::default() };
         let mut recon = Reconstruction::new(MapConfig::with_voxel_size(0.02), fusion).expect("config");
-        for (i, pose) in room_scan_poses(60).into_iter().enumerate() {
+        for (i, pose) in room_ar_scan_poses(60).into_iter().enumerate() {
             let (frame, _) = scan.capture(&scene, shift(pose), i as f64 / 30.0, 0, 1000 + i as u64);
             recon.integrate(&frame).expect("integrate");
         }
@@ -90,15 +91,15 @@ fn main() {
         for hybrid in [false, true] {
             for w in [320u32, 640] {
                 let mut total = OcclusionMetrics::default();
-                for (i, c) in room_views(kinect(w)).into_iter().enumerate() {
-                    let cam = Camera::new(c.intrinsics, shift(c.world_from_camera));
+                for (i, eye) in room_ar_eyes().into_iter().enumerate() {
+                    let cam = Camera::new(kinect(w), shift(eye));
                     let (live, _) =
                         sensor(cam.intrinsics).capture(&scene, cam.world_from_camera, 0.0, 0, 77 + i as u64);
                     let live: Vec<f32> = (0..live.depth.len()).map(|j| live.depth.metres(j)).collect();
                     let s = RenderSettings { hybrid_tolerance_m: hybrid.then_some(0.05), ..Default::default() };
                     let input = ViewInput { camera: cam, live_depth: hybrid.then_some(&live[..]), colour: None };
                     let o = r.render(&[input], &s).expect("render").remove(0);
-                    let truth = truth_depth(&scene, &cam, 50.0);
+                    let truth = truth_depth(|o, d, t| scene.raycast(o, d, t), &cam, 50.0);
                     let (w, h) = (o.width as usize, o.height as usize);
                     total.merge(&OcclusionMetrics::evaluate(&o.hologram_depth, &o.occluder_depth, &truth, w, h));
                 }

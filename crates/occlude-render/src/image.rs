@@ -3,7 +3,6 @@
 use crate::camera::Camera;
 use crate::{RenderError, Result};
 use glam::Vec3;
-use occlude_sim::scene::{Scene, ShapeScene};
 use rayon::prelude::*;
 use std::path::Path;
 
@@ -19,10 +18,16 @@ pub fn write_png(path: &Path, width: u32, height: u32, rgba: &[u8]) -> Result<()
     Ok(())
 }
 
-/// A plausible camera colour image of a shape scene (the synthetic stand-in for a
-/// video see-through camera): surfaces shaded by their SDF-gradient normal and a checker
+/// A plausible camera colour image of a scene given by its ray cast (distance along a unit
+/// ray from an origin, up to a range) and its signed distance (the synthetic stand-in for
+/// a video see-through camera): surfaces shaded by their SDF-gradient normal and a checker
 /// by world position, sky grey where nothing is hit. Also returns the z-depth.
-pub fn synthetic_colour(scene: &ShapeScene, cam: &Camera, max_range_m: f32) -> (Vec<u8>, Vec<f32>) {
+pub fn synthetic_colour(
+    raycast: impl Fn(Vec3, Vec3, f32) -> Option<f32> + Sync,
+    sdf: impl Fn(Vec3) -> f32 + Sync,
+    cam: &Camera,
+    max_range_m: f32,
+) -> (Vec<u8>, Vec<f32>) {
     let k = cam.intrinsics;
     let w = k.width as usize;
     let mut rgba = vec![0u8; k.pixels() * 4];
@@ -32,15 +37,15 @@ pub fn synthetic_colour(scene: &ShapeScene, cam: &Camera, max_range_m: f32) -> (
         for u in 0..w {
             let (dir, len) = cam.ray(u as f32, v as f32);
             let o = cam.world_from_camera.translation;
-            let c = match scene.raycast(o, dir, max_range_m) {
+            let c = match raycast(o, dir, max_range_m) {
                 Some(t) => {
                     drow[u] = t / len;
                     let p = o + dir * t;
                     let e = 1e-3;
                     let g = Vec3::new(
-                        scene.sdf(p + Vec3::X * e) - scene.sdf(p - Vec3::X * e),
-                        scene.sdf(p + Vec3::Y * e) - scene.sdf(p - Vec3::Y * e),
-                        scene.sdf(p + Vec3::Z * e) - scene.sdf(p - Vec3::Z * e),
+                        sdf(p + Vec3::X * e) - sdf(p - Vec3::X * e),
+                        sdf(p + Vec3::Y * e) - sdf(p - Vec3::Y * e),
+                        sdf(p + Vec3::Z * e) - sdf(p - Vec3::Z * e),
                     )
                     .normalize_or(Vec3::Y);
                     let chk = ((p.x * 4.0).floor() + (p.y * 4.0).floor() + (p.z * 4.0).floor()) as i32 & 1;

@@ -30,7 +30,7 @@ pub mod view;
 
 pub use camera::{Camera, Projection};
 pub use cpu::CpuRenderer;
-pub use demo::{scan_room, write_demo_composites, DemoComposite};
+pub use demo::{room_holograms, write_composites};
 pub use gpu::{ExternalOccluder, GpuRenderer};
 pub use hologram::Hologram;
 pub use metrics::{EdgeStats, OcclusionMetrics};

@@ -19,7 +19,7 @@
 //! depth excludes the pixel from every count, as if no hologram covered it.
 
 use crate::camera::Camera;
-use occlude_sim::scene::Scene;
+use glam::Vec3;
 use rayon::prelude::*;
 use serde::Serialize;
 
@@ -77,15 +77,20 @@ impl std::fmt::Debug for Samples {
     }
 }
 
-/// True scene z-depth per pixel centre (infinity where the ray hits nothing within range).
-pub fn truth_depth(scene: &dyn Scene, cam: &Camera, max_range_m: f32) -> Vec<f32> {
+/// True scene z-depth per pixel centre (infinity where the ray hits nothing within range),
+/// from the scene's ray cast (distance along a unit ray from an origin, up to a range).
+pub fn truth_depth(
+    raycast: impl Fn(Vec3, Vec3, f32) -> Option<f32> + Sync,
+    cam: &Camera,
+    max_range_m: f32,
+) -> Vec<f32> {
     let k = cam.intrinsics;
     let w = k.width as usize;
     let mut out = vec![f32::INFINITY; k.pixels()];
     out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
         for (u, px) in row.iter_mut().enumerate() {
             let (dir, len) = cam.ray(u as f32, v as f32);
-            if let Some(t) = scene.raycast(cam.world_from_camera.translation, dir, max_range_m) {
+            if let Some(t) = raycast(cam.world_from_camera.translation, dir, max_range_m) {
                 *px = t / len;
             }
         }

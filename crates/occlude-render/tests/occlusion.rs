@@ -7,14 +7,15 @@
 
 use glam::Vec3;
 use occlude_core::{Intrinsics, Mesh, Pose, Reconstruction};
-use occlude_render::demo::{room_holograms, room_live_depth, room_views, scan_room};
+use occlude_render::demo::{room_holograms, write_composites};
 use occlude_render::image::{synthetic_colour, write_png};
 use occlude_render::metrics::{error_rgba, truth_depth};
 use occlude_render::{
     Camera, CpuRenderer, DebugView, ExternalOccluder, GpuRenderer, Hologram, Occluder, OcclusionMetrics,
     RenderSettings, SeeThrough, ViewInput, ViewOutput, MASK_HIDDEN, MASK_NONE, MASK_VISIBLE,
 };
-use occlude_sim::scene::{Shape, ShapeScene};
+use occlude_sim::scenario::{room_ar_eyes, room_ar_scan, room_live_depth};
+use occlude_sim::scene::{Scene, Shape, ShapeScene};
 use std::sync::OnceLock;
 
 /// Share of hologram pixels with correct visibility required in the room (issue target).
@@ -59,7 +60,12 @@ fn small() -> Intrinsics {
 /// The room scanned for 2 s at 30 Hz (60 Kinect-noise frames, 320×240) at 2 cm.
 fn room() -> &'static Reconstruction {
     static R: OnceLock<Reconstruction> = OnceLock::new();
-    R.get_or_init(|| scan_room(60, small(), 0.02, true).expect("scan"))
+    R.get_or_init(|| room_ar_scan(60, small(), 0.02, true).expect("scan"))
+}
+
+/// The room's AR views (both eyes at each head pose) at `k`.
+fn room_views(k: Intrinsics) -> Vec<Camera> {
+    room_ar_eyes().into_iter().map(|p| Camera::new(k, p)).collect()
 }
 
 fn out_dir() -> std::path::PathBuf {
@@ -71,7 +77,7 @@ fn out_dir() -> std::path::PathBuf {
 fn measure(outs: &[ViewOutput], cams: &[Camera], scene: &ShapeScene, tag: &str) -> OcclusionMetrics {
     let mut total = OcclusionMetrics::default();
     for (i, (o, c)) in outs.iter().zip(cams).enumerate() {
-        let truth = truth_depth(scene, c, 50.0);
+        let truth = truth_depth(|o, d, t| scene.raycast(o, d, t), c, 50.0);
         let (w, h) = (o.width as usize, o.height as usize);
         let m = OcclusionMetrics::evaluate(&o.hologram_depth, &o.occluder_depth, &truth, w, h);
         eprintln!("{tag} view {i}: correct {:.4} edges {:?}", m.visibility_correct, m.edges);
@@ -156,8 +162,11 @@ fn room_hybrid_occlusion_meets_target_at_320_and_640_cpu() {
     r.set_holograms(&room_holograms());
     for (k, tag) in [(small(), "cpu_hybrid_320"), (full(), "cpu_hybrid_640")] {
         let cams = room_views(k);
-        let live: Vec<Vec<f32>> =
-            cams.iter().enumerate().map(|(i, c)| room_live_depth(c, true, 5000 + i as u64)).collect();
+        let live: Vec<Vec<f32>> = cams
+            .iter()
+            .enumerate()
+            .map(|(i, c)| room_live_depth(c.intrinsics, c.world_from_camera, true, 5000 + i as u64))
+            .collect();
         let views: Vec<ViewInput> =
             cams.iter().zip(&live).map(|(&c, l)| ViewInput { camera: c, live_depth: Some(l), colour: None }).collect();
         let outs = r.render(&views, &RenderSettings::default()).expect("render");
@@ -308,7 +317,7 @@ fn hybrid_live_depth_hides_hologram_behind_unmeshed_object() {
         let hand = ShapeScene {
             shapes: vec![Shape::Box { center: Vec3::new(-0.3, 0.0, 1.0), half: Vec3::new(0.15, 0.6, 0.05), yaw: 0.0 }],
         };
-        let mut live = truth_depth(&hand, &cam, 10.0);
+        let mut live = truth_depth(|o, d, t| hand.raycast(o, d, t), &cam, 10.0);
         let wall_z = 3.0f32;
         for z in &mut live {
             *z = if z.is_finite() { *z } else { wall_z };
@@ -476,8 +485,9 @@ fn glb_model_hologram_round_trips_through_our_exporter() {
 #[test]
 fn synthetic_camera_image_is_consistent_with_truth_depth() {
     let cam = room_views(small())[0];
-    let (rgba, depth) = synthetic_colour(&ShapeScene::room(), &cam, 20.0);
-    let truth = truth_depth(&ShapeScene::room(), &cam, 20.0);
+    let room = ShapeScene::room();
+    let (rgba, depth) = synthetic_colour(|o, d, t| room.raycast(o, d, t), |p| room.sdf(p), &cam, 20.0);
+    let truth = truth_depth(|o, d, t| room.raycast(o, d, t), &cam, 20.0);
     assert_eq!(rgba.len(), depth.len() * 4);
     for (a, b) in depth.iter().zip(&truth) {
         assert!((a - b).abs() < 1e-4);
@@ -487,7 +497,10 @@ fn synthetic_camera_image_is_consistent_with_truth_depth() {
 #[test]
 fn demo_composites_are_written() {
     let dir = out_dir().join("demo");
-    let files = occlude_render::write_demo_composites(&room().mesh(), &ShapeScene::room(), &dir).expect("composites");
+    let scene = ShapeScene::room();
+    let left_eyes: Vec<Camera> = room_views(full()).into_iter().step_by(2).collect();
+    let colour = |c: &Camera| synthetic_colour(|o, d, t| scene.raycast(o, d, t), |p| scene.sdf(p), c, 20.0).0;
+    let files = write_composites(&room().mesh(), &room_holograms(), &left_eyes, colour, &dir).expect("composites");
     assert_eq!(files.len(), 8, "{files:?}");
     assert!(files.iter().all(|f| std::fs::metadata(f).map(|m| m.len() > 1000).unwrap_or(false)));
 }

@@ -287,21 +287,6 @@ pub fn unix_us() -> u64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_micros() as u64).unwrap_or(0)
 }
 
-fn frustum(camera_id: u32, f: &DepthFrame) -> CameraPose {
-    let k = f.intrinsics;
-    CameraPose {
-        id: camera_id,
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        far_m: 0.35,
-        world_from_camera: f.world_from_camera.to_mat4().to_cols_array(),
-    }
-}
-
 /// A frame handed to the engine, acknowledged once fused.
 struct InEngine {
     device: Arc<Device>,
@@ -338,7 +323,7 @@ pub fn run_ingest(
             for (device, q) in ingest.take_round() {
                 let result = match q.input {
                     Input::Depth(f) => {
-                        hub.set_camera(frustum(device.camera_id, &f));
+                        hub.set_camera(CameraPose::from_camera(device.camera_id, &f.intrinsics, &f.world_from_camera));
                         engine.submit(f)
                     }
                     Input::Points(c) => engine.submit_points(c, device.camera_id),

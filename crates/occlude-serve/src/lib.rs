@@ -9,7 +9,9 @@
 //!   so a (re)connecting client gets a full snapshot and then live deltas.
 //! - [`server`]: HTTP (the page) and WebSocket (`/ws`) on std::net threads, loopback by
 //!   default, a token for anything else, bounded message sizes.
-//! - [`live`]: the built-in room walk-through run through the engine as a source.
+//! - [`live`]: a source of depth frames (the CLI's simulated room walk) run through the
+//!   engine.
+//! - [`ingest`]: devices streaming depth frames to `/ingest`, fused into one engine.
 
 pub mod device;
 pub mod hub;
@@ -22,7 +24,7 @@ pub mod server;
 
 pub use hub::{Extras, Hub, HubStats};
 pub use limits::Limits;
-pub use live::{run_room, spawn_room, LiveConfig};
+pub use live::{run_live, spawn_live, LiveConfig, LiveStep};
 pub use server::{generate_token, ServeError, Server, ServerConfig, ServerStats, StaticFiles};
 
 use std::path::PathBuf;

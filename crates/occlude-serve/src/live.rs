@@ -1,132 +1,75 @@
-//! A live source for the viewer: the built-in room scanned by a simulated stereo rig on
-//! a walk-through, fused and meshed by the [`Engine`] under a tick budget, its mesh
-//! events and camera poses published to a [`Hub`].
+//! A live source for the viewer: steps of depth frames (`occlude serve` feeds a simulated
+//! stereo rig walking through the built-in room) fused and meshed by the [`Engine`] under
+//! a tick budget, its mesh events and camera poses published to a [`Hub`].
 
 use crate::hub::Hub;
 use crate::protocol::CameraPose;
-use glam::Vec3;
-use occlude_core::{FusionConfig, MapConfig, Pose};
-use occlude_engine::{Engine, EngineConfig};
-use occlude_sim::scene::ShapeScene;
-use occlude_sim::sensor::{DepthCamera, NoiseModel, StereoRig};
-use occlude_sim::trajectory::{walk, TimedPose};
+use occlude_core::DepthFrame;
+use occlude_engine::{Engine, EngineConfig, EngineError};
 use std::sync::atomic::{AtomicBool, Ordering};
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
-/// Settings of the room walk-through.
+/// How a live source is run.
 #[derive(Copy, Clone, Debug, PartialEq)]
 pub struct LiveConfig {
-    /// Walk length, seconds (30 stereo frames per second).
-    pub seconds: f32,
-    /// Start the walk again when it ends (versions keep increasing).
+    /// Start the source again when it ends (versions keep increasing).
     pub looping: bool,
-    /// Voxel edge, metres.
-    pub voxel_size_m: f32,
-    /// Render at 1/K of 640×480.
-    pub downscale: u32,
     /// Engine tick budget, ms.
     pub tick_budget_ms: f64,
-    /// Pace frames at 30 Hz (false: as fast as the machine renders).
+    /// Pace steps at their timestamps (false: as fast as the source delivers them).
     pub realtime: bool,
-    /// Kinect-like depth noise.
-    pub noise: bool,
 }
 
 impl Default for LiveConfig {
     fn default() -> Self {
-        LiveConfig {
-            seconds: 12.0,
-            looping: false,
-            voxel_size_m: 0.03,
-            downscale: 2,
-            tick_budget_ms: 8.0,
-            realtime: true,
-            noise: true,
-        }
+        LiveConfig { looping: false, tick_budget_ms: 8.0, realtime: true }
     }
 }
 
-impl LiveConfig {
-    /// Map configuration for these settings.
-    pub fn map(&self) -> MapConfig {
-        MapConfig::with_voxel_size(self.voxel_size_m)
-    }
-    /// Sector edge, metres.
-    pub fn sector_size_m(&self) -> f32 {
-        let m = self.map();
-        m.voxel_size_m * (m.sector_bricks * 8) as f32
-    }
+/// The frames of one moment of a live source, taken `t_s` seconds into its pass.
+#[derive(Clone, Debug)]
+pub struct LiveStep {
+    /// Seconds from the start of the pass.
+    pub t_s: f64,
+    /// The frames (each camera's id is its frustum's id in the viewer).
+    pub frames: Vec<DepthFrame>,
 }
 
-/// The walk-through path (the same loop as `occlude demo`).
-pub fn room_path(seconds: f32) -> Vec<TimedPose> {
-    let waypoints = [
-        Vec3::new(-1.9, 0.0, -1.2),
-        Vec3::new(1.9, 0.0, -1.4),
-        Vec3::new(2.0, 0.0, 1.4),
-        Vec3::new(-1.9, 0.0, 1.6),
-        Vec3::new(-1.9, 0.0, -1.2),
-    ];
-    let centre = Vec3::new(0.0, 0.3, 0.0);
-    walk(&waypoints, 2.4, 30.0, 1.6, 0.0, seconds)
-        .into_iter()
-        .map(|mut tp| {
-            let t = tp.t_s as f32;
-            let sway = Vec3::new((t * 1.3).sin(), 0.3 * (t * 0.9).sin(), (t * 1.1).cos()) * 1.8;
-            tp.pose = Pose::look_at(tp.pose.translation, centre + sway, Vec3::Y);
-            tp
-        })
-        .collect()
-}
-
-fn camera_pose(id: u32, camera: &DepthCamera, pose: &Pose) -> CameraPose {
-    let k = camera.intrinsics;
-    CameraPose {
-        id,
-        width: k.width,
-        height: k.height,
-        fx: k.fx,
-        fy: k.fy,
-        cx: k.cx,
-        cy: k.cy,
-        far_m: 0.35,
-        world_from_camera: pose.to_mat4().to_cols_array(),
-    }
-}
-
-/// Run the walk-through until it ends (or forever with `looping`), or until `stop`.
-/// After the walk the engine keeps ticking until its mesh queue is empty.
-pub fn run_room(hub: &Hub, config: LiveConfig, stop: &AtomicBool) -> Result<(), occlude_engine::EngineError> {
-    let scene = ShapeScene::room();
-    let mut camera = DepthCamera::kinect();
-    camera.intrinsics = camera.intrinsics.downscaled(config.downscale.max(1));
-    camera.noise = if config.noise { NoiseModel::Kinect { dropout: 0.01 } } else { NoiseModel::None };
-    let rig = StereoRig::new(camera);
-    let engine_config = EngineConfig {
-        map: config.map(),
-        fusion: FusionConfig { max_depth_m: 4.0, ..Default::default() },
-        ..Default::default()
-    };
+/// Fuse what `source` delivers until it ends (or, with `looping`, forever), or until
+/// `stop`: `source(pass)` gives the steps of pass 0, 1, ... Every step's frames are
+/// submitted, the engine ticks once, its events and the cameras go to `hub`. After each
+/// pass the engine keeps ticking until its mesh queue is empty.
+pub fn run_live<I>(
+    hub: &Hub,
+    engine_config: EngineConfig,
+    config: LiveConfig,
+    mut source: impl FnMut(u64) -> I,
+    stop: &AtomicBool,
+) -> Result<(), EngineError>
+where
+    I: IntoIterator<Item = LiveStep>,
+{
     let mut engine = Engine::cpu(engine_config)?;
-    let path = room_path(config.seconds);
-    let mut frame_no = 0u64;
-    loop {
+    for pass in 0u64.. {
         let start = Instant::now();
-        for tp in &path {
+        let mut steps = source(pass).into_iter();
+        let mut stepped = false;
+        loop {
             if stop.load(Ordering::Relaxed) {
                 return Ok(());
             }
-            for (eye, pose) in rig.eye_poses(&tp.pose).into_iter().enumerate() {
-                let (frame, _) = camera.capture(&scene, pose, tp.t_s, eye as u32, frame_no * 2 + eye as u64);
+            let Some(step) = steps.next() else { break };
+            stepped = true;
+            for frame in step.frames {
+                let camera = CameraPose::from_camera(frame.camera_id, &frame.intrinsics, &frame.world_from_camera);
                 engine.submit(frame)?;
-                hub.set_camera(camera_pose(eye as u32, &camera, &pose));
+                hub.set_camera(camera);
             }
-            frame_no += 1;
             engine.tick(config.tick_budget_ms);
             hub.publish(&engine.drain_events());
             if config.realtime {
-                let due = Duration::from_secs_f64(tp.t_s);
+                let due = Duration::from_secs_f64(step.t_s.max(0.0));
                 if let Some(wait) = due.checked_sub(start.elapsed()) {
                     std::thread::sleep(wait);
                 }
@@ -140,20 +83,94 @@ pub fn run_room(hub: &Hub, config: LiveConfig, stop: &AtomicBool) -> Result<(), 
             engine.tick(config.tick_budget_ms);
             hub.publish(&engine.drain_events());
         }
-        if !config.looping || path.is_empty() {
+        if !config.looping || !stepped {
             return Ok(());
         }
     }
+    Ok(())
 }
 
-/// Run [`run_room`] on a background thread.
-pub fn spawn_room(
+/// Run [`run_live`] on a background thread.
+pub fn spawn_live<I>(
     hub: Arc<Hub>,
+    engine_config: EngineConfig,
     config: LiveConfig,
+    source: impl FnMut(u64) -> I + Send + 'static,
     stop: Arc<AtomicBool>,
-) -> std::thread::JoinHandle<Result<(), occlude_engine::EngineError>> {
+) -> std::io::Result<std::thread::JoinHandle<Result<(), EngineError>>>
+where
+    I: IntoIterator<Item = LiveStep>,
+{
     std::thread::Builder::new()
         .name("occlude-serve-engine".into())
-        .spawn(move || run_room(&hub, config, &stop))
-        .expect("spawning the engine thread")
+        .spawn(move || run_live(&hub, engine_config, config, source, &stop))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use occlude_core::{DepthData, Intrinsics, MapConfig, Pose};
+
+    /// A wall 1.5 m in front of camera `id`, seen from a few poses.
+    fn steps(id: u32, n: usize) -> Vec<LiveStep> {
+        let k = Intrinsics { width: 32, height: 24, fx: 30.0, fy: 30.0, cx: 15.5, cy: 11.5 };
+        (0..n)
+            .map(|i| {
+                let pose = Pose { translation: glam::Vec3::new(0.01 * i as f32, 0.0, 0.0), ..Pose::IDENTITY };
+                let frame = DepthFrame {
+                    intrinsics: k,
+                    depth: DepthData::F32(vec![1.5; k.pixels()]),
+                    world_from_camera: pose,
+                    timestamp_s: i as f64 / 30.0,
+                    camera_id: id,
+                };
+                LiveStep { t_s: i as f64 / 30.0, frames: vec![frame] }
+            })
+            .collect()
+    }
+
+    #[test]
+    fn a_source_is_fused_published_and_looped_until_stopped() {
+        let map = MapConfig::with_voxel_size(0.05);
+        let hub = Hub::new(map.voxel_size_m, map.voxel_size_m * (map.sector_bricks * 8) as f32, 8 << 20);
+        let config = LiveConfig { realtime: false, ..Default::default() };
+        let engine = EngineConfig { map, ..Default::default() };
+        let mut passes = Vec::new();
+        let stop = AtomicBool::new(false);
+        run_live(
+            &hub,
+            engine.clone(),
+            config,
+            |p| {
+                passes.push(p);
+                steps(3, 4)
+            },
+            &stop,
+        )
+        .unwrap();
+        assert_eq!(passes, [0], "one pass without looping");
+        let s = hub.stats();
+        assert!(s.sectors > 0 && s.triangles > 0, "{s:?}");
+        // Looping: passes until the source stops the run (here from inside the source).
+        let mut n = 0;
+        let looping = LiveConfig { looping: true, ..config };
+        run_live(
+            &hub,
+            engine.clone(),
+            looping,
+            |p| {
+                n = p;
+                if p == 2 {
+                    stop.store(true, Ordering::Relaxed);
+                }
+                steps(0, 2)
+            },
+            &stop,
+        )
+        .unwrap();
+        assert_eq!(n, 2);
+        // An empty source ends a looping run.
+        stop.store(false, Ordering::Relaxed);
+        run_live(&hub, engine, looping, |_| Vec::<LiveStep>::new(), &stop).unwrap();
+    }
 }

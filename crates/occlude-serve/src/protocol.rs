@@ -9,7 +9,7 @@
 #![allow(unknown_lints, clippy::manual_is_multiple_of)]
 
 use glam::Vec3;
-use occlude_core::Mesh;
+use occlude_core::{Intrinsics, Mesh, Pose};
 
 /// First four bytes of every message.
 pub const MAGIC: [u8; 4] = *b"OCCL";
@@ -119,6 +119,26 @@ pub struct CameraPose {
     pub far_m: f32,
     /// `world_from_camera`, column-major 4×4 (OpenCV optical frame: x right, y down, z forward).
     pub world_from_camera: [f32; 16],
+}
+
+impl CameraPose {
+    /// Depth of the frustum drawn for a depth camera, metres.
+    pub const DEFAULT_FAR_M: f32 = 0.35;
+
+    /// The frustum of depth camera `id` with intrinsics `k` at `world_from_camera`.
+    pub fn from_camera(id: u32, k: &Intrinsics, world_from_camera: &Pose) -> CameraPose {
+        CameraPose {
+            id,
+            width: k.width,
+            height: k.height,
+            fx: k.fx,
+            fy: k.fy,
+            cx: k.cx,
+            cy: k.cy,
+            far_m: Self::DEFAULT_FAR_M,
+            world_from_camera: world_from_camera.to_mat4().to_cols_array(),
+        }
+    }
 }
 
 /// A decoded message.

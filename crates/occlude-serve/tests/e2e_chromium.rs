@@ -7,7 +7,10 @@
 //! A control run against an empty map checks that the pixel test does fail without mesh.
 #![allow(clippy::unwrap_used)]
 
-use occlude_serve::{default_web_dir, run_room, Hub, LiveConfig, Server, ServerConfig, StaticFiles};
+use occlude_core::{FusionConfig, MapConfig};
+use occlude_engine::EngineConfig;
+use occlude_serve::{default_web_dir, run_live, Hub, LiveConfig, LiveStep, Server, ServerConfig, StaticFiles};
+use occlude_sim::scenario::room_scan;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
@@ -175,8 +178,9 @@ fn start_room() -> (Running, String) {
         return (Running::Binary { _child: child }, url);
     }
     let dir = default_web_dir().expect("web/dist");
-    let config = LiveConfig { seconds: 5.0, realtime: false, ..Default::default() };
-    let hub = Arc::new(Hub::new(config.voxel_size_m, config.sector_size_m(), 8 << 20));
+    // What `occlude serve --seconds 5 --fast` runs.
+    let map = MapConfig::with_voxel_size(0.03);
+    let hub = Arc::new(Hub::new(map.voxel_size_m, map.voxel_size_m * (map.sector_bricks * 8) as f32, 8 << 20));
     let server = Server::start(
         ServerConfig {
             bind: "127.0.0.1:0".parse().expect("addr"),
@@ -186,7 +190,12 @@ fn start_room() -> (Running, String) {
         hub.clone(),
     )
     .expect("server");
-    run_room(&hub, config, &AtomicBool::new(false)).expect("room walk-through");
+    let engine =
+        EngineConfig { map, fusion: FusionConfig { max_depth_m: 4.0, ..Default::default() }, ..Default::default() };
+    let room = room_scan(5.0, 2, true);
+    let steps = |_| room.steps().map(|s| LiveStep { t_s: s.t_s, frames: s.into_frames() });
+    let config = LiveConfig { realtime: false, ..Default::default() };
+    run_live(&hub, engine, config, steps, &AtomicBool::new(false)).expect("room walk-through");
     let s = hub.stats();
     eprintln!("room served: {} sectors, {} triangles", s.sectors, s.triangles);
     assert!(s.sectors > 10 && s.triangles > 10_000, "{s:?}");

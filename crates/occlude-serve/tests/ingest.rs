@@ -120,7 +120,7 @@ fn frames(device: usize, n: usize) -> Vec<DepthFrame> {
     let mut cam = DepthCamera::kinect();
     cam.intrinsics = cam.intrinsics.downscaled(4);
     cam.noise = NoiseModel::None;
-    let path = occlude_serve::live::room_path(4.0);
+    let path = occlude_sim::scenario::room_scan_walk(4.0);
     (0..n)
         .map(|i| {
             let tp = &path[(device * 40 + i * 3) % path.len()];

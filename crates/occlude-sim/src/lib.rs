@@ -1,6 +1,7 @@
 //! Occlude simulation and evaluation: ground-truth worlds (analytic solids and triangle
 //! meshes), simulated depth cameras, stereo rigs and ray sensors, trajectories, readers
-//! for public RGB-D dataset layouts, and accuracy/completeness metrics.
+//! for public RGB-D dataset layouts, accuracy/completeness metrics, and the built-in
+//! scenarios with the driver that walks a rig through them (`scenario`).
 
 pub mod building;
 pub mod bvh;
@@ -9,6 +10,7 @@ pub mod dynamic;
 pub mod eval;
 pub mod mesh_io;
 pub mod rng;
+pub mod scenario;
 pub mod scene;
 pub mod sensor;
 pub mod trajectory;
