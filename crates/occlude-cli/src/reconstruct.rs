@@ -51,6 +51,10 @@ pub struct ReconstructArgs {
     /// Compute backend.
     #[arg(long, value_enum, default_value_t = BackendArg::Cpu)]
     pub backend: BackendArg,
+    /// Fuse the dataset's colour images too and write a coloured mesh (vertex colours in
+    /// PLY, OBJ and glTF). CPU backend only: with --backend gpu it is refused.
+    #[arg(long)]
+    pub colour: bool,
     /// Skip frames that cannot be read or fused (a damaged depth PNG, a bad pose) instead
     /// of stopping; they are listed on stderr and in the report (`skipped_frames`).
     #[arg(long)]
@@ -100,8 +104,14 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
     if let Some(r) = &a.report {
         check_output("--report", r)?;
     }
+    if a.colour && a.backend == BackendArg::Gpu {
+        bail!("--colour needs --backend cpu: the GPU backend has no colour layer yet");
+    }
     let ds = Dataset::open(a.format, &a.input)
         .with_context(|| format!("opening {} dataset {}", a.format, a.input.display()))?;
+    if a.colour && ds.frames.iter().all(|f| f.color_path.is_none()) {
+        bail!("--colour: {} has no colour images", a.input.display());
+    }
     let indices: Vec<usize> = (0..ds.frames.len()).step_by(a.stride).take(a.frames.unwrap_or(usize::MAX)).collect();
     if indices.is_empty() {
         bail!("no frames found in {}", a.input.display());
@@ -151,7 +161,28 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
                 return Err(e).with_context(|| format!("frame {i} (pass --skip-bad-frames to leave such frames out)"))
             }
         };
-        match recon.integrate(&frame) {
+        let colour = if a.colour {
+            match ds.load_colour(i) {
+                Ok(c) => c,
+                Err(e) if a.skip_bad_frames => {
+                    warn(&pb, format!("frame {i}: {e}; fused without colour"));
+                    None
+                }
+                Err(e) => {
+                    return Err(e)
+                        .with_context(|| format!("frame {i} colour (pass --skip-bad-frames to fuse it without)"))
+                }
+            }
+        } else {
+            None
+        };
+        let result = match (&colour, &mut recon) {
+            (Some(c), occlude_gpu::Backend::Cpu(r)) => {
+                r.integrate_with_colour(&frame, &c.view()).map_err(occlude_gpu::GpuError::Core)
+            }
+            (_, recon) => recon.integrate(&frame),
+        };
+        match result {
             Ok(_) => fused += 1,
             Err(occlude_gpu::GpuError::Core(occlude_core::Error::NoValidDepth { .. })) => {
                 no_depth += 1;

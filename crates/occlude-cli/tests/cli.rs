@@ -77,6 +77,40 @@ fn reconstruct_seven_scenes_writes_report_with_required_keys() {
 }
 
 #[test]
+fn reconstruct_colour_writes_a_coloured_mesh_and_refuses_the_gpu() {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data/7scenes-redkitchen");
+    if !data.is_dir() {
+        eprintln!("skipping: ../shared/data missing");
+        return;
+    }
+    let out = tmp("colour");
+    std::fs::create_dir_all(&out).unwrap();
+    let run = |extra: &[&str], mesh: &str| {
+        occlude()
+            .args(["reconstruct", "--format", "7scenes", "--voxel-size", "0.04", "--frames", "3", "--input"])
+            .arg(&data)
+            .arg("--out")
+            .arg(out.join(mesh))
+            .args(extra)
+            .output()
+            .unwrap()
+    };
+    let st = run(&["--colour"], "c.ply");
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let ply = std::fs::read(out.join("c.ply")).unwrap();
+    let header = String::from_utf8_lossy(&ply[..ply.len().min(600)]).to_string();
+    assert!(header.contains("property uchar red\nproperty uchar green\nproperty uchar blue"), "{header}");
+    let st = run(&[], "plain.ply");
+    assert!(st.status.success());
+    assert!(!String::from_utf8_lossy(&std::fs::read(out.join("plain.ply")).unwrap()[..300]).contains("red"));
+    let st = run(&["--colour", "--backend", "gpu"], "g.ply");
+    assert_eq!(st.status.code(), Some(1));
+    let err = String::from_utf8_lossy(&st.stderr);
+    assert!(err.contains("--colour needs --backend cpu"), "{err}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
 fn bench_quick_rays_scenario_writes_json_and_report() {
     let out = tmp("bench");
     let st = occlude()
