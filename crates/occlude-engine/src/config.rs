@@ -52,6 +52,10 @@ pub struct EngineConfig {
     /// meshed at full resolution.
     #[serde(default)]
     pub lod: Option<crate::lod::LodConfig>,
+    /// Collision meshes (see [`crate::colliders`]): when set, every published sector
+    /// mesh comes with a simplified collider in its event. Default `None`.
+    #[serde(default)]
+    pub colliders: Option<crate::colliders::ColliderConfig>,
     /// Compressed (RAM tier) sectors above this many bytes spill to the disk store,
     /// oldest first; bytes. Default 64 MiB. Counted inside `ram_budget_bytes`.
     pub ram_cache_bytes: usize,
@@ -128,6 +132,7 @@ impl Default for EngineConfig {
             ram_budget_bytes: 1 << 30,
             gpu_budget_bytes: 1 << 30,
             lod: None,
+            colliders: None,
             ram_cache_bytes: 64 << 20,
             store_path: None,
             max_residency_moves_per_tick: 16,
@@ -180,6 +185,9 @@ impl EngineConfig {
         }
         if let Some(l) = &self.lod {
             l.validate().map_err(EngineError::InvalidConfig)?;
+        }
+        if let Some(c) = &self.colliders {
+            c.validate().map_err(EngineError::InvalidConfig)?;
         }
         if self.ram_cache_bytes > self.ram_budget_bytes {
             return bad(format!(

@@ -38,6 +38,9 @@ pub struct MeshEvent {
     pub triangles: usize,
     /// The mesh (`None` for `Removed`).
     pub mesh: Option<Arc<Mesh>>,
+    /// The sector's collider, built from `mesh` when `EngineConfig::colliders` is set
+    /// (`None` otherwise and for `Removed`); it shares the event's `version`.
+    pub collider: Option<Arc<Mesh>>,
     /// For `Removed`: the sector left for the RAM / disk tier (it comes back later).
     pub evicted: bool,
 }

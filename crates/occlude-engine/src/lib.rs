@@ -18,6 +18,7 @@
 //!   level borders, chosen by camera distance with hysteresis.
 
 pub mod backend;
+pub mod colliders;
 /// The sector codec lives in the core (map files are written below the engine).
 pub use occlude_core::persist::codec;
 pub mod config;
@@ -37,6 +38,7 @@ pub use backend::{
     BackendMemory, CpuBackend, CpuSectorMesher, FusionBackend, InjectedFault, MarchingCubes, MeshJob, MeshedSector,
     SectorVoxels,
 };
+pub use colliders::ColliderConfig;
 pub use config::{BackPressure, EngineConfig};
 pub use engine::{
     DrawItem, Engine, EngineMemory, EngineTotals, LodStats, TickError, TickReport, TickStage, TICK_HISTORY,

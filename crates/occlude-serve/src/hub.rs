@@ -314,6 +314,7 @@ mod tests {
             bounds: Aabb { min: Vec3::ZERO, max: Vec3::ONE },
             triangles: tris,
             mesh,
+            collider: None,
             evicted: false,
         }
     }

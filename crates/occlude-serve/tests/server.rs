@@ -33,6 +33,7 @@ fn event(kind: MeshEventKind, x: i32, version: u64) -> MeshEvent {
         bounds: Aabb { min: Vec3::ZERO, max: Vec3::ONE },
         triangles: 2,
         mesh,
+        collider: None,
         evicted: false,
     }
 }

@@ -15,6 +15,7 @@ use std::sync::Arc;
 #[derive(Clone, Debug, Default)]
 pub(crate) struct SectorState {
     pub(crate) mesh: Option<Arc<Mesh>>,
+    pub(crate) collider: Option<Arc<Mesh>>,
     pub(crate) revision: u64,
     lod: u8,
     map_version: u64,
@@ -88,8 +89,9 @@ impl MeshTable {
         self.mesh_bytes
     }
 
-    /// Store a new sector mesh and emit its event (an empty mesh removes the old one).
-    pub(crate) fn publish(&mut self, key: SectorKey, lod: u8, map_version: u64, mesh: Mesh) {
+    /// Store a new sector mesh (and its collider, if built) and emit its event (an empty
+    /// mesh removes the old one).
+    pub(crate) fn publish(&mut self, key: SectorKey, lod: u8, map_version: u64, mesh: Mesh, collider: Option<Mesh>) {
         let bounds = self.bounds(key);
         let st = self.sectors.entry(key).or_default();
         let had = st.mesh.is_some();
@@ -100,6 +102,7 @@ impl MeshTable {
             if had {
                 st.revision += 1;
                 st.mesh = None;
+                st.collider = None;
                 self.events.push(MeshEvent {
                     kind: MeshEventKind::Removed,
                     key,
@@ -109,6 +112,7 @@ impl MeshTable {
                     bounds,
                     triangles: 0,
                     mesh: None,
+                    collider: None,
                     evicted: false,
                 });
             }
@@ -116,11 +120,13 @@ impl MeshTable {
         }
         st.revision += 1;
         st.lod = lod;
-        st.mesh_bytes = mesh.bytes();
+        st.mesh_bytes = mesh.bytes() + collider.as_ref().map_or(0, Mesh::bytes);
         self.mesh_bytes += st.mesh_bytes;
         let triangles = mesh.triangle_count();
         let mesh = Arc::new(mesh);
+        let collider = collider.map(Arc::new);
         st.mesh = Some(mesh.clone());
+        st.collider = collider.clone();
         self.events.push(MeshEvent {
             kind: if had { MeshEventKind::Updated } else { MeshEventKind::Added },
             key,
@@ -130,6 +136,7 @@ impl MeshTable {
             bounds,
             triangles,
             mesh: Some(mesh),
+            collider,
             evicted: false,
         });
     }
@@ -150,6 +157,7 @@ impl MeshTable {
                 bounds: self.bounds(key),
                 triangles: 0,
                 mesh: None,
+                collider: None,
                 evicted,
             });
         }
@@ -251,12 +259,12 @@ mod tests {
         t.mark_dirty(k, 9);
         assert_eq!(t.pending().collect::<Vec<_>>(), vec![(k, 5)], "the first dirty tick is kept");
         // An empty mesh for a sector without one says nothing.
-        t.publish(k, 0, 1, Mesh::default());
+        t.publish(k, 0, 1, Mesh::default(), None);
         assert_eq!(t.events_len(), 0);
-        t.publish(k, 0, 2, triangle());
-        t.publish(k, 1, 3, triangle());
-        t.publish(k, 1, 4, Mesh::default());
-        t.publish(k, 0, 5, triangle());
+        t.publish(k, 0, 2, triangle(), None);
+        t.publish(k, 1, 3, triangle(), None);
+        t.publish(k, 1, 4, Mesh::default(), None);
+        t.publish(k, 0, 5, triangle(), None);
         assert!(t.mesh_bytes() > 0);
         let st = t.withdraw(k, true);
         assert_eq!(t.mesh_bytes(), 0);
@@ -270,7 +278,7 @@ mod tests {
         // Back from a cold tier the sector continues its revisions.
         t.restored(k, st.revision + 1, 10);
         assert!(t.is_pending(k) && !t.has_mesh(k));
-        t.publish(k, 0, 6, triangle());
+        t.publish(k, 0, 6, triangle(), None);
         assert_eq!(t.drain_events()[0].version, 6);
         assert_eq!(t.meshed_keys(), vec![k]);
         assert_eq!(t.merged().triangle_count(), 1);

@@ -1,15 +1,17 @@
 //! The meshing stage of a tick: dirty sectors in priority order (see
 //! [`crate::scheduler`]), meshed in parallel batches while the cost model's prediction
-//! fits the time left, post-mesh passes, then published to the mesh table.
+//! fits the time left, post-mesh passes and colliders, then published to the mesh table.
 
 use super::{ms_since, Engine, TickReport, TickStage};
 use crate::backend::{MeshJob, MeshedSector};
+use crate::colliders::{build_collider, sector_faces};
 use crate::error::EngineError;
 use crate::passes::PassContext;
 use crate::scheduler::Priority;
 use crate::view::{Aabb, Frustum};
 use glam::Vec3;
 use occlude_core::keys::SectorKey;
+use occlude_core::Mesh;
 use rayon::prelude::*;
 use std::collections::BTreeSet;
 use std::time::Instant;
@@ -95,7 +97,7 @@ impl Engine {
             Ok(meshed) => {
                 for m in meshed {
                     if self.meshes.has_mesh(m.key) {
-                        self.meshes.publish(m.key, m.lod, m.map_version, m.mesh);
+                        self.meshes.publish(m.key, m.lod, m.map_version, m.mesh, None);
                     }
                 }
             }
@@ -164,13 +166,13 @@ impl Engine {
             let jobs: Vec<MeshJob> = batch.iter().map(|&k| self.job(k)).collect();
             let Some(meshed) = self.mesh_jobs(&jobs, r) else { break };
             let sector_ms: f64 = meshed.iter().map(|m| m.mesh_ms).sum();
-            let meshed = self.run_passes(meshed);
+            let meshed = self.post_mesh(meshed);
             let ms = ms_since(&tb);
             r.predicted_mesh_ms += pred;
             predicted_ms += pred;
             r.sectors_meshed += meshed.len();
             r.bricks_meshed += bricks_sum;
-            for m in meshed {
+            for (m, collider) in meshed {
                 r.triangles_meshed += m.mesh.triangle_count();
                 let lvl = (m.lod as usize).min(2);
                 // The batch's wall time split in proportion to the measured per-sector
@@ -184,7 +186,7 @@ impl Engine {
                 };
                 r.lod[lvl].meshed += 1;
                 r.lod[lvl].triangles_meshed += m.mesh.triangle_count();
-                self.meshes.publish(m.key, m.lod, m.map_version, m.mesh);
+                self.meshes.publish(m.key, m.lod, m.map_version, m.mesh, collider);
             }
             // Learn from everything the batch cost, publishing included.
             self.cost.observe(ms_since(&tb), bricks_sum, bricks_max, threads);
@@ -222,12 +224,15 @@ impl Engine {
         })
     }
 
-    fn run_passes(&self, meshed: Vec<MeshedSector>) -> Vec<MeshedSector> {
-        if self.passes.is_empty() {
-            return meshed;
-        }
+    /// The post-mesh passes, then the collider of each result when colliders are on;
+    /// in parallel across sectors (their time counts as meshing).
+    fn post_mesh(&self, meshed: Vec<MeshedSector>) -> Vec<(MeshedSector, Option<Mesh>)> {
         let map = self.config.map;
         let passes = &self.passes;
+        let colliders = self.config.colliders;
+        if passes.is_empty() && colliders.is_none() {
+            return meshed.into_iter().map(|m| (m, None)).collect();
+        }
         meshed
             .into_par_iter()
             .map(|mut m| {
@@ -240,7 +245,10 @@ impl Engine {
                 for p in passes {
                     m.mesh = p.apply(&ctx, std::mem::take(&mut m.mesh));
                 }
-                m
+                // A coarse level's voxels are larger: its error bound scales with them.
+                let voxel_m = map.voxel_size_m * (1u32 << m.lod.min(2)) as f32;
+                let collider = colliders.map(|c| build_collider(&m.mesh, voxel_m, sector_faces(m.key, &map), &c));
+                (m, collider)
             })
             .collect()
     }
