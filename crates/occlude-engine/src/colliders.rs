@@ -135,7 +135,7 @@ pub fn deviation_m(from: &Mesh, to: &Mesh, cell_m: f32) -> f32 {
     if from.indices.is_empty() {
         return 0.0;
     }
-    if to.indices.is_empty() || !(cell_m > 0.0) {
+    if to.indices.is_empty() || cell_m.is_nan() || cell_m <= 0.0 {
         return f32::INFINITY;
     }
     let cell = |p: Vec3| (p / cell_m).floor().as_ivec3().to_array();
