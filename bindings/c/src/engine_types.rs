@@ -274,8 +274,9 @@ impl OccludeEngineConfig {
             slice_fusion: flag(self.slice_fusion, "slice_fusion")?,
             fusion_share: self.fusion_share,
             fail_over_to_cpu: flag(self.fail_over_to_cpu, "fail_over_to_cpu")?,
-            // Not in the C struct (yet): C callers get the Rust default.
+            // Not in the C struct (yet): C callers get the Rust defaults (no colliders).
             gpu_mirror_every_ticks: EngineConfig::default().gpu_mirror_every_ticks,
+            colliders: None,
         };
         let device = match self.backend {
             x if x == OccludeBackend::Cpu as u32 => None,
