@@ -98,6 +98,11 @@ RUST_FIELDS = {
     "budget_margin": "budget_margin", "slice_fusion": "slice_fusion", "fusion_share": "fusion_share",
     "fail_over_to_cpu": "fail_over_to_cpu", "gpu_mirror_every_ticks": "gpu_mirror_every_ticks",
 }
+# Rust fields deliberately not in the Python API yet, each with its reason (the test still
+# fails on any other field that lacks a keyword).
+RUST_ONLY = {
+    "colliders": "collision meshes (issue 18) reach Rust mesh events only; Python has no collider arrays yet",
+}
 
 
 def leaves(d, prefix=""):
@@ -111,7 +116,7 @@ def leaves(d, prefix=""):
 
 def test_every_rust_config_field_has_a_keyword_with_the_rust_default():
     rust = dict(leaves(occlude.Engine._rust_default_config()))
-    uncovered = [p for p in rust if not any(p == k or p.startswith(k + ".") for k in RUST_FIELDS)]
+    uncovered = [p for p in rust if p not in RUST_ONLY and not any(p == k or p.startswith(k + ".") for k in RUST_FIELDS)]
     assert not uncovered, f"Rust EngineConfig fields without a Python keyword: {uncovered}"
     d = occlude.Engine.defaults()
     covered = set()
