@@ -798,18 +798,7 @@ namespace Occlude
         /// <summary>Copy the mesh of the last BuildLodMesh (as CopyMergedMesh).</summary>
         public void CopyLodMesh(float[] positions, float[] normals, int[] indices, out int vertices, out int indexCount)
         {
-            if (positions == null || indices == null) throw new ArgumentNullException(positions == null ? "positions" : "indices");
-            if (normals != null && normals.Length < positions.Length) throw new ArgumentException("normals shorter than positions");
-            UIntPtr vw, iw;
-            fixed (float* p = positions)
-            fixed (float* n = normals)
-            fixed (int* i = indices)
-            {
-                OccludeException.Check(Native.occlude_copy_lod_mesh(h, p, n, (UIntPtr)(uint)(positions.Length / 3),
-                    (uint*)i, (UIntPtr)(uint)indices.Length, out vw, out iw));
-            }
-            vertices = (int)vw.ToUInt64();
-            indexCount = (int)iw.ToUInt64();
+            CopyMesh(Native.occlude_copy_lod_mesh, positions, normals, indices, out vertices, out indexCount);
         }
 
         public void Dispose() { h.Dispose(); }
@@ -850,6 +839,15 @@ namespace Occlude
         /// <summary>Copy the merged mesh (positions / normals: 3 floats per vertex; normals may be null).</summary>
         public void CopyMergedMesh(float[] positions, float[] normals, int[] indices, out int vertices, out int indexCount)
         {
+            CopyMesh(Native.occlude_copy_merged_mesh, positions, normals, indices, out vertices, out indexCount);
+        }
+
+        delegate Status CopyCall(ReconstructionHandle r, float* positions, float* normals, UIntPtr vertexCapacity,
+            uint* indices, UIntPtr indexCapacity, out UIntPtr verticesWritten, out UIntPtr indicesWritten);
+
+        /// <summary>The two-call copy shared by the merged and the LoD mesh.</summary>
+        void CopyMesh(CopyCall call, float[] positions, float[] normals, int[] indices, out int vertices, out int indexCount)
+        {
             if (positions == null || indices == null) throw new ArgumentNullException(positions == null ? "positions" : "indices");
             if (normals != null && normals.Length < positions.Length) throw new ArgumentException("normals shorter than positions");
             UIntPtr vw, iw;
@@ -857,7 +855,7 @@ namespace Occlude
             fixed (float* n = normals)
             fixed (int* i = indices)
             {
-                OccludeException.Check(Native.occlude_copy_merged_mesh(h, p, n, (UIntPtr)(uint)(positions.Length / 3),
+                OccludeException.Check(call(h, p, n, (UIntPtr)(uint)(positions.Length / 3),
                     (uint*)i, (UIntPtr)(uint)indices.Length, out vw, out iw));
             }
             vertices = (int)vw.ToUInt64();
