@@ -2,11 +2,17 @@
 //! every pixel of 4 held-out 640×480 views cast as one batch, several times; prints the
 //! median rays per second (all threads and one thread) and the hit rate.
 //!
-//! `cargo run --release -p occlude-sim --example query_bench [-- --repeats N]`
+//! `--esdf`: instead, the ESDF of a 5 × 5 × 3 m box at 5 cm around the middle of the room
+//! on a 2 cm map fused along the room walk (640×480, 30 Hz): the median full build and
+//! the median incremental update after each frame.
+//!
+//! `cargo run --release -p occlude-sim --example query_bench [-- --repeats N] [--esdf]`
 #![allow(clippy::unwrap_used, clippy::expect_used)]
 
 use glam::Vec3;
+use occlude_core::query::Esdf;
 use occlude_core::{FusionConfig, MapConfig, Reconstruction};
+use occlude_sim::scenario::room_scan_walk;
 use occlude_sim::scene::{Shape, ShapeScene};
 use occlude_sim::sensor::{DepthCamera, NoiseModel};
 use occlude_sim::trajectory::orbit;
@@ -20,6 +26,9 @@ fn main() {
         .and_then(|i| args.get(i + 1))
         .map(|s| s.parse::<usize>().expect("--repeats N"))
         .unwrap_or(5);
+    if args.iter().any(|a| a == "--esdf") {
+        return esdf(repeats);
+    }
     let scene = ShapeScene {
         shapes: vec![
             Shape::Box { center: Vec3::new(0.0, -0.5, 0.0), half: Vec3::new(1.5, 0.5, 1.5), yaw: 0.0 },
@@ -73,6 +82,54 @@ fn main() {
         all.current_num_threads(),
         r_one / 1e6,
         c_one * 1e6,
+    );
+}
+
+fn median(v: &mut [f64]) -> f64 {
+    v.sort_by(f64::total_cmp);
+    v.get(v.len() / 2).copied().unwrap_or(f64::NAN)
+}
+
+fn esdf(repeats: usize) {
+    let scene = ShapeScene::room();
+    let cam = DepthCamera { noise: NoiseModel::None, max_range_m: 10.0, ..DepthCamera::kinect() };
+    let mut recon = Reconstruction::new(MapConfig::with_voxel_size(0.02), FusionConfig::default()).unwrap();
+    let (lo, hi) = (Vec3::new(-2.5, 0.0, -2.5), Vec3::new(2.5, 3.0, 2.5));
+    let mut field = Esdf::new(lo, hi, 0.05).unwrap();
+    let (mut inc_ms, mut inc_cpu, mut changed, mut sectors) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    for (i, tp) in room_scan_walk(6.0).iter().enumerate() {
+        let (frame, _) = cam.capture(&scene, tp.pose, tp.t_s, 0, i as u64);
+        recon.integrate(&frame).unwrap();
+        let c0 = cpu_s();
+        let s = field.update(&recon.query()).unwrap();
+        if !s.full {
+            inc_ms.push(s.ms);
+            inc_cpu.push((cpu_s() - c0) * 1e3);
+            changed.push(s.cells_changed as f64);
+            sectors.push(s.sectors_changed as f64);
+        }
+    }
+    let (mut full_ms, mut full_cpu) = (Vec::new(), Vec::new());
+    for _ in 0..repeats {
+        let mut f = Esdf::new(lo, hi, 0.05).unwrap();
+        let c0 = cpu_s();
+        full_ms.push(f.update(&recon.query()).unwrap().ms);
+        full_cpu.push((cpu_s() - c0) * 1e3);
+    }
+    let [nx, ny, nz] = field.dims();
+    println!(
+        "ESDF {nx}x{ny}x{nz} cells at 5 cm over a {} brick map, {} threads: full build {:.1} ms ({:.1} ms CPU, median of \
+         {repeats}); incremental per frame of the walk {:.2} ms ({:.1} ms CPU; {:.0} sectors, {:.0} cells changed; \
+         medians of {} frames)",
+        recon.map.brick_count(),
+        rayon::current_num_threads(),
+        median(&mut full_ms),
+        median(&mut full_cpu),
+        median(&mut inc_ms),
+        median(&mut inc_cpu),
+        median(&mut sectors),
+        median(&mut changed),
+        inc_ms.len(),
     );
 }
 

@@ -3,12 +3,16 @@
 //! ([`MapQuery::distance`]). Both read the voxels the mesher reads, interpolated
 //! trilinearly between voxel centres, so a hit lies on (within interpolation error of)
 //! the surface the mesh shows. Plane anchors come from the mesh ([`planes`]). Voxels under a weight threshold count as unknown: a ray
-//! passes through unknown space and a point there has no distance.
+//! passes through unknown space and a point there has no distance. Beyond the band,
+//! [`Esdf`] keeps a Euclidean signed distance field over a requested box, updated
+//! incrementally from the sectors that changed.
 
+mod esdf;
 pub mod planes;
 mod raycast;
 mod sampler;
 
+pub use esdf::{Esdf, EsdfStats, MAX_ESDF_AXIS_CELLS, MAX_ESDF_CELLS};
 pub use planes::{detect_planes, Plane, PlaneConfig, PlaneKind};
 pub use raycast::RayHit;
 
