@@ -57,6 +57,9 @@ pub enum Scenario {
     SweepSectorSize,
     /// Per-frame cost and memory as the map grows (7-Scenes, all 300 frames, 2 cm).
     SweepMapSize,
+    /// The shared-map server on loopback: two devices stream 7-Scenes at 30 Hz, 2 cm; a
+    /// viewer times frame send → mesh event (p50 / p95 / max).
+    IngestLatency,
 }
 
 impl Scenario {
@@ -132,6 +135,8 @@ pub struct ScenarioResult {
     /// Sweeps: named series of (x, y) points.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub series: BTreeMap<String, Vec<(f64, f64)>>,
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub latency: Option<crate::bench_ingest::IngestLatency>,
     pub wall_s: f64,
 }
 
@@ -367,6 +372,7 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
         measured: None,
         open3d: None,
         series: BTreeMap::new(),
+        latency: None,
         wall_s: 0.0,
     };
     match s {
@@ -556,6 +562,14 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                 push(&mut r, "sectors", sb as f64, recon.map().sector_keys().len() as f64);
             }
         }
+        Scenario::IngestLatency => {
+            let l = crate::bench_ingest::run(&args.data, q)?;
+            r.description = format!(
+                "occlude serve --ingest in-process on loopback: {} devices stream {} 7-Scenes frames each at {} Hz, {} cm; latency = device send → mesh event at a viewer",
+                l.devices, l.frames_per_device, l.fps, l.voxel_size_m * 100.0
+            );
+            r.latency = Some(l);
+        }
         Scenario::SweepMapSize => {
             let n = if q { 60 } else { 300 };
             r.description =
@@ -647,6 +661,12 @@ fn summarise(r: &ScenarioResult) {
                     s.completeness * 100.0
                 ))
                 .unwrap_or_default()
+        );
+    }
+    if let Some(l) = &r.latency {
+        println!(
+            "  latency send → mesh p50 {:.1} ms  p95 {:.1}  max {:.1}  ({} frames timed; {} fused, {} dropped)",
+            l.p50_ms, l.p95_ms, l.max_ms, l.timed, l.fused, l.dropped
         );
     }
     for (name, pts) in &r.series {

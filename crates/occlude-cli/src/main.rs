@@ -3,6 +3,7 @@
 
 mod args;
 mod bench;
+mod bench_ingest;
 mod demo;
 mod ghosts;
 mod plot;

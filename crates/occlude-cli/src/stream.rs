@@ -193,6 +193,12 @@ fn percentile(sorted: &[f64], p: f64) -> f64 {
 }
 
 pub fn run(a: StreamArgs) -> Result<()> {
+    stream(&a).map(|_| ())
+}
+
+/// Stream as [`run`] does and return the JSON summary (what `--report` writes), so
+/// `occlude bench` can drive a stream in-process.
+pub fn stream(a: &StreamArgs) -> Result<serde_json::Value> {
     let hp = host_port(&a.to)?;
     let ds = Dataset::open(a.format, &a.input)
         .with_context(|| format!("opening {} dataset {}", a.format, a.input.display()))?;
@@ -350,5 +356,5 @@ pub fn run(a: StreamArgs) -> Result<()> {
     if lost {
         bail!("some frames were never acknowledged within 60 s");
     }
-    Ok(())
+    Ok(summary)
 }

@@ -128,6 +128,34 @@ fn bench_quick_rays_scenario_writes_json_and_report() {
 }
 
 #[test]
+fn bench_ingest_latency_times_frames_of_two_devices_through_the_server() {
+    let data = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../../shared/data");
+    if !data.join("7scenes-redkitchen").exists() {
+        eprintln!("skipping: ../shared/data missing");
+        return;
+    }
+    let out = tmp("bench-ingest");
+    let st = occlude()
+        .args(["bench", "--quick", "--scenario", "ingest-latency", "--out"])
+        .arg(&out)
+        .arg("--data")
+        .arg(&data)
+        .output()
+        .unwrap();
+    assert!(st.status.success(), "{}", String::from_utf8_lossy(&st.stderr));
+    let s: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(out.join("suite.json")).unwrap()).unwrap();
+    let l = &s["results"][0]["latency"];
+    assert_eq!(l["devices"], 2);
+    let (p50, p95, max) = (l["p50_ms"].as_f64().unwrap(), l["p95_ms"].as_f64().unwrap(), l["max_ms"].as_f64().unwrap());
+    assert!(p50 > 0.0 && p50 <= p95 && p95 <= max, "{l}");
+    // Every frame either fused or coalesced away, none lost; each device fused some.
+    let (fused, dropped) = (l["fused"].as_u64().unwrap(), l["dropped"].as_u64().unwrap());
+    assert_eq!(fused + dropped, 2 * l["frames_per_device"].as_u64().unwrap(), "{l}");
+    assert!(fused >= 2 && l["timed"].as_u64().unwrap() >= 2, "{l}");
+    let _ = std::fs::remove_dir_all(&out);
+}
+
+#[test]
 fn demo_building_through_the_engine_reports_budgets_and_latency() {
     let out = tmp("building");
     let st = occlude()
