@@ -97,14 +97,16 @@ fn esdf(repeats: usize) {
     let (lo, hi) = (Vec3::new(-2.5, 0.0, -2.5), Vec3::new(2.5, 3.0, 2.5));
     let mut field = Esdf::new(lo, hi, 0.05).unwrap();
     let (mut inc_ms, mut inc_cpu, mut changed, mut sectors) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
+    let mut inc_seed = Vec::new();
     for (i, tp) in room_scan_walk(6.0).iter().enumerate() {
         let (frame, _) = cam.capture(&scene, tp.pose, tp.t_s, 0, i as u64);
         recon.integrate(&frame).unwrap();
-        let c0 = cpu_s();
+        let c0 = thread_cpu_s();
         let s = field.update(&recon.query()).unwrap();
         if !s.full {
             inc_ms.push(s.ms);
-            inc_cpu.push((cpu_s() - c0) * 1e3);
+            inc_seed.push(s.seed_ms);
+            inc_cpu.push((thread_cpu_s() - c0) * 1e3);
             changed.push(s.cells_changed as f64);
             sectors.push(s.sectors_changed as f64);
         }
@@ -112,25 +114,38 @@ fn esdf(repeats: usize) {
     let (mut full_ms, mut full_cpu) = (Vec::new(), Vec::new());
     for _ in 0..repeats {
         let mut f = Esdf::new(lo, hi, 0.05).unwrap();
-        let c0 = cpu_s();
+        let c0 = thread_cpu_s();
         full_ms.push(f.update(&recon.query()).unwrap().ms);
-        full_cpu.push((cpu_s() - c0) * 1e3);
+        full_cpu.push((thread_cpu_s() - c0) * 1e3);
     }
     let [nx, ny, nz] = field.dims();
     println!(
         "ESDF {nx}x{ny}x{nz} cells at 5 cm over a {} brick map, {} threads: full build {:.1} ms ({:.1} ms CPU, median of \
-         {repeats}); incremental per frame of the walk {:.2} ms ({:.1} ms CPU; {:.0} sectors, {:.0} cells changed; \
+         {repeats}); incremental per frame of the walk {:.2} ms (of which seeding {:.2} ms; {:.1} ms CPU; {:.0} sectors, {:.0} cells changed; \
          medians of {} frames)",
         recon.map.brick_count(),
         rayon::current_num_threads(),
         median(&mut full_ms),
         median(&mut full_cpu),
         median(&mut inc_ms),
+        median(&mut inc_seed),
         median(&mut inc_cpu),
         median(&mut sectors),
         median(&mut changed),
         inc_ms.len(),
     );
+}
+
+/// CPU time of all the process's threads, seconds, in nanoseconds' resolution (the sum
+/// of `/proc/self/task/*/schedstat`; Linux, 0 elsewhere): the ESDF's updates are a few
+/// of `/proc/self/stat`'s 10 ms ticks.
+fn thread_cpu_s() -> f64 {
+    let Ok(dir) = std::fs::read_dir("/proc/self/task") else { return 0.0 };
+    dir.flatten()
+        .filter_map(|t| std::fs::read_to_string(t.path().join("schedstat")).ok())
+        .filter_map(|s| s.split_whitespace().next().and_then(|x| x.parse::<f64>().ok()))
+        .sum::<f64>()
+        * 1e-9
 }
 
 /// Process CPU time (user + system), seconds, from `/proc/self/stat` (Linux; 0 elsewhere).

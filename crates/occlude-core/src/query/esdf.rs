@@ -13,7 +13,7 @@
 //! since the last update, only their cells are re-seeded, and each pass recomputes only
 //! the lines whose input changed, so an update equals a full rebuild bit for bit.
 
-use super::sampler::{Corners, Sampler};
+use super::sampler::{brick_of, floor, Corners, Sampler};
 use super::{MapQuery, QueryError};
 use crate::keys::{SectorKey, BRICK_SIDE};
 use glam::{IVec3, Vec3};
@@ -41,6 +41,8 @@ pub struct EsdfStats {
     pub signs_changed: usize,
     /// Wall time of the update, milliseconds.
     pub ms: f64,
+    /// Of which re-seeding from the TSDF (the rest is propagation).
+    pub seed_ms: f64,
 }
 
 /// A Euclidean signed distance field over an axis-aligned box, kept up to date from a
@@ -223,81 +225,85 @@ impl Esdf {
             }
         }
         let mut changed: Vec<SectorKey> = if full {
-            Vec::new()
+            // Everything: cells of sectors without bricks are unknown, the rest re-seeded.
+            self.seed.fill(f32::INFINITY);
+            self.inside.fill(false);
+            versions.keys().copied().collect()
         } else {
             let mut c: Vec<SectorKey> =
                 versions.iter().filter(|(k, v)| self.versions.get(k) != Some(v)).map(|(k, _)| *k).collect();
             c.extend(self.versions.keys().filter(|k| !versions.contains_key(k)));
-            c.sort_unstable();
             c
         };
-        let sectors_changed = if full { versions.len() } else { changed.len() };
+        changed.sort_unstable();
+        let sectors_changed = changed.len();
         self.versions = versions;
         self.seen_map = Some(geometry);
 
         let [nx, ny, nz] = self.dims;
         let trunc_m = q.truncation_voxels * vs;
+        let n = cfg.sector_bricks;
         let mut stats = EsdfStats { full, sectors_changed, ..EsdfStats::default() };
-        let (rows, signs) = if full {
-            self.seed_all(q, trunc_m);
-            stats.cells_reseeded = self.seed.len();
-            (vec![true; ny * nz], 0)
-        } else {
-            // Cells whose centre voxel lies in a changed sector (a conservative range: a
-            // cell re-seeded needlessly gets the same seed).
-            let boxes: Vec<([usize; 3], [usize; 3])> = changed
-                .drain(..)
-                .filter_map(|sk| {
-                    let lo = (sk.0 * side).as_vec3() * vs;
-                    let hi = ((sk.0 + 1) * side).as_vec3() * vs;
-                    let mut r = ([0; 3], [0; 3]);
-                    for a in 0..3 {
-                        let i0 = ((lo[a] - self.origin[a]) / self.cell_m - 0.5).floor() as i64 - 1;
-                        let i1 = ((hi[a] - self.origin[a]) / self.cell_m - 0.5).ceil() as i64 + 2;
-                        let n = self.dims[a] as i64;
-                        r.0[a] = i0.clamp(0, n) as usize;
-                        r.1[a] = i1.clamp(0, n) as usize;
-                        if r.0[a] >= r.1[a] {
-                            return None;
-                        }
+        // Each cell belongs to the sector of the voxel at the floor of its centre (the
+        // first corner of its trilinear stencil; the other corners lie in that sector or
+        // in border bricks of its neighbours, whose changes bump this sector too).
+        let this = &*self;
+        // Only the cells whose seed or sign differs come back (the apply loop is serial).
+        let seeds: Vec<SectorSeeds> = changed
+            .par_iter()
+            .map_init(
+                || Sampler::new(map, this.min_weight),
+                |s, &sk| {
+                    let mut bits = vec![0u64; ((n * n * n) as usize).div_ceil(64)];
+                    for b in map.sector_brick_keys(sk) {
+                        let l = b.0 - sk.0 * n;
+                        let i = (l.x + n * (l.y + n * l.z)) as usize;
+                        bits[i / 64] |= 1 << (i % 64);
                     }
-                    Some(r)
-                })
-                .collect();
-            let seeds: Vec<Vec<(usize, f32, bool)>> = boxes
-                .par_iter()
-                .map_init(
-                    || Sampler::new(map, self.min_weight),
-                    |s, (lo, hi)| {
-                        let mut out = Vec::with_capacity((hi[0] - lo[0]) * (hi[1] - lo[1]) * (hi[2] - lo[2]));
-                        for z in lo[2]..hi[2] {
-                            for y in lo[1]..hi[1] {
-                                for x in lo[0]..hi[0] {
-                                    let (f, inside) = seed_of(s, self.cell_centre(x, y, z), trunc_m, self.cell_m);
-                                    out.push((x + nx * (y + ny * z), f, inside));
+                    let (mut seen, mut out) = (0, Vec::new());
+                    let Some((lo, hi)) = this.cells_near(sk, side, vs) else { return (seen, out) };
+                    for z in lo[2]..hi[2] {
+                        for y in lo[1]..hi[1] {
+                            for x in lo[0]..hi[0] {
+                                let c = this.cell_centre(x, y, z);
+                                let v = floor(s.to_grid(c));
+                                let l = brick_of(v).0 - sk.0 * n;
+                                if l.min_element() < 0 || l.max_element() >= n {
+                                    continue;
+                                }
+                                let i = (l.x + n * (l.y + n * l.z)) as usize;
+                                let seed = if bits[i / 64] >> (i % 64) & 1 == 1 {
+                                    seed_of(s, c, trunc_m, this.cell_m)
+                                } else {
+                                    (f32::INFINITY, false)
+                                };
+                                let cell = x + nx * (y + ny * z);
+                                seen += 1;
+                                if this.seed[cell].to_bits() != seed.0.to_bits() || this.inside[cell] != seed.1 {
+                                    out.push((cell, seed.0, seed.1));
                                 }
                             }
                         }
-                        out
-                    },
-                )
-                .collect();
-            let mut rows = vec![false; ny * nz];
-            let mut signs = 0;
-            for (i, f, inside) in seeds.into_iter().flatten() {
-                stats.cells_reseeded += 1;
-                if self.seed[i].to_bits() != f.to_bits() {
-                    self.seed[i] = f;
-                    rows[i / nx] = true;
-                }
-                if self.inside[i] != inside {
-                    self.inside[i] = inside;
-                    signs += 1;
-                }
+                    }
+                    (seen, out)
+                },
+            )
+            .collect();
+        let mut rows = vec![full; ny * nz];
+        let mut signs = 0;
+        stats.cells_reseeded = seeds.iter().map(|(n, _)| n).sum();
+        for (i, f, inside) in seeds.into_iter().flat_map(|(_, v)| v) {
+            if self.seed[i].to_bits() != f.to_bits() {
+                self.seed[i] = f;
+                rows[i / nx] = true;
             }
-            (rows, signs)
-        };
+            if self.inside[i] != inside {
+                self.inside[i] = inside;
+                signs += 1;
+            }
+        }
         stats.signs_changed = signs;
+        stats.seed_ms = t0.elapsed().as_secs_f64() * 1e3;
         let cols_y = self.pass_x_rows(&rows);
         let cols_z = self.pass_y_cols(&cols_y);
         stats.cells_changed = self.pass_z_cols(&cols_z);
@@ -305,24 +311,23 @@ impl Esdf {
         Ok(stats)
     }
 
-    fn seed_all(&mut self, q: &MapQuery<'_>, trunc_m: f32) {
-        let [nx, ny, _] = self.dims;
-        let slab = nx * ny;
-        let (origin, cell) = (self.origin, self.cell_m);
-        let map = q.map();
-        let w = self.min_weight;
-        self.seed.par_chunks_mut(slab).zip(self.inside.par_chunks_mut(slab)).enumerate().for_each_init(
-            || Sampler::new(map, w),
-            |s, (z, (f, ins))| {
-                for y in 0..ny {
-                    for x in 0..nx {
-                        let c = origin + (Vec3::new(x as f32, y as f32, z as f32) + 0.5) * cell;
-                        let i = x + nx * y;
-                        (f[i], ins[i]) = seed_of(s, c, trunc_m, cell);
-                    }
-                }
-            },
-        );
+    /// Cell index ranges that hold every cell whose centre lies in sector `sk` (a
+    /// cell or so wider; callers test membership exactly). `None` when none do.
+    fn cells_near(&self, sk: SectorKey, side: i32, vs: f32) -> Option<([usize; 3], [usize; 3])> {
+        let lo = (sk.0 * side).as_vec3() * vs;
+        let hi = ((sk.0 + 1) * side).as_vec3() * vs;
+        let mut r = ([0; 3], [0; 3]);
+        for a in 0..3 {
+            let i0 = ((lo[a] - self.origin[a]) / self.cell_m - 0.5).floor() as i64 - 1;
+            let i1 = ((hi[a] - self.origin[a]) / self.cell_m - 0.5).ceil() as i64 + 2;
+            let n = self.dims[a] as i64;
+            r.0[a] = i0.clamp(0, n) as usize;
+            r.1[a] = i1.clamp(0, n) as usize;
+            if r.0[a] >= r.1[a] {
+                return None;
+            }
+        }
+        Some(r)
     }
 
     /// x pass over the marked rows (`y + ny·z`); returns the (x, z) columns whose output
@@ -336,7 +341,7 @@ impl Esdf {
             .enumerate()
             .filter(|(r, _)| rows[*r])
             .map_init(Envelope::default, |e, (r, out)| {
-                let xs = e.transform(&seed[r * nx..(r + 1) * nx], out);
+                let xs = e.transform(&seed[r * nx..(r + 1) * nx], out).to_vec();
                 (r, xs)
             })
             .collect();
@@ -371,7 +376,7 @@ impl Esdf {
                         for (y, v) in out.iter_mut().enumerate() {
                             *v = dst[x + nx * y];
                         }
-                        for y in e.transform(f, out) {
+                        for &y in e.transform(f, out) {
                             dst[x + nx * y] = out[y];
                             hit.push(x + nx * y);
                         }
@@ -423,6 +428,10 @@ fn seed_of(s: &mut Sampler<'_>, centre: Vec3, trunc_m: f32, cell_m: f32) -> (f32
     (f32::INFINITY, v < 0.0)
 }
 
+/// Of one re-seeded sector: how many cells were looked at, and `(cell, seed, inside)`
+/// for those that differ from the field's.
+type SectorSeeds = (usize, Vec<(usize, f32, bool)>);
+
 /// Scratch for the 1-D lower envelope of parabolas.
 #[derive(Default)]
 struct Envelope {
@@ -430,13 +439,14 @@ struct Envelope {
     sites: Vec<usize>,
     /// Where each starts being the lowest.
     starts: Vec<f64>,
+    /// Indices the last transform changed.
+    changed: Vec<usize>,
 }
 
 impl Envelope {
     /// Exact 1-D squared distance transform `out[q] = min_p (q - p)² + f[p]` (infinite
-    /// `f`: no site there). Writes only the entries that change and returns their
-    /// indices.
-    fn transform(&mut self, f: &[f32], out: &mut [f32]) -> Vec<usize> {
+    /// `f`: no site there). Writes only the entries that change and returns them.
+    fn transform(&mut self, f: &[f32], out: &mut [f32]) -> &[usize] {
         self.sites.clear();
         self.starts.clear();
         for (q, &fq) in f.iter().enumerate() {
@@ -459,7 +469,7 @@ impl Envelope {
             self.sites.push(q);
             self.starts.push(s);
         }
-        let mut changed = Vec::new();
+        self.changed.clear();
         let mut k = 0;
         for (q, o) in out.iter_mut().enumerate() {
             let v = if self.sites.is_empty() {
@@ -474,10 +484,10 @@ impl Envelope {
             };
             if o.to_bits() != v.to_bits() {
                 *o = v;
-                changed.push(q);
+                self.changed.push(q);
             }
         }
-        changed
+        &self.changed
     }
 }
 
@@ -503,8 +513,8 @@ mod tests {
     fn one_d_transform_matches_brute_force() {
         let f = [f32::INFINITY, 4.0, f32::INFINITY, f32::INFINITY, 0.25, f32::INFINITY, 9.0, 0.0, f32::INFINITY];
         let mut out = vec![f32::NAN; f.len()];
-        let changed = Envelope::default().transform(&f, &mut out);
-        assert_eq!(changed.len(), f.len());
+        let mut e = Envelope::default();
+        assert_eq!(e.transform(&f, &mut out).len(), f.len());
         for (q, &o) in out.iter().enumerate() {
             let brute =
                 f.iter().enumerate().map(|(p, &fp)| (q as f32 - p as f32).powi(2) + fp).fold(f32::INFINITY, f32::min);
