@@ -1,20 +1,23 @@
 // Marching cubes on the GPU, mirroring occlude_core::mesh (same generated case table, same
 // corner and edge conventions, same interpolation clamp, same one-sided gradients).
-// Three kernels over the bricks of the dirty sectors of one update:
+// Three kernels over the bricks of all dirty sectors of one update, one dispatch each:
 //   count: one workgroup per brick (8×8 threads × 8 z) that first gathers the brick and
 //          its apron into workgroup memory; triangles per brick and per column of cubes;
-//   scan:  one thread per sector, exclusive prefix sum of its bricks' counts and the
-//          sector total (read back for all sectors in one copy);
-//   emit:  dispatched per sector into that sector's pooled vertex/index buffers (the
-//          dispatches are independent: group 0 is read-only in emit); it skips bricks
-//          count found empty and takes the column counts from count; each
-//          brick writes at its scanned offset plus a workgroup prefix of its threads, so
-//          the output order is deterministic. Writes past the sector buffer's capacity
-//          are dropped; the host sees total > capacity and re-emits into a larger buffer
-//          before the sector is ever drawn.
+//   scan:  one thread per sector, exclusive prefix sum of its bricks' counts, each
+//          brick's sector, and the sector total (read back for all sectors in one copy);
+//   emit:  one workgroup per brick over all dirty sectors, for the arena chunk of its
+//          dispatch (one dispatch per chunk, in practice one), each sector written at its
+//          range from the per-sector parameter array. It skips bricks count found empty
+//          before their gather and takes the column counts from count, so it classifies
+//          only the cubes of non-empty columns' bricks again; each brick writes at its
+//          range start plus its scanned offset plus a workgroup prefix of its threads, so
+//          the output order is deterministic (the same as one sector at a time). Writes
+//          past a range's capacity are dropped; the host sees total > capacity and
+//          re-emits that sector into a larger range before it is ever drawn.
 // Vertices are not welded on the GPU: each triangle has its own three vertices (24-byte
-// position + normal) and the index buffer is the identity; `GpuReconstruction::mesh`
-// welds on readback (border and interior duplicates are bit-identical, as on the CPU).
+// position + normal) and the indices are the identity (chunk vertex numbers);
+// `GpuReconstruction::mesh` welds on readback (border and interior duplicates are
+// bit-identical, as on the CPU).
 
 struct MeshParams {
     voxel_size_m: f32,
@@ -32,9 +35,16 @@ struct MeshBrick {
 
 struct SectorParams {
     capacity_tris: u32,
-    first_brick: u32,
-    brick_count: u32,
-    sector_index: u32,
+    first_tri: u32,
+    chunk: u32,
+    flags: u32,
+}
+
+struct ChunkParams {
+    chunk: u32,
+    pad0: u32,
+    pad1: u32,
+    pad2: u32,
 }
 
 @group(0) @binding(0) var<uniform> P: MeshParams;
@@ -43,26 +53,26 @@ struct SectorParams {
 // 0xffffffff where the neighbour brick is not allocated.
 @group(0) @binding(2) var<storage, read> neighbours: array<u32>;
 @group(0) @binding(3) var<storage, read> bricks: array<MeshBrick>;
-// Per brick: [2b] triangle count, [2b+1] offset inside its sector. Written by count and
-// scan; emit reads the same buffer through `brick_offsets`, declared read-only, so that
-// its per-sector dispatches share no writable binding and need no barrier between them.
-@group(0) @binding(4) var<storage, read_write> brick_scan: array<u32>;
-@group(0) @binding(4) var<storage, read> brick_offsets: array<u32>;
+// Per brick, BRICK_WORDS words: [0] triangle count, [1] offset inside its sector, [2] its
+// sector, [3] unused, [4..68] the triangle count of each (x, y) column of cubes. Written by
+// count and scan; emit reads it through `brick_data_in`, declared read-only, so that emit
+// shares no writable binding with anything but its chunk's output.
+@group(0) @binding(4) var<storage, read_write> brick_data: array<u32>;
+@group(0) @binding(4) var<storage, read> brick_data_in: array<u32>;
 // Per sector: (first brick, brick count).
 @group(0) @binding(5) var<storage, read> sector_ranges: array<vec2<u32>>;
 @group(0) @binding(6) var<storage, read_write> sector_counts: array<u32>;
 // 256 rows × 16 edge indices (-1 terminated), then 12 × (corner a, corner b).
 @group(0) @binding(7) var<storage, read> tables: array<i32>;
-// Per brick, 64 words: the triangle count of each (x, y) column of cubes, written by count
-// and read by emit (through the read-only `column_counts_in`), so that emit does not
-// classify every cube a second time.
-@group(0) @binding(8) var<storage, read_write> column_counts: array<u32>;
-@group(0) @binding(8) var<storage, read> column_counts_in: array<u32>;
+// Per sector of the update: its range, chunk and flags (bit 0: skip).
+@group(0) @binding(8) var<storage, read> sectors: array<SectorParams>;
 
-@group(1) @binding(0) var<uniform> S: SectorParams;
+@group(1) @binding(0) var<uniform> C: ChunkParams;
 @group(1) @binding(1) var<storage, read_write> out_vertices: array<f32>;
 @group(1) @binding(2) var<storage, read_write> out_indices: array<u32>;
 
+const BRICK_WORDS: u32 = 68u;
+const SECTOR_SKIP: u32 = 1u;
 const MISSING: f32 = 8.0;
 const NO_SLOT: u32 = 0xffffffffu;
 
@@ -209,20 +219,20 @@ fn count(
     let slot = bricks[b].slot;
     if load_block(slot, li) != 3u {
         if li == 0u {
-            brick_scan[2u * b] = 0u;
+            brick_data[b * BRICK_WORDS] = 0u;
         }
         return;
     }
     let n = column_triangles(i32(lid.x), i32(lid.y));
     wg_counts[li] = n;
-    column_counts[b * 64u + li] = n;
+    brick_data[b * BRICK_WORDS + 4u + li] = n;
     workgroupBarrier();
     if li == 0u {
         var total = 0u;
         for (var i = 0u; i < 64u; i++) {
             total += wg_counts[i];
         }
-        brick_scan[2u * b] = total;
+        brick_data[b * BRICK_WORDS] = total;
     }
 }
 
@@ -235,8 +245,9 @@ fn scan(@builtin(global_invocation_id) gid: vec3<u32>) {
     let r = sector_ranges[s];
     var running = 0u;
     for (var i = r.x; i < r.x + r.y; i++) {
-        brick_scan[2u * i + 1u] = running;
-        running += brick_scan[2u * i];
+        brick_data[i * BRICK_WORDS + 1u] = running;
+        brick_data[i * BRICK_WORDS + 2u] = s;
+        running += brick_data[i * BRICK_WORDS];
     }
     sector_counts[s] = running;
 }
@@ -259,13 +270,18 @@ fn emit(
     @builtin(local_invocation_index) li: u32,
     @builtin(local_invocation_id) lid: vec3<u32>,
 ) {
-    let local_b = brick_index(wid, nwg);
-    if local_b >= S.brick_count {
+    let b = brick_index(wid, nwg);
+    if b >= P.brick_count {
         return;
     }
-    let b = S.first_brick + local_b;
-    // A brick without triangles (count's result) is skipped before its gather.
-    if brick_offsets[2u * b] == 0u {
+    let base = b * BRICK_WORDS;
+    // A brick without triangles (count's result) is skipped before its gather, as is a
+    // brick of a sector not emitted into this dispatch's chunk.
+    if brick_data_in[base] == 0u {
+        return;
+    }
+    let sp = sectors[brick_data_in[base + 2u]];
+    if (sp.flags & SECTOR_SKIP) != 0u || sp.chunk != C.chunk {
         return;
     }
     let br = bricks[b];
@@ -275,10 +291,10 @@ fn emit(
     if load_block(slot, li) != 3u {
         return;
     }
-    wg_counts[li] = column_counts_in[b * 64u + li];
+    wg_counts[li] = brick_data_in[base + 4u + li];
     workgroupBarrier();
     if li == 0u {
-        var running = brick_offsets[2u * b + 1u];
+        var running = brick_data_in[base + 1u];
         for (var i = 0u; i < 64u; i++) {
             wg_base[i] = running;
             running += wg_counts[i];
@@ -306,7 +322,7 @@ fn emit(
                 break;
             }
             // Past the capacity nothing is written: the host re-emits into a larger buffer.
-            if tri < S.capacity_tris {
+            if tri < sp.capacity_tris {
                 if (done & (1u << u32(e))) == 0u {
                     done |= 1u << u32(e);
                     let ca = u32(tables[4096 + 2 * e]);
@@ -329,7 +345,7 @@ fn emit(
                     edge_pos[e] = pos * vs;
                     edge_nrm[e] = n;
                 }
-                put_vertex(tri * 3u + i % 3u, edge_pos[e], edge_nrm[e]);
+                put_vertex((sp.first_tri + tri) * 3u + i % 3u, edge_pos[e], edge_nrm[e]);
             }
             if i % 3u == 2u {
                 tri += 1u;

@@ -128,16 +128,33 @@ const _: () = {
     assert!(offset_of!(MeshBrick, key) == 4);
 };
 
-/// `SectorParams` in mesh.wgsl (one per pooled sector mesh buffer).
+/// `SectorParams` in mesh.wgsl: one per dirty sector of a mesh update, in one storage
+/// array.
 #[repr(C)]
 #[derive(Copy, Clone, Debug, Default, Pod, Zeroable)]
 pub struct SectorParams {
+    /// Triangles its range holds; emit writes nothing past it.
     pub capacity_tris: u32,
-    pub first_brick: u32,
-    pub brick_count: u32,
-    pub sector_index: u32,
+    /// First triangle of its range in its arena chunk.
+    pub first_tri: u32,
+    /// Its arena chunk.
+    pub chunk: u32,
+    /// [`SECTOR_SKIP`]: emit nothing for it (no target, or not being re-emitted).
+    pub flags: u32,
 }
 const _: () = assert!(size_of::<SectorParams>() == 16);
+
+/// [`SectorParams::flags`] bit: emit skips the sector.
+pub const SECTOR_SKIP: u32 = 1;
+
+/// `ChunkParams` in mesh.wgsl: which arena chunk an emit dispatch writes.
+#[repr(C)]
+#[derive(Copy, Clone, Debug, Default, Pod, Zeroable)]
+pub struct ChunkParams {
+    pub chunk: u32,
+    pub pad: [u32; 3],
+}
+const _: () = assert!(size_of::<ChunkParams>() == 16);
 
 /// One emitted vertex: position and normal, metres / unit (24 bytes, `Float32x3` × 2).
 #[repr(C)]

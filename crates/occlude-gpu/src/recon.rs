@@ -5,15 +5,16 @@
 
 mod fusion;
 mod meshing;
+mod neighbours;
 mod residency;
 mod resources;
 mod timing;
 
-use crate::buffers::{align256, Growable};
+use crate::buffers::Growable;
 use crate::device::{open_device, DeviceConfig, GpuContext};
-use crate::layout::{GpuVertex, SectorParams};
-use crate::pool::{MeshBufferConfig, MeshEntry, MeshPool};
+use crate::pool::{MeshBufferConfig, MeshEntry, MeshPool, TRIANGLE_BYTES};
 use crate::{GpuCounters, GpuError};
+use neighbours::NeighbourTable;
 use occlude_core::keys::BRICK_VOXELS;
 use occlude_core::stats::StageTimes;
 use occlude_core::{BrickIndex, BrickKey, FusionConfig, Integrator, MapConfig, MemoryReport, SectorKey};
@@ -25,6 +26,8 @@ const NO_SLOT: u32 = u32::MAX;
 const INITIAL_SLOTS: u64 = 1024;
 const SLOT_BYTES: u64 = (BRICK_VOXELS * 4) as u64;
 const NEIGHBOURS: usize = 27;
+/// Words per brick of the meshing kernels' brick data (see mesh.wgsl).
+const BRICK_WORDS: u64 = 68;
 
 /// Bytes held, by kind, CPU and GPU. GPU figures are exact: sums of the sizes of the
 /// buffers this reconstruction holds.
@@ -36,9 +39,9 @@ pub struct GpuMemoryReport {
     pub gpu_voxels_bytes: u64,
     /// GPU slot-key and neighbour tables plus marching-cubes tables.
     pub gpu_tables_bytes: u64,
-    /// GPU mesh buffers held by sectors.
+    /// GPU mesh arena ranges held by sectors.
     pub gpu_mesh_bytes: u64,
-    /// GPU mesh buffers free in the pools.
+    /// The rest of the GPU mesh arena: free ranges and space not yet carved.
     pub gpu_mesh_pooled_bytes: u64,
     /// Upload, scratch, uniform, readback and query buffers.
     pub gpu_staging_bytes: u64,
@@ -62,9 +65,9 @@ pub struct GpuStats {
     pub overflows: u64,
     /// Sectors moved to a larger class because their previous mesh filled > 80 %.
     pub grows: u64,
-    /// Mesh buffer entries created.
+    /// Mesh arena ranges carved (new).
     pub mesh_buffers_created: u64,
-    /// Mesh buffer entries reused from a pool (cleared by the clear kernel).
+    /// Mesh arena ranges reused from a free list.
     pub mesh_buffers_reused: u64,
     /// Times the voxel pool grew (×2, copied on the GPU).
     pub pool_grows: u64,
@@ -104,8 +107,8 @@ pub struct GpuReconstruction {
     ts: Option<Timestamps>,
     /// Key each GPU slot currently holds data for (to find fresh and reused slots).
     gpu_keys: Vec<Option<BrickKey>>,
-    /// Mirror of the GPU neighbour table.
-    nbr_mirror: Vec<[u32; NEIGHBOURS]>,
+    /// The GPU neighbour table's mirror, kept as bricks come and go.
+    nbrs: NeighbourTable,
     sectors: FxHashMap<SectorKey, SectorMesh>,
     pool: MeshPool,
     stats: GpuStats,
@@ -129,7 +132,6 @@ impl GpuReconstruction {
     }
 
     /// Build on an already opened device.
-    /// Build on an already opened device.
     pub fn with_context(ctx: GpuContext, map: MapConfig, fusion: FusionConfig) -> Result<Self, GpuError> {
         let map = BrickIndex::new(map)?;
         let integrator = Integrator::new(fusion)?;
@@ -149,7 +151,7 @@ impl GpuReconstruction {
             groups: None,
             ts,
             gpu_keys: vec![None; INITIAL_SLOTS as usize],
-            nbr_mirror: vec![[0; NEIGHBOURS]; INITIAL_SLOTS as usize],
+            nbrs: NeighbourTable::default(),
             sectors: FxHashMap::default(),
             pool: MeshPool::default(),
             stats: GpuStats::default(),
@@ -212,8 +214,8 @@ impl GpuReconstruction {
             &b.groups.buf,
             &b.bricks.buf,
             &b.ranges.buf,
-            &b.brick_scan.buf,
-            &b.column_counts.buf,
+            &b.brick_data.buf,
+            &b.sectors.buf,
             &b.sector_counts.buf,
             &b.counts_read.buf,
             &b.mesh_read.buf,
@@ -234,7 +236,7 @@ impl GpuReconstruction {
             gpu_voxels_bytes: b.voxels.size(),
             gpu_tables_bytes: b.slot_keys.size() + b.neighbours.size() + b.tables.size(),
             gpu_mesh_bytes: mesh_bytes,
-            gpu_mesh_pooled_bytes: self.pool.bytes(),
+            gpu_mesh_pooled_bytes: self.pool.bytes().saturating_sub(mesh_bytes),
             gpu_staging_bytes: staging,
         }
     }
@@ -244,11 +246,8 @@ impl GpuReconstruction {
         self.bufs.cap_slots
     }
 
-    /// Bytes a sector mesh entry of `class` occupies (vertex + index + params buffers).
+    /// Bytes a sector's arena range of `class` occupies (vertices + indices).
     pub fn entry_bytes(&self, class: u32) -> u64 {
-        let cap = self.mesh_buffers.capacity(class);
-        align256(cap * 3 * size_of::<GpuVertex>() as u64)
-            + align256(cap * 12)
-            + align256(size_of::<SectorParams>() as u64)
+        self.mesh_buffers.capacity(class) * TRIANGLE_BYTES
     }
 }

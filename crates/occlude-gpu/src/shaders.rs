@@ -12,8 +12,6 @@ pub const FUSION_DYNAMIC: &str = include_str!("../shaders/fusion_dynamic.wgsl");
 pub const FUSION_POINTS: &str = include_str!("../shaders/fusion_points.wgsl");
 /// Marching cubes: count, scan, emit.
 pub const MESH: &str = include_str!("../shaders/mesh.wgsl");
-/// Clear whole buffers.
-pub const CLEAR_WORDS: &str = include_str!("../shaders/clear_words.wgsl");
 /// Clear brick slots.
 pub const CLEAR_SLOTS: &str = include_str!("../shaders/clear_slots.wgsl");
 
@@ -24,7 +22,6 @@ pub fn modules() -> Vec<(&'static str, String)> {
         ("fusion_dynamic", format!("{COMMON}\n{FUSION_DEPTH}\n{FUSION_DYNAMIC}")),
         ("fusion_points", format!("{COMMON}\n{FUSION_POINTS}")),
         ("mesh", format!("{COMMON}\n{MESH}")),
-        ("clear_words", CLEAR_WORDS.to_string()),
         ("clear_slots", CLEAR_SLOTS.to_string()),
     ]
 }

@@ -1,10 +1,10 @@
 //! Structural checks of the GPU path through its device counters (`GpuCounters`), not
 //! timings: what a steady-state fusion and mesh update ask of the device after warm-up.
 //!
-//! The numbers asserted are what the code achieves today; issue 14's targets are lower
-//! (one submission for fusion + meshing together, no blocking wait on the hot path, and a
-//! dispatch count independent of the number of dirty sectors — today emit is still one
-//! dispatch per sector).
+//! The numbers asserted are what the code achieves today: a mesh update is three
+//! dispatches (count, scan, one emit over all dirty sectors) whatever the number of dirty
+//! sectors, one submission and one wait; issue 14's targets are lower still (one
+//! submission for fusion + meshing together, no blocking wait on the hot path).
 //!
 //! With `OCCLUDE_REQUIRE_GPU=1` a missing adapter fails these tests.
 
@@ -75,20 +75,20 @@ fn steady_state_structure_by_counters() {
     assert_eq!(mesh.blocking_waits, 1, "one readback of the counts (and timestamps): {mesh}");
     assert!(mesh.bytes_read_back < 64 * 1024, "only counts come back, no vertices: {mesh}");
 
-    // Dispatches of an explicit re-mesh: count, scan, then one emit per sector (the part
-    // of issue 14 still open: this should not grow with the sector count).
+    // Dispatches of an explicit re-mesh: count, scan and one emit over all the sectors
+    // (the mesh arena is one chunk here), whatever their number.
     let keys: Vec<SectorKey> = g.sector_keys();
     assert!(keys.len() > 2, "the room spans several sectors");
     for n in [1, keys.len()] {
         g.take_counters();
         g.update_mesh_sectors(&keys[..n]).unwrap();
         let c = g.take_counters();
-        assert_eq!(c.dispatches, 2 + n as u64, "count + scan + {n} emits: {c}");
+        assert_eq!(c.dispatches, 3, "count + scan + one emit for {n} sectors: {c}");
         assert_eq!(c.submissions, 1, "{c}");
         assert_eq!(c.buffers_created, 0, "{c}");
-        // Bricks, ranges, mesh params, and one params write per sector (neighbour rows
-        // unchanged).
-        assert_eq!(c.uploads, 3 + n as u64, "{c}");
+        // Bricks, ranges, mesh params and the per-sector parameter array; no neighbour
+        // row (no brick was allocated or freed).
+        assert_eq!(c.uploads, 4, "{c}");
     }
     // Cumulative counters are the sum of the deltas taken.
     let total = g.counters();

@@ -57,6 +57,8 @@ pub struct ExternalOccluder {
     pub vertices: wgpu::Buffer,
     /// Index buffer (`u32`, usage INDEX).
     pub indices: wgpu::Buffer,
+    /// First index to draw (a GPU reconstruction's mesh arena holds many sectors).
+    pub first_index: u32,
     /// Indices to draw.
     pub index_count: u32,
     /// Sector tag for the debug view.
@@ -78,6 +80,7 @@ impl ExternalOccluder {
                 recon.sector_buffers(k).filter(|b| b.2 > 0).map(|(v, i, n)| ExternalOccluder {
                     vertices: v.clone(),
                     indices: i.clone(),
+                    first_index: recon.sector_first_index(k).unwrap_or(0),
                     index_count: n,
                     sector: Some(k),
                     lod: 0,
@@ -378,6 +381,7 @@ impl GpuRenderer {
                         contents: bytemuck::cast_slice(&m.indices),
                         usage: wgpu::BufferUsages::INDEX,
                     }),
+                    first_index: 0,
                     index_count: (m.indices.len() / 3 * 3) as u32,
                     sector: o.sector,
                     lod: o.lod,
@@ -602,7 +606,7 @@ impl GpuRenderer {
                 let o = &self.occluders[i];
                 rp.set_vertex_buffer(0, o.vertices.slice(..));
                 rp.set_index_buffer(o.indices.slice(..), wgpu::IndexFormat::Uint32);
-                rp.draw_indexed(0..o.index_count, 0, 0..1);
+                rp.draw_indexed(o.first_index..o.first_index + o.index_count, 0, 0..1);
             }
         }
         {
@@ -697,7 +701,7 @@ impl GpuRenderer {
                         rp.set_bind_group(1, dbg_bg, &[((i * 3 + slot) as u64 * DRAW_STRIDE) as u32]);
                         rp.set_vertex_buffer(0, o.vertices.slice(..));
                         rp.set_index_buffer(o.indices.slice(..), wgpu::IndexFormat::Uint32);
-                        rp.draw_indexed(0..o.index_count, 0, 0..1);
+                        rp.draw_indexed(o.first_index..o.first_index + o.index_count, 0, 0..1);
                     }
                 }
                 copy(&mut enc, &tg.debug_colour, 4 + j);

@@ -428,8 +428,10 @@ fn gpu_draws_external_sector_buffers() {
         .zip(&occ.mesh.normals)
         .map(|(p, n)| occlude_gpu::GpuVertex { position: p.to_array(), normal: n.to_array() })
         .collect();
-    // Pad the buffers like a pooled sector buffer: only `index_count` indices are drawn.
-    let mut idx = occ.mesh.indices.clone();
+    // Pad the buffers like a mesh arena: only `first_index..first_index + index_count`
+    // are drawn (the leading padding would draw nothing of the wall).
+    let mut idx = vec![0; 6];
+    idx.extend_from_slice(&occ.mesh.indices);
     idx.extend_from_slice(&[0, 0, 0, 0, 0, 0]);
     let ext = ExternalOccluder {
         vertices: ctx.device.create_buffer_init(&wgpu::util::BufferInitDescriptor {
@@ -442,6 +444,7 @@ fn gpu_draws_external_sector_buffers() {
             contents: bytemuck::cast_slice(&idx),
             usage: wgpu::BufferUsages::INDEX,
         }),
+        first_index: 6,
         index_count: 6,
         sector: None,
         lod: 0,

@@ -9,6 +9,7 @@ use crate::layout::{
 use crate::GpuError;
 use glam::IVec3;
 use occlude_core::{BrickKey, IntegrateStats, PointCloud, Weighting};
+use rustc_hash::FxHashMap;
 use std::time::Instant;
 
 impl GpuReconstruction {
@@ -190,24 +191,16 @@ impl GpuReconstruction {
         let o = cloud.origin;
         let s = &mut self.scratch;
         let valid = occlude_core::fusion::cloud_brick_pairs(self.map.config(), &cfg, cloud, &mut s.pairs)?;
-        s.pairs.sort_unstable();
+        s.grouping.group(&s.pairs, &mut s.rays);
         s.groups.clear();
-        s.rays.clear();
-        s.rays.extend(s.pairs.iter().map(|p| p.1));
         let mut allocated = 0;
-        let mut visited: Vec<(u32, BrickKey)> = Vec::new();
-        let mut start = 0;
-        while start < s.pairs.len() {
-            let key = s.pairs[start].0;
-            let mut end = start;
-            while end < s.pairs.len() && s.pairs[end].0 == key {
-                end += 1;
-            }
+        let mut visited: Vec<(u32, BrickKey)> = Vec::with_capacity(s.grouping.groups.len());
+        // Bricks are allocated in ascending key order, as the CPU does.
+        for &(key, start, end) in &s.grouping.groups {
             let (slot, new) = self.map.allocate(key);
             allocated += new as usize;
-            s.groups.push(PointGroup { slot, start: start as u32, end: end as u32, pad: 0 });
+            s.groups.push(PointGroup { slot, start, end, pad: 0 });
             visited.push((slot, key));
-            start = end;
         }
         s.points.clear();
         s.points.extend(cloud.points.iter().map(|p| [p.x, p.y, p.z, 0.0]));
@@ -267,5 +260,104 @@ impl GpuReconstruction {
         };
         self.record(&stats, gpu.first().copied());
         Ok(stats)
+    }
+}
+
+/// Groups (brick, point) pairs by brick with a counting sort, as the CPU's
+/// `fusion::points` does: pairs listed in ascending point order come out in ascending
+/// brick order with points ascending within a brick (exactly what sorting the pairs
+/// gives), for one hash lookup per pair and a sort of the distinct bricks only.
+#[derive(Debug, Default)]
+pub(super) struct PairGrouping {
+    ids: FxHashMap<u64, u32>,
+    /// Distinct bricks in order of first appearance, with their pair counts.
+    bricks: Vec<(BrickKey, u32)>,
+    order: Vec<u32>,
+    next: Vec<u32>,
+    group: Vec<u32>,
+    /// The result: (brick, first ray, end ray) in ascending brick order.
+    pub(super) groups: Vec<(BrickKey, u32, u32)>,
+}
+
+impl PairGrouping {
+    /// Group `pairs` (ascending point order); `rays` receives the point indices grouped.
+    pub(super) fn group(&mut self, pairs: &[(BrickKey, u32)], rays: &mut Vec<u32>) {
+        self.ids.clear();
+        self.bricks.clear();
+        self.group.clear();
+        for &(key, _) in pairs {
+            let next = self.bricks.len() as u32;
+            let id = *self.ids.entry(key.packed()).or_insert(next);
+            if id == next {
+                self.bricks.push((key, 0));
+            }
+            self.bricks[id as usize].1 += 1;
+            self.group.push(id);
+        }
+        self.order.clear();
+        self.order.extend(0..self.bricks.len() as u32);
+        let bricks = &self.bricks;
+        self.order.sort_unstable_by_key(|&i| bricks[i as usize].0);
+        self.next.clear();
+        self.next.resize(bricks.len(), 0);
+        self.groups.clear();
+        let mut at = 0;
+        for &i in &self.order {
+            let (key, n) = bricks[i as usize];
+            self.next[i as usize] = at;
+            self.groups.push((key, at, at + n));
+            at += n;
+        }
+        rays.clear();
+        rays.resize(pairs.len(), 0);
+        for (&(_, point), &id) in pairs.iter().zip(&self.group) {
+            let slot = &mut self.next[id as usize];
+            rays[*slot as usize] = point;
+            *slot += 1;
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::PairGrouping;
+    use glam::IVec3;
+    use occlude_core::BrickKey;
+
+    /// The counting sort equals a full sort of the pairs (points ascending per brick).
+    #[test]
+    fn grouping_equals_sorting() {
+        let mut state = 0x2545_f491_u32;
+        let mut rnd = |m: u32| {
+            state ^= state << 13;
+            state ^= state >> 17;
+            state ^= state << 5;
+            state % m
+        };
+        let mut pairs = Vec::new();
+        for point in 0..2000u32 {
+            for _ in 0..1 + rnd(4) {
+                let k = IVec3::new(rnd(7) as i32 - 3, rnd(5) as i32 - 2, rnd(9) as i32 - 4);
+                pairs.push((BrickKey(k), point));
+            }
+        }
+        let mut g = PairGrouping::default();
+        let mut rays = Vec::new();
+        g.group(&pairs, &mut rays);
+        let mut sorted = pairs.clone();
+        sorted.sort_unstable();
+        assert_eq!(rays, sorted.iter().map(|p| p.1).collect::<Vec<_>>());
+        let mut expect = Vec::new();
+        let mut start = 0;
+        while start < sorted.len() {
+            let mut end = start;
+            while end < sorted.len() && sorted[end].0 == sorted[start].0 {
+                end += 1;
+            }
+            expect.push((sorted[start].0, start as u32, end as u32));
+            start = end;
+        }
+        assert_eq!(g.groups, expect);
+        assert!(g.groups.len() > 50, "many bricks: {}", g.groups.len());
     }
 }

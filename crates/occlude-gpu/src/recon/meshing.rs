@@ -1,75 +1,70 @@
-//! Meshing: marching cubes on the GPU (count, scan, emit) over the dirty sectors, into
-//! pooled per-sector buffers, with overflow re-emitted before publishing.
+//! Meshing: marching cubes on the GPU (count, scan, emit) over all dirty sectors at once,
+//! into their ranges of the mesh arena, with overflowed sectors re-emitted before
+//! publishing.
 
-use super::{GpuReconstruction, SectorMesh, NEIGHBOURS, NO_SLOT};
-use crate::buffers::{grid, read_mapped, wait};
-use crate::layout::{MeshBrick, MeshParams, SectorParams};
+use super::{GpuReconstruction, SectorMesh, BRICK_WORDS, NEIGHBOURS};
+use crate::buffers::{grid, read_mapped};
+use crate::layout::{MeshBrick, MeshParams, SectorParams, SECTOR_SKIP};
 use crate::pool::MeshEntry;
 use crate::GpuError;
-use glam::IVec3;
 use occlude_core::{BrickKey, Consumer, MeshUpdate, SectorKey};
 use std::time::Instant;
 
+fn params_of(e: &MeshEntry) -> SectorParams {
+    SectorParams { capacity_tris: e.cap_tris, first_tri: e.first_tri, chunk: e.chunk, flags: 0 }
+}
+
+const SKIPPED: SectorParams = SectorParams { capacity_tris: 0, first_tri: 0, chunk: 0, flags: SECTOR_SKIP };
+
 impl GpuReconstruction {
-    /// Recompute a brick's 27-neighbour row; queue it for upload if it changed.
-    pub(super) fn refresh_neighbours(&mut self, slot: u32, key: BrickKey) {
-        let mut row = [NO_SLOT; NEIGHBOURS];
-        for dz in -1..=1 {
-            for dy in -1..=1 {
-                for dx in -1..=1 {
-                    let i = ((dx + 1) + 3 * ((dy + 1) + 3 * (dz + 1))) as usize;
-                    row[i] = self.map.slot(BrickKey(key.0 + IVec3::new(dx, dy, dz))).unwrap_or(NO_SLOT);
-                }
-            }
-        }
-        if self.nbr_mirror[slot as usize] != row {
-            self.nbr_mirror[slot as usize] = row;
-            self.scratch.nbr_dirty.push(slot);
-        }
-    }
-
-    pub(super) fn upload_neighbours(&mut self) {
-        let s = &mut self.scratch;
-        s.nbr_dirty.sort_unstable();
-        s.nbr_dirty.dedup();
-        let mut i = 0;
-        while i < s.nbr_dirty.len() {
-            let mut j = i + 1;
-            while j < s.nbr_dirty.len() && s.nbr_dirty[j] == s.nbr_dirty[j - 1] + 1 {
-                j += 1;
-            }
-            s.bytes.clear();
-            for &slot in &s.nbr_dirty[i..j] {
-                s.bytes.extend_from_slice(bytemuck::cast_slice(&self.nbr_mirror[slot as usize]));
-            }
-            self.ctx.write(&self.bufs.neighbours, s.nbr_dirty[i] as u64 * NEIGHBOURS as u64 * 4, &s.bytes);
-            i = j;
-        }
-        s.nbr_dirty.clear();
-    }
-
-    pub(super) fn take_entry(&mut self, class: u32) -> (MeshEntry, bool) {
-        let emit_layout = self.pipes.emit.get_bind_group_layout(1);
-        let clear_layout = self.pipes.clear_words.get_bind_group_layout(0);
-        self.pool.take(&self.ctx, &self.mesh_buffers, class, &emit_layout, &clear_layout)
-    }
-
-    pub(super) fn record_clear(&self, enc: &mut wgpu::CommandEncoder, e: &MeshEntry) {
-        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-            label: Some("occlude clear mesh"),
-            timestamp_writes: None,
+    /// Upload the neighbour rows that allocations and frees changed since the last mesh.
+    fn upload_neighbours(&mut self) {
+        self.nbrs.sync(&self.map);
+        let (ctx, buf) = (&self.ctx, &self.bufs.neighbours);
+        self.nbrs.drain_runs(|first, words| {
+            ctx.write(buf, first as u64 * NEIGHBOURS as u64 * 4, bytemuck::cast_slice(words));
         });
-        pass.set_pipeline(&self.pipes.clear_words);
-        for (bg, bytes) in e.clear_bgs.iter().zip([e.vertices.size(), e.indices.size()]) {
-            pass.set_bind_group(0, bg, &[]);
-            let (x, y) = grid((bytes / 4).div_ceil(256) as u32);
+    }
+
+    fn take_entry(&mut self, class: u32) -> Result<MeshEntry, GpuError> {
+        let layout = self.pipes.emit.get_bind_group_layout(1);
+        self.pool.take(&self.ctx, &self.mesh_buffers, class, &layout)
+    }
+
+    /// Upload the per-sector parameters and record the emit over all `nb` bricks: one
+    /// dispatch per arena chunk that some non-skipped sector writes into.
+    fn record_emit(
+        &self,
+        enc: &mut wgpu::CommandEncoder,
+        label: &str,
+        params: &[SectorParams],
+        nb: u32,
+        ts: Option<u32>,
+    ) {
+        self.ctx.write(&self.bufs.sectors.buf, 0, bytemuck::cast_slice(params));
+        let mut chunks: Vec<u32> = params.iter().filter(|p| p.flags & SECTOR_SKIP == 0).map(|p| p.chunk).collect();
+        chunks.sort_unstable();
+        chunks.dedup();
+        let Some(groups) = self.groups.as_ref() else { return };
+        if chunks.is_empty() || nb == 0 {
+            return;
+        }
+        let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
+            label: Some(label),
+            timestamp_writes: ts.and_then(|b| self.ts_writes(b)),
+        });
+        pass.set_pipeline(&self.pipes.emit);
+        pass.set_bind_group(0, &groups.emit, &[]);
+        let (x, y) = grid(nb);
+        for c in chunks {
+            pass.set_bind_group(1, &self.pool.chunks[c as usize].emit_bg, &[]);
             self.ctx.dispatch(&mut pass, x, y);
         }
     }
 
     /// Re-mesh the sectors the map marked dirty: count, scan and emit on the GPU, one
     /// batched readback of all sector triangle counts, re-emit of any overflowed sector
-    /// into a larger buffer, then publish. Meshes stay on the GPU.
+    /// into a larger range, then publish. Meshes stay on the GPU.
     pub fn update_mesh(&mut self) -> Result<MeshUpdate, GpuError> {
         let t0 = Instant::now();
         let dirty = self.map.take_dirty(Consumer::Mesh);
@@ -97,21 +92,21 @@ impl GpuReconstruction {
             self.times.record("meshing", up.ms);
             return Ok(up);
         }
-        // Brick lists per sector (sorted keys, deterministic) and neighbour rows.
+        // Brick lists per sector (sorted keys, deterministic).
         let mut bricks = std::mem::take(&mut self.scratch.bricks);
         let mut ranges = std::mem::take(&mut self.scratch.ranges);
         bricks.clear();
         ranges.clear();
         let mut versions = Vec::with_capacity(dirty.len());
+        let mut keys: Vec<BrickKey> = Vec::new();
         for &sk in &dirty {
             let first = bricks.len() as u32;
-            let mut keys: Vec<BrickKey> = Vec::new();
+            keys.clear();
             keys.extend(self.map.sector_brick_keys(sk));
             versions.push(self.map.sector(sk).map_or(0, |sec| sec.version));
             keys.sort_unstable();
-            for key in keys {
+            for &key in &keys {
                 let slot = self.map.slot(key).expect("sector bricks are allocated");
-                self.refresh_neighbours(slot, key);
                 bricks.push(MeshBrick { slot, key: key.0.to_array() });
             }
             ranges.push([first, bricks.len() as u32 - first]);
@@ -122,8 +117,8 @@ impl GpuReconstruction {
         let ns = dirty.len() as u64;
         let r = self.bufs.bricks.ensure(d, nb * 16)
             | self.bufs.ranges.ensure(d, ns * 8)
-            | self.bufs.brick_scan.ensure(d, nb * 8)
-            | self.bufs.column_counts.ensure(d, nb * 256)
+            | self.bufs.brick_data.ensure(d, nb * BRICK_WORDS * 4)
+            | self.bufs.sectors.ensure(d, ns * size_of::<SectorParams>() as u64)
             | self.bufs.sector_counts.ensure(d, ns * 4);
         // The sector counts, then (8-aligned) the count+scan and emit timestamp pairs:
         // one readback, one wait.
@@ -143,10 +138,10 @@ impl GpuReconstruction {
         };
         q.write(&self.bufs.mesh_params, 0, bytemuck::bytes_of(&mp));
 
-        // Pick each sector's target buffer: keep the current one unless its last mesh
+        // Pick each sector's target range: keep the current one unless its last mesh
         // filled more than the growth threshold (then the next class, ×2).
         let mut targets: Vec<Option<MeshEntry>> = Vec::with_capacity(dirty.len());
-        let mut to_clear: Vec<usize> = Vec::new();
+        let mut params: Vec<SectorParams> = Vec::with_capacity(dirty.len());
         let mut released: Vec<MeshEntry> = Vec::new();
         for (i, &sk) in dirty.iter().enumerate() {
             let n = ranges[i][1];
@@ -157,6 +152,7 @@ impl GpuReconstruction {
                     up.removed.push(sk);
                 }
                 targets.push(None);
+                params.push(SKIPPED);
                 continue;
             }
             // The class the brick count alone asks for: a sector that gained bricks moves up
@@ -173,38 +169,18 @@ impl GpuReconstruction {
                     self.stats.grows += 1;
                     let class = (o.entry.class + 1).max(self.mesh_buffers.class_for(o.tris)).max(by_bricks);
                     released.push(o.entry);
-                    let (e, reused) = self.take_entry(class);
-                    if reused {
-                        to_clear.push(i);
-                    }
-                    e
+                    self.take_entry(class)?
                 }
-                None => {
-                    let (e, reused) = self.take_entry(by_bricks);
-                    if reused {
-                        to_clear.push(i);
-                    }
-                    e
-                }
+                None => self.take_entry(by_bricks)?,
             };
-            let sp = SectorParams {
-                capacity_tris: entry.cap_tris,
-                first_brick: ranges[i][0],
-                brick_count: n,
-                sector_index: i as u32,
-            };
-            self.ctx.write(&entry.params, 0, bytemuck::bytes_of(&sp));
+            params.push(params_of(&entry));
             targets.push(Some(entry));
         }
 
+        // Bind groups after the targets: taking a range may have grown the arena.
         self.bind_groups();
         let groups = self.groups.as_ref().expect("bind groups built");
         let mut enc = self.ctx.device.create_command_encoder(&Default::default());
-        for &i in &to_clear {
-            if let Some(e) = &targets[i] {
-                self.record_clear(&mut enc, e);
-            }
-        }
         if nb > 0 {
             let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
                 label: Some("occlude mesh count+scan"),
@@ -220,21 +196,7 @@ impl GpuReconstruction {
         } else {
             enc.clear_buffer(&self.bufs.sector_counts.buf, 0, None);
         }
-        {
-            let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                label: Some("occlude mesh emit"),
-                timestamp_writes: self.ts_writes(4),
-            });
-            pass.set_pipeline(&self.pipes.emit);
-            pass.set_bind_group(0, &groups.emit, &[]);
-            for (i, t) in targets.iter().enumerate() {
-                if let Some(e) = t {
-                    pass.set_bind_group(1, &e.emit_bg, &[]);
-                    let (x, y) = grid(ranges[i][1]);
-                    self.ctx.dispatch(&mut pass, x, y);
-                }
-            }
-        }
+        self.record_emit(&mut enc, "occlude mesh emit", &params, nb as u32, Some(4));
         // All sector triangle counts and the timestamps in one copy each, one map.
         enc.copy_buffer_to_buffer(&self.bufs.sector_counts.buf, 0, &self.bufs.counts_read.buf, 0, ns * 4);
         if with_ts {
@@ -257,57 +219,29 @@ impl GpuReconstruction {
             Vec::new()
         };
 
-        // Overflow: the counter exceeded the buffer; re-emit into a class that fits,
-        // before the sector is published (so a truncated mesh is never drawn).
-        let mut redo: Vec<usize> = Vec::new();
-        let mut redo_clear: Vec<usize> = Vec::new();
+        // Overflow: the counter exceeded the range; re-emit just those sectors into a
+        // class that fits, in a submission queued before anything can draw them (so a
+        // truncated mesh is never drawn).
+        let mut redo = false;
         for (i, t) in targets.iter_mut().enumerate() {
+            params[i] = SKIPPED;
             let Some(e) = t else { continue };
             let c = counts[i];
             if c > e.cap_tris {
                 self.stats.overflows += 1;
                 let class = self.mesh_buffers.class_for(c).max(e.class + 1);
-                let (ne, reused) = self.take_entry(class);
-                let old = std::mem::replace(e, ne);
-                released.push(old);
-                let sp = SectorParams {
-                    capacity_tris: e.cap_tris,
-                    first_brick: ranges[i][0],
-                    brick_count: ranges[i][1],
-                    sector_index: i as u32,
-                };
-                self.ctx.write(&e.params, 0, bytemuck::bytes_of(&sp));
-                if reused {
-                    redo_clear.push(i);
-                }
-                redo.push(i);
+                let layout = self.pipes.emit.get_bind_group_layout(1);
+                let ne = self.pool.take(&self.ctx, &self.mesh_buffers, class, &layout)?;
+                released.push(std::mem::replace(e, ne));
+                params[i] = params_of(e);
+                redo = true;
             }
         }
-        if !redo.is_empty() {
-            let groups = self.groups.as_ref().expect("bind groups built");
+        if redo {
+            self.bind_groups();
             let mut enc = self.ctx.device.create_command_encoder(&Default::default());
-            for &i in &redo_clear {
-                if let Some(e) = &targets[i] {
-                    self.record_clear(&mut enc, e);
-                }
-            }
-            {
-                let mut pass = enc.begin_compute_pass(&wgpu::ComputePassDescriptor {
-                    label: Some("occlude mesh re-emit"),
-                    timestamp_writes: None,
-                });
-                pass.set_pipeline(&self.pipes.emit);
-                pass.set_bind_group(0, &groups.emit, &[]);
-                for &i in &redo {
-                    if let Some(e) = &targets[i] {
-                        pass.set_bind_group(1, &e.emit_bg, &[]);
-                        let (x, y) = grid(ranges[i][1]);
-                        self.ctx.dispatch(&mut pass, x, y);
-                    }
-                }
-            }
+            self.record_emit(&mut enc, "occlude mesh re-emit", &params, nb as u32, None);
             self.ctx.submit(enc);
-            wait(&self.ctx)?;
         }
 
         // Publish.

@@ -12,9 +12,18 @@ use occlude_core::{BrickKey, Mesh, SectorKey, TsdfMap};
 
 impl GpuReconstruction {
     /// Drawable buffers of a sector: (vertices as [`GpuVertex`], u32 indices, index count).
+    /// These are the mesh arena chunk's buffers, shared with other sectors: the sector's
+    /// indices start at [`Self::sector_first_index`] (draw them with base vertex 0).
     /// Written by the GPU and drawn from the same buffers; never published truncated.
     pub fn sector_buffers(&self, key: SectorKey) -> Option<(&wgpu::Buffer, &wgpu::Buffer, u32)> {
-        self.sectors.get(&key).map(|s| (&s.entry.vertices, &s.entry.indices, s.tris * 3))
+        self.sectors.get(&key).map(|s| {
+            let c = &self.pool.chunks[s.entry.chunk as usize];
+            (&c.vertices, &c.indices, s.tris * 3)
+        })
+    }
+    /// First index of a sector's mesh in its [`Self::sector_buffers`] index buffer.
+    pub fn sector_first_index(&self, key: SectorKey) -> Option<u32> {
+        self.sectors.get(&key).map(|s| s.entry.first_tri * 3)
     }
     /// Sectors with a published mesh, sorted.
     pub fn sector_keys(&self) -> Vec<SectorKey> {
@@ -57,7 +66,8 @@ impl GpuReconstruction {
         for k in &keys {
             let s = &self.sectors[k];
             let b = vbytes(s.tris);
-            enc.copy_buffer_to_buffer(&s.entry.vertices, 0, &self.bufs.mesh_read.buf, off, b);
+            let from = &self.pool.chunks[s.entry.chunk as usize].vertices;
+            enc.copy_buffer_to_buffer(from, vbytes(s.entry.first_tri), &self.bufs.mesh_read.buf, off, b);
             off += b;
         }
         self.ctx.submit(enc);
@@ -179,16 +189,16 @@ impl GpuReconstruction {
     pub fn remove_bricks(&mut self, keys: &[BrickKey]) -> usize {
         let mut n = 0;
         for &k in keys {
-            if let Some(slot) = self.map.slot(k) {
+            if let Some(slot) = self.map.remove(k) {
                 self.gpu_keys[slot as usize] = None;
-                self.map.remove(k);
+                self.nbrs.freed(&self.map, slot, k);
                 n += 1;
             }
         }
         n
     }
 
-    /// Drop a sector's published GPU mesh (its buffers go back to the pool); returns
+    /// Drop a sector's published GPU mesh (its range goes back to the pool); returns
     /// whether it had one.
     pub fn release_sector_mesh(&mut self, key: SectorKey) -> bool {
         match self.sectors.remove(&key) {
@@ -204,10 +214,5 @@ impl GpuReconstruction {
     /// see [`Self::host_map_of`].
     pub fn read_map(&self) -> Result<TsdfMap, GpuError> {
         self.host_map_of(&self.map.brick_keys())
-    }
-
-    /// Drop the free buffers in the mesh pools.
-    pub fn trim_pools(&mut self) {
-        self.pool.trim();
     }
 }

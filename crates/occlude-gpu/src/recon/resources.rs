@@ -2,7 +2,7 @@
 //! scratch, and their upkeep (slot-pool growth, fresh-slot bookkeeping).
 
 use super::timing::QUERIES;
-use super::{GpuReconstruction, INITIAL_SLOTS, NEIGHBOURS, SLOT_BYTES};
+use super::{GpuReconstruction, BRICK_WORDS, INITIAL_SLOTS, NEIGHBOURS, SLOT_BYTES};
 use crate::buffers::{grid, make, Growable};
 use crate::device::GpuContext;
 use crate::layout::{DynParams, FuseParams, MeshBrick, MeshParams, PointGroup, PointParams};
@@ -20,7 +20,6 @@ pub(super) struct Pipelines {
     pub(super) count: wgpu::ComputePipeline,
     pub(super) scan: wgpu::ComputePipeline,
     pub(super) emit: wgpu::ComputePipeline,
-    pub(super) clear_words: wgpu::ComputePipeline,
     pub(super) clear_slots: wgpu::ComputePipeline,
 }
 
@@ -49,7 +48,6 @@ impl Pipelines {
             count: pipeline(device, "mesh", &m["mesh"], "count"),
             scan: pipeline(device, "mesh", &m["mesh"], "scan"),
             emit: pipeline(device, "mesh", &m["mesh"], "emit"),
-            clear_words: pipeline(device, "clear_words", &m["clear_words"], "clear_words"),
             clear_slots: pipeline(device, "clear_slots", &m["clear_slots"], "clear_slots"),
         }
     }
@@ -95,9 +93,11 @@ pub(super) struct Buffers {
     pub(super) groups: Growable,
     pub(super) bricks: Growable,
     pub(super) ranges: Growable,
-    pub(super) brick_scan: Growable,
-    /// Per brick, the triangle count of each of its 64 cube columns (count → emit).
-    pub(super) column_counts: Growable,
+    /// Per brick `BRICK_WORDS` words: count, offset, sector, and the triangle count of
+    /// each of its 64 cube columns (count and scan → emit).
+    pub(super) brick_data: Growable,
+    /// Per dirty sector its arena range (`SectorParams`), one array for the whole emit.
+    pub(super) sectors: Growable,
     pub(super) sector_counts: Growable,
     pub(super) counts_read: Growable,
     pub(super) mesh_read: Growable,
@@ -110,13 +110,13 @@ pub(super) struct Scratch {
     pub(super) slots: Vec<u32>,
     pub(super) fresh: Vec<u32>,
     pub(super) pairs: Vec<(BrickKey, u32)>,
+    pub(super) grouping: super::fusion::PairGrouping,
     pub(super) rays: Vec<u32>,
     pub(super) groups: Vec<PointGroup>,
     pub(super) points: Vec<[f32; 4]>,
     pub(super) keys: Vec<BrickKey>,
     pub(super) bricks: Vec<MeshBrick>,
     pub(super) ranges: Vec<[u32; 2]>,
-    pub(super) nbr_dirty: Vec<u32>,
     pub(super) bytes: Vec<u8>,
 }
 
@@ -181,8 +181,8 @@ impl Buffers {
             groups: storage(d, "occlude point groups", 1024 * 16, none),
             bricks: storage(d, "occlude mesh bricks", 1024 * 16, none),
             ranges: storage(d, "occlude sector ranges", 256 * 8, none),
-            brick_scan: storage(d, "occlude brick scan", 1024 * 8, none),
-            column_counts: storage(d, "occlude column counts", 1024 * 256, none),
+            brick_data: storage(d, "occlude mesh brick data", 1024 * BRICK_WORDS * 4, none),
+            sectors: storage(d, "occlude mesh sector params", 256 * 16, none),
             sector_counts: storage(d, "occlude sector counts", 256 * 4, wgpu::BufferUsages::COPY_SRC),
             counts_read: readback(d, "occlude counts readback", 256 * 4 + QUERIES as u64 * 8),
             mesh_read: readback(d, "occlude mesh readback", 256),
@@ -218,7 +218,6 @@ impl GpuReconstruction {
         self.bufs.cap_slots = cap;
         self.bufs.generation += 1;
         self.gpu_keys.resize(cap as usize, None);
-        self.nbr_mirror.resize(cap as usize, [0; NEIGHBOURS]);
         self.stats.pool_grows += 1;
         Ok(())
     }
@@ -242,15 +241,16 @@ impl GpuReconstruction {
                     entries: &entries(list),
                 })
             };
-            let mesh0 = [
+            let count = [
                 (0, &b.mesh_params),
                 (1, &b.voxels),
                 (2, &b.neighbours),
                 (3, &b.bricks.buf),
-                (4, &b.brick_scan.buf),
-                (8, &b.column_counts.buf),
+                (4, &b.brick_data.buf),
                 (7, &b.tables),
             ];
+            let mut emit = count.to_vec();
+            emit.push((8, &b.sectors.buf));
             self.groups = Some(BindGroups {
                 generation: b.generation,
                 fuse: bg(
@@ -280,12 +280,12 @@ impl GpuReconstruction {
                         (5, &b.points.buf),
                     ],
                 ),
-                count: bg(&p.count, &mesh0),
+                count: bg(&p.count, &count),
                 scan: bg(
                     &p.scan,
-                    &[(0, &b.mesh_params), (4, &b.brick_scan.buf), (5, &b.ranges.buf), (6, &b.sector_counts.buf)],
+                    &[(0, &b.mesh_params), (4, &b.brick_data.buf), (5, &b.ranges.buf), (6, &b.sector_counts.buf)],
                 ),
-                emit: bg(&p.emit, &mesh0),
+                emit: bg(&p.emit, &emit),
                 clear_slots: bg(&p.clear_slots, &[(0, &b.voxels), (1, &b.fresh.buf)]),
             });
         }
