@@ -62,7 +62,8 @@ struct ChunkParams {
 // Per sector: (first brick, brick count).
 @group(0) @binding(5) var<storage, read> sector_ranges: array<vec2<u32>>;
 @group(0) @binding(6) var<storage, read_write> sector_counts: array<u32>;
-// 256 rows × 16 edge indices (-1 terminated), then 12 × (corner a, corner b).
+// 256 rows × 16 edge indices (-1 terminated), then 12 × (corner a, corner b), then the
+// triangle count of each of the 256 cases.
 @group(0) @binding(7) var<storage, read> tables: array<i32>;
 // Per sector of the update: its range, chunk and flags (bit 0: skip).
 @group(0) @binding(8) var<storage, read> sectors: array<SectorParams>;
@@ -139,15 +140,10 @@ fn corner(c: u32) -> vec3<i32> {
     return vec3<i32>(i32(c & 1u), i32((c >> 1u) & 1u), i32((c >> 2u) & 1u));
 }
 
+const CASE_TRIANGLES: u32 = 4120u;
+
 fn row_triangles(case_index: u32) -> u32 {
-    var n = 0u;
-    for (var i = 0u; i < 16u; i++) {
-        if tables[case_index * 16u + i] < 0 {
-            break;
-        }
-        n += 1u;
-    }
-    return n / 3u;
+    return u32(tables[CASE_TRIANGLES + case_index]);
 }
 
 // Case index of the cube at p, or 0 when a corner is missing (no triangles).
@@ -302,6 +298,8 @@ fn emit(
     }
     workgroupBarrier();
     var tri = wg_base[li];
+    // A column ends once its triangles (count's figure) are out; empty columns do nothing.
+    let end = tri + wg_counts[li];
     let origin = vec3<i32>(br.key_x, br.key_y, br.key_z) * 8;
     let vs = P.voxel_size_m;
     var vals: array<f32, 8>;
@@ -310,6 +308,9 @@ fn emit(
     var edge_pos: array<vec3<f32>, 12>;
     var edge_nrm: array<vec3<f32>, 12>;
     for (var z = 0; z < 8; z++) {
+        if tri >= end {
+            break;
+        }
         let p = vec3<i32>(x, y, z);
         let case_index = cube_case(p, &vals);
         if case_index == 0u {

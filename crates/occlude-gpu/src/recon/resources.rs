@@ -144,13 +144,19 @@ impl Buffers {
     /// The persistent buffers at their initial sizes, with the marching-cubes tables uploaded.
     pub(super) fn new(ctx: &GpuContext) -> Self {
         let d = ctx;
-        // Marching-cubes tables: 256 × 16 edge indices, then the 12 edges' corners.
+        // Marching-cubes tables: 256 × 16 edge indices, the 12 edges' corners, the cases'
+        // triangle counts.
         let mut tables: Vec<i32> = Vec::with_capacity(256 * 16 + 24);
         for row in tri_table().iter() {
             tables.extend(row.iter().map(|&e| e as i32));
         }
         for (a, b) in EDGE_CORNERS {
             tables.extend([a as i32, b as i32]);
+        }
+        // Then the triangle count of each case (mesh.wgsl's CASE_TRIANGLES).
+        debug_assert_eq!(tables.len(), 4120);
+        for row in tri_table().iter() {
+            tables.push(row.iter().filter(|&&e| e >= 0).count() as i32 / 3);
         }
         let tables_buf = make(
             d,
