@@ -12,7 +12,7 @@
 
 use glam::Vec3;
 use occlude_core::{FusionConfig, MapConfig, SectorKey};
-use occlude_gpu::{DeviceConfig, GpuReconstruction};
+use occlude_gpu::{DeviceConfig, GpuReconstruction, MeshBufferConfig};
 use occlude_sim::scene::ShapeScene;
 use occlude_sim::sensor::{DepthCamera, NoiseModel};
 use occlude_sim::trajectory::orbit;
@@ -109,4 +109,22 @@ fn readback_is_counted() {
     assert!(vertices > 0);
     assert_eq!(c.bytes_read_back, vertices as u64 * 24, "24-byte vertices read back: {c}");
     assert_eq!((c.submissions, c.blocking_waits, c.dispatches), (1, 1, 0), "{c}");
+}
+
+#[test]
+fn overflow_is_re_emitted_without_another_wait() {
+    let map = MapConfig { voxel_size_m: 0.04, sector_bricks: 4 };
+    let Some(mut g) = gpu(map) else { return };
+    // Ranges far too small for the room: most sectors overflow their first range.
+    g.mesh_buffers = MeshBufferConfig { initial_triangles: 16, grow_at_fill: 0.8, first_triangles_per_brick: 0 };
+    let frames = room_frames(1);
+    g.integrate(&frames[0]).unwrap();
+    g.take_counters();
+    g.update_mesh().unwrap();
+    let c = g.take_counters();
+    let overflowed = g.stats().overflows;
+    assert!(overflowed > 2, "tiny ranges overflow: {:?}", g.stats());
+    assert_eq!(c.blocking_waits, 1, "the counts are read once; the re-emit is queued, not waited for: {c}");
+    // Count, scan, one emit, one re-emit of just the overflowed sectors (one chunk).
+    assert_eq!(c.dispatches, 4, "{c}");
 }
