@@ -71,6 +71,43 @@ fn fixed_cost_model_meshes_what_fits_in_priority_order() {
 }
 
 #[test]
+fn a_sector_costlier_than_the_whole_budget_is_still_meshed() {
+    // 50 ms per brick (fixed): every sector alone is predicted far over an 8 ms budget.
+    // Without a progress rule none would ever fit, the queue would never drain and the
+    // engine never go idle.
+    let cfg = EngineConfig {
+        cost_model_learning: false,
+        initial_mesh_ms_per_brick: 50.0,
+        slice_fusion: false,
+        ..common::config()
+    };
+    let mut e = Engine::cpu(cfg).unwrap();
+    for f in common::frames(2, 0) {
+        e.submit(f).unwrap();
+        e.tick(0.0);
+    }
+    let pending = e.mesh_queue().len();
+    assert!(pending > 1, "need several sectors");
+    let mut ticks = 0;
+    while !e.mesh_queue().is_empty() && ticks < 10 * pending {
+        let order = e.mesh_queue();
+        let r = e.tick(8.0);
+        ticks += 1;
+        // One oversized sector per tick, the first in priority order.
+        assert_eq!(r.sectors_meshed, 1);
+        let left = e.mesh_queue();
+        assert!(!left.contains(&order[0]) && left.len() == order.len() - 1);
+    }
+    assert!(e.mesh_queue().is_empty(), "{} sectors still pending after {ticks} ticks", e.mesh_queue().len());
+    // A zero budget still defers all meshing.
+    for f in common::frames(1, 1) {
+        e.submit(f).unwrap();
+    }
+    let r = e.tick(0.0);
+    assert!(r.sectors_meshed == 0 && r.sectors_deferred > 0);
+}
+
+#[test]
 fn visible_near_sectors_come_first() {
     let mut e = common::engine();
     for f in common::frames(6, 0) {

@@ -155,7 +155,18 @@ impl Engine {
                 }
             }
             if batch.is_empty() {
-                break;
+                // A sector that alone is predicted to cost more than the whole budget
+                // never fits any tick: it would starve, and the engine never go idle.
+                // Mesh the first such one alone, when nothing else was meshed this tick.
+                let oversized = if predicted_ms == 0.0 && usable > 0.0 {
+                    self.first_oversized(&order[cursor..], usable, threads)
+                } else {
+                    None
+                };
+                let Some((k, nb)) = oversized else { break };
+                skipped.remove(&k);
+                batch.push(k);
+                (bricks_sum, bricks_max) = (nb, nb);
             }
             // Advance the cursor past the leading sectors that are now taken.
             while cursor < order.len() && !self.meshes.is_pending(order[cursor].key) {
@@ -203,6 +214,15 @@ impl Engine {
             }
         }
         r.sectors_skipped = skipped.iter().filter(|&&k| self.meshes.is_pending(k)).count();
+    }
+
+    /// The first still-dirty sector of `rest` (and its bricks) whose predicted cost alone
+    /// exceeds `usable`.
+    fn first_oversized(&self, rest: &[Priority], usable: f64, threads: usize) -> Option<(SectorKey, usize)> {
+        rest.iter().filter(|p| self.meshes.is_pending(p.key)).find_map(|p| {
+            let nb = self.backend.sector_bricks(p.key);
+            (self.cost.predict_batch(nb, nb, threads) > usable).then_some((p.key, nb))
+        })
     }
 
     /// Whether some still-dirty sector of `rest` fits the time left on its own.
