@@ -4,7 +4,7 @@
 
 use super::{GpuReconstruction, SectorMesh, BRICK_WORDS, NEIGHBOURS};
 use crate::buffers::{grid, read_mapped};
-use crate::layout::{MeshBrick, MeshParams, SectorParams, SECTOR_SKIP};
+use crate::layout::{MeshBrick, MeshParams, SectorParams, BLOCK_WORDS, MESH_KEEP_BLOCKS, SECTOR_SKIP};
 use crate::pool::MeshEntry;
 use crate::GpuError;
 use occlude_core::{BrickKey, Consumer, MeshUpdate, SectorKey};
@@ -115,9 +115,14 @@ impl GpuReconstruction {
         let d = &self.ctx;
         let nb = bricks.len() as u64;
         let ns = dirty.len() as u64;
+        // Count keeps its gathered blocks for emit unless they would pass the binding
+        // limit; then emit gathers again.
+        let limit = d.caps.max_storage_binding_bytes.min(d.caps.max_buffer_bytes);
+        let keep = nb * (BRICK_WORDS + BLOCK_WORDS) * 4 <= limit.min(u32::MAX as u64);
+        let data_words = nb * (BRICK_WORDS + if keep { BLOCK_WORDS } else { 0 });
         let r = self.bufs.bricks.ensure(d, nb * 16)
             | self.bufs.ranges.ensure(d, ns * 8)
-            | self.bufs.brick_data.ensure(d, nb * BRICK_WORDS * 4)
+            | self.bufs.brick_data.ensure(d, data_words * 4)
             | self.bufs.sectors.ensure(d, ns * size_of::<SectorParams>() as u64)
             | self.bufs.sector_counts.ensure(d, ns * 4);
         // The sector counts, then (8-aligned) the count+scan and emit timestamp pairs:
@@ -135,6 +140,9 @@ impl GpuReconstruction {
             min_weight: self.fusion.min_weight_for_mesh,
             brick_count: nb as u32,
             sector_count: ns as u32,
+            flags: if keep { MESH_KEEP_BLOCKS } else { 0 },
+            block_base: (nb * BRICK_WORDS) as u32,
+            pad: [0; 2],
         };
         q.write(&self.bufs.mesh_params, 0, bytemuck::bytes_of(&mp));
 
