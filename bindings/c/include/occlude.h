@@ -505,6 +505,11 @@ typedef struct OccludeConfig {
   uint32_t allocation_stride_px;
   // Free-space carving weight per observation; 0 disables. Default 0.
   float carve_weight;
+  // An `OccludeBackend`: where fusion and meshing run. `GPU` falls back to the CPU
+  // when no adapter can be used (`occlude_backend` says what runs,
+  // `occlude_fallback_reason` why). Default `CPU` (also for callers whose
+  // `struct_size` predates the field).
+  uint32_t backend;
 } OccludeConfig;
 
 // What one integration did.
@@ -1132,6 +1137,26 @@ OCCLUDE_API
 enum OccludeStatus occlude_timing(struct OccludeReconstruction *handle,
                                   const char *stage,
                                   struct OccludeTiming *out);
+
+// The backend a reconstruction runs on (`CPU` after a GPU fallback).
+//
+// # Safety
+// `handle` from `occlude_create`/`occlude_load`; `out` writable.
+OCCLUDE_API
+enum OccludeStatus occlude_backend(struct OccludeReconstruction *handle,
+                                   enum OccludeBackend *out);
+
+// Why a reconstruction asked to run on the GPU runs on the CPU (no usable adapter); an
+// empty string when it does not. Copied as `occlude_last_error` copies.
+//
+// # Safety
+// `handle` from `occlude_create`/`occlude_load`; `buffer` null or valid for `capacity`
+// bytes; `length_out` null or writable.
+OCCLUDE_API
+enum OccludeStatus occlude_fallback_reason(struct OccludeReconstruction *handle,
+                                           char *buffer,
+                                           size_t capacity,
+                                           size_t *length_out);
 
 // Copy the last error message of this thread into `buffer` (NUL-terminated, truncated
 // to `capacity - 1` bytes). `*length_out` (if not null) receives the full message

@@ -78,6 +78,8 @@ pub unsafe extern "C" fn occlude_raycast(
             let d = points(directions, count, "directions")?;
             let out = slice_mut(hits, count, "hits")?;
             let rays: Vec<(Vec3, Vec3)> = o.into_iter().zip(d).collect();
+            // A GPU reconstruction's voxels are read back first (changed sectors only).
+            h.recon.sync_map()?;
             let found = h.recon.query().raycast_batch(&rays, max_distance_m, min_weight).map_err(query_fail)?;
             for (slot, r) in out.iter_mut().zip(found) {
                 *slot = match r {
@@ -117,6 +119,7 @@ pub unsafe extern "C" fn occlude_distance(
         with_handle(handle, |h| {
             let p = points(points_xyz, count, "points")?;
             let out = slice_mut(results, count, "results")?;
+            h.recon.sync_map()?;
             let found = h.recon.query().distance_batch(&p, min_weight).map_err(query_fail)?;
             for (slot, r) in out.iter_mut().zip(found) {
                 *slot = match r {

@@ -1,16 +1,18 @@
 //! The synchronous `Reconstruction` of occlude-core behind an opaque handle: fuse depth
 //! or points, re-mesh on demand, read mesh events and copy meshes into caller buffers.
 
+use crate::engine_types::OccludeBackend;
 use crate::ffi::{
     depth_samples, put, put_required, read_intrinsics, read_pose, read_sized, slice, write_sized, OccludeIntrinsics,
     OccludeSectorKey, OccludeTiming, SizedStruct,
 };
-use crate::status::{guard, invalid, set_last_error, Fail, OccludeStatus};
+use crate::status::{copy_string_out, guard, invalid, set_last_error, Fail, OccludeStatus};
 use glam::Vec3;
 use occlude_core::{
     export, DepthSamples, DepthView, FusionConfig, IntegrateStats, LodConfig, MapConfig, Mesh, PointCloud, SectorKey,
     Weighting,
 };
+use occlude_gpu::{BackendPreference, DeviceConfig};
 use std::collections::BTreeSet;
 use std::ffi::{c_char, CStr};
 
@@ -41,6 +43,11 @@ pub struct OccludeConfig {
     pub allocation_stride_px: u32,
     /// Free-space carving weight per observation; 0 disables. Default 0.
     pub carve_weight: f32,
+    /// An `OccludeBackend`: where fusion and meshing run. `GPU` falls back to the CPU
+    /// when no adapter can be used (`occlude_backend` says what runs,
+    /// `occlude_fallback_reason` why). Default `CPU` (also for callers whose
+    /// `struct_size` predates the field).
+    pub backend: u32,
 }
 
 impl OccludeConfig {
@@ -59,6 +66,7 @@ impl OccludeConfig {
             depth_weighting: u32::from(f.weighting == Weighting::InverseDepthSquared),
             allocation_stride_px: f.allocation_stride_px,
             carve_weight: f.carve_weight,
+            backend: OccludeBackend::Cpu as u32,
         }
     }
     fn split(&self) -> (MapConfig, FusionConfig) {
@@ -82,7 +90,8 @@ impl OccludeConfig {
 // SAFETY: integers and floats only, `struct_size` first.
 unsafe impl SizedStruct for OccludeConfig {
     const NAME: &'static str = "OccludeConfig";
-    const MIN_SIZE: usize = std::mem::size_of::<OccludeConfig>();
+    // The first published version ended before `backend`.
+    const MIN_SIZE: usize = std::mem::offset_of!(OccludeConfig, backend);
     fn set_size(&mut self, size: u32) {
         self.struct_size = size;
     }
@@ -172,6 +181,8 @@ pub struct OccludeMemory {
 /// A handle may be used from any thread, but from one thread at a time (not locked).
 pub struct OccludeReconstruction {
     pub(crate) recon: occlude_core::Reconstruction,
+    /// Why a GPU request runs on the CPU (empty: it does not).
+    fallback_reason: String,
     /// Sectors that currently have a mesh, as announced to the caller.
     announced: BTreeSet<SectorKey>,
     /// Events of the last `occlude_update_mesh`.
@@ -189,7 +200,7 @@ pub struct OccludeReconstruction {
 
 impl std::fmt::Debug for OccludeReconstruction {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("OccludeReconstruction").field("frames", &self.recon.frames).finish_non_exhaustive()
+        f.debug_struct("OccludeReconstruction").field("frames", &self.recon.frames()).finish_non_exhaustive()
     }
 }
 
@@ -255,17 +266,29 @@ pub unsafe extern "C" fn occlude_create(
             unsafe { read_sized(config, OccludeConfig::defaults(), "config") }?
         };
         let (map, fusion) = cfg.split();
-        let recon = occlude_core::Reconstruction::new(map, fusion)?;
+        let (backend, reason) =
+            occlude_gpu::open_backend(map, fusion, preference(cfg.backend)?, &DeviceConfig::default())?;
+        let recon = occlude_core::Reconstruction::with_backend(backend)?;
         // SAFETY: as above.
-        unsafe { *out = Box::into_raw(OccludeReconstruction::boxed(recon)) };
+        unsafe { *out = Box::into_raw(OccludeReconstruction::boxed(recon, reason)) };
         Ok(())
     })
 }
 
+/// What `occlude_gpu::open_backend` is asked for: `GPU` falls back to the CPU, as for the engine.
+fn preference(backend: u32) -> Result<BackendPreference, Fail> {
+    match backend {
+        x if x == OccludeBackend::Cpu as u32 => Ok(BackendPreference::Cpu),
+        x if x == OccludeBackend::Gpu as u32 => Ok(BackendPreference::Auto),
+        x => Err(invalid(format!("backend must be an OccludeBackend value, got {x}"))),
+    }
+}
+
 impl OccludeReconstruction {
-    fn boxed(recon: occlude_core::Reconstruction) -> Box<Self> {
+    fn boxed(recon: occlude_core::Reconstruction, fallback_reason: Option<String>) -> Box<Self> {
         Box::new(OccludeReconstruction {
             recon,
+            fallback_reason: fallback_reason.unwrap_or_default(),
             announced: BTreeSet::new(),
             events: Vec::new(),
             merged: None,
@@ -323,7 +346,7 @@ pub unsafe extern "C" fn occlude_load(path: *const c_char, out: *mut *mut Occlud
         let path = unsafe { CStr::from_ptr(path) }.to_str().map_err(|_| invalid("path is not valid UTF-8"))?;
         let recon = occlude_core::Reconstruction::load(std::path::Path::new(path))?;
         // SAFETY: as above.
-        unsafe { *out = Box::into_raw(OccludeReconstruction::boxed(recon)) };
+        unsafe { *out = Box::into_raw(OccludeReconstruction::boxed(recon, None)) };
         Ok(())
     })
 }
@@ -476,18 +499,18 @@ pub unsafe extern "C" fn occlude_update_mesh(
     // SAFETY: caller's contract.
     unsafe {
         with_handle(handle, |h| {
-            let up = h.recon.update_mesh();
+            let up = h.recon.update_mesh()?;
             h.events.clear();
             for &k in &up.updated {
                 let kind =
                     if h.announced.insert(k) { OccludeMeshEventKind::Added } else { OccludeMeshEventKind::Updated };
-                let m = h.recon.mesher.sector_mesh(k);
+                let m = h.recon.meshes().sector_mesh(k);
                 h.events.push(OccludeMeshEvent {
                     key: OccludeSectorKey::of(k),
                     kind,
                     triangle_count: m.map_or(0, |m| m.triangle_count() as u32),
                     vertex_count: m.map_or(0, |m| m.positions.len() as u32),
-                    version: h.recon.mesher.sector_version(k).unwrap_or(0),
+                    version: h.recon.meshes().sector_version(k).unwrap_or(0),
                 });
             }
             for &k in &up.removed {
@@ -618,7 +641,7 @@ pub unsafe extern "C" fn occlude_sector_mesh_size(
     // SAFETY: caller's contract.
     unsafe {
         with_handle(handle, |h| {
-            let (nv, ni) = mesh_sizes(h.recon.mesher.sector_mesh(key.core()));
+            let (nv, ni) = mesh_sizes(h.recon.meshes().sector_mesh(key.core()));
             put(vertex_count_out, nv);
             put(index_count_out, ni);
             Ok(())
@@ -650,7 +673,7 @@ pub unsafe extern "C" fn occlude_copy_sector_mesh(
     unsafe {
         with_handle(handle, |h| {
             copy_mesh(
-                h.recon.mesher.sector_mesh(key.core()),
+                h.recon.meshes().sector_mesh(key.core()),
                 positions,
                 normals,
                 vertex_capacity,
@@ -827,8 +850,8 @@ pub unsafe extern "C" fn occlude_memory(handle: *mut OccludeReconstruction, out:
                 live_voxels_bytes: m.live_voxels_bytes as u64,
                 mesh_bytes: m.mesh_bytes as u64,
                 overhead_bytes: m.overhead_bytes as u64,
-                bricks: h.recon.map.brick_count() as u64,
-                sectors: h.recon.map.sector_keys().len() as u64,
+                bricks: h.recon.brick_count() as u64,
+                sectors: h.recon.sector_keys().len() as u64,
             };
             put_required(out, v, "out")
         })
@@ -853,10 +876,50 @@ pub unsafe extern "C" fn occlude_timing(
                 return Err(invalid("stage is null"));
             }
             let stage = CStr::from_ptr(stage).to_str().map_err(|_| invalid("stage is not valid UTF-8"))?;
-            let t = OccludeTiming::from(occlude_core::stats::percentiles(h.recon.times.samples(stage)));
+            // The reconstruction's stages, else the backend's own (GPU kernel times).
+            let mut samples = h.recon.times().samples(stage);
+            if samples.is_empty() {
+                samples = h.recon.backend().stage_times().map_or(&[], |t| t.samples(stage));
+            }
+            let t = OccludeTiming::from(occlude_core::stats::percentiles(samples));
             put_required(out, t, "out")
         })
     }
+}
+
+/// The backend a reconstruction runs on (`CPU` after a GPU fallback).
+///
+/// # Safety
+/// `handle` from `occlude_create`/`occlude_load`; `out` writable.
+#[no_mangle]
+pub unsafe extern "C" fn occlude_backend(
+    handle: *mut OccludeReconstruction,
+    out: *mut OccludeBackend,
+) -> OccludeStatus {
+    // SAFETY: caller's contract.
+    unsafe {
+        with_handle(handle, |h| {
+            let b = if h.recon.backend().device_resident() { OccludeBackend::Gpu } else { OccludeBackend::Cpu };
+            put_required(out, b, "out")
+        })
+    }
+}
+
+/// Why a reconstruction asked to run on the GPU runs on the CPU (no usable adapter); an
+/// empty string when it does not. Copied as `occlude_last_error` copies.
+///
+/// # Safety
+/// `handle` from `occlude_create`/`occlude_load`; `buffer` null or valid for `capacity`
+/// bytes; `length_out` null or writable.
+#[no_mangle]
+pub unsafe extern "C" fn occlude_fallback_reason(
+    handle: *mut OccludeReconstruction,
+    buffer: *mut c_char,
+    capacity: usize,
+    length_out: *mut usize,
+) -> OccludeStatus {
+    // SAFETY: caller's contract.
+    unsafe { with_handle(handle, |h| copy_string_out(&h.fallback_reason, buffer, capacity, length_out)) }
 }
 
 #[cfg(test)]

@@ -375,3 +375,65 @@ fn hit_tests_and_distances_on_a_wall() {
         assert_eq!(occlude_destroy(h), OccludeStatus::Ok);
     }
 }
+
+/// `OccludeConfig::backend`: CPU by default and for callers whose `struct_size` predates
+/// the field; GPU through the one GPU-or-CPU rule (with `OCCLUDE_REQUIRE_GPU=1` it must
+/// open, otherwise a fallback names its reason), and the GPU reconstruction answers hit
+/// tests from its read-back voxels like the CPU one.
+#[test]
+fn backend_choice_with_fallback_reason() {
+    // SAFETY: valid pointers throughout; struct_size set before each call.
+    unsafe {
+        let mut c: OccludeConfig = std::mem::zeroed();
+        c.struct_size = std::mem::size_of::<OccludeConfig>() as u32;
+        assert_eq!(occlude_config_default(&mut c), OccludeStatus::Ok);
+        assert_eq!(c.backend, OccludeBackend::Cpu as u32);
+        // An older caller: the bytes past its struct_size are not read.
+        let mut old = c;
+        old.backend = 77;
+        old.struct_size = std::mem::offset_of!(OccludeConfig, backend) as u32;
+        let mut h = null_mut();
+        assert_eq!(occlude_create(&old, &mut h), OccludeStatus::Ok);
+        let mut b = OccludeBackend::Gpu;
+        assert_eq!(occlude_backend(h, &mut b), OccludeStatus::Ok);
+        assert_eq!(b, OccludeBackend::Cpu);
+        let mut len = 9;
+        assert_eq!(occlude_fallback_reason(h, null_mut(), 0, &mut len), OccludeStatus::Ok);
+        assert_eq!(len, 0, "no fallback on the CPU");
+        assert_eq!(occlude_destroy(h), OccludeStatus::Ok);
+        old.struct_size = c.struct_size;
+        assert_ne!(occlude_create(&old, &mut h), OccludeStatus::Ok, "77 is no backend");
+        assert!(last_error().contains("OccludeBackend"), "{}", last_error());
+
+        c.backend = OccludeBackend::Gpu as u32;
+        assert_eq!(occlude_create(&c, &mut h), OccludeStatus::Ok);
+        assert_eq!(occlude_backend(h, &mut b), OccludeStatus::Ok);
+        let st = occlude_fallback_reason(h, null_mut(), 0, &mut len);
+        assert_eq!(st, if len == 0 { OccludeStatus::Ok } else { OccludeStatus::BufferSize }, "the length is reported");
+        let require = std::env::var("OCCLUDE_REQUIRE_GPU").is_ok_and(|v| v == "1");
+        if b == OccludeBackend::Cpu {
+            assert!(!require, "OCCLUDE_REQUIRE_GPU=1 but the reconstruction fell back");
+            assert!(len > 0, "a fallback says why");
+        } else {
+            assert_eq!(len, 0);
+        }
+        let depth = vec![1.0f32; (W * H) as usize];
+        let mut stats = OccludeIntegrateStats::default();
+        assert_eq!(
+            occlude_integrate_depth_f32(h, depth.as_ptr(), 4 * depth.len(), 0, &K, POSE.as_ptr(), 0.0, 0, &mut stats),
+            OccludeStatus::Ok
+        );
+        let mut n = 0;
+        assert_eq!(occlude_update_mesh(h, &mut n), OccludeStatus::Ok);
+        assert!(n > 0, "{b:?}: sectors meshed");
+        let (origins, dirs) = ([0.05f32, -0.03, -1.0], [0.0f32, 0.0, 1.0]);
+        let mut hit = [OccludeRayHit::default()];
+        assert_eq!(
+            occlude_raycast(h, origins.as_ptr(), dirs.as_ptr(), 1, 5.0, 1.0, hit.as_mut_ptr()),
+            OccludeStatus::Ok
+        );
+        assert_eq!(hit[0].hit, 1, "{b:?}");
+        assert!(hit[0].position.z.abs() < 1e-3, "{b:?}: {:?}", hit[0]);
+        assert_eq!(occlude_destroy(h), OccludeStatus::Ok);
+    }
+}

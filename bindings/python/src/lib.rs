@@ -14,6 +14,7 @@ use occlude_core::{
     export, DepthData, DepthFrame, DepthSamples, DepthView, Error, FusionConfig, IntegrateStats, Intrinsics, MapConfig,
     Mesh, PointCloud, Pose, SectorKey, Weighting,
 };
+use occlude_gpu::{BackendPreference, DeviceConfig};
 use pyo3::exceptions::{PyException, PyTypeError, PyUserWarning};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyTuple};
@@ -531,6 +532,11 @@ fn mesh_arrays<'py>(py: Python<'py>, mesh: Mesh) -> PyResult<Bound<'py, PyTuple>
 #[pyclass(module = "occlude")]
 struct Reconstruction {
     inner: occlude_core::Reconstruction,
+    /// The backend asked for (`config()`), and why a GPU request runs on the CPU.
+    requested: BackendPreference,
+    /// The adapter name substring asked for (`config()`).
+    adapter: Option<String>,
+    fallback_reason: Option<String>,
     /// Reused depth buffers, so steady-state frames do not allocate.
     u16_buf: Vec<u16>,
     f32_buf: Vec<f32>,
@@ -541,7 +547,7 @@ struct Reconstruction {
 
 impl std::fmt::Debug for Reconstruction {
     fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
-        f.debug_struct("Reconstruction").field("frames", &self.inner.frames).finish_non_exhaustive()
+        f.debug_struct("Reconstruction").field("frames", &self.inner.frames()).finish_non_exhaustive()
     }
 }
 
@@ -551,7 +557,39 @@ enum Depth {
     F32,
 }
 
+/// The backend `backend` (and `adapter`) ask for, through the one GPU-or-CPU rule.
+fn open_recon_backend(
+    map: MapConfig,
+    fusion: FusionConfig,
+    backend: &str,
+    adapter: Option<String>,
+) -> PyResult<(BackendPreference, Box<dyn occlude_core::Backend>, Option<String>)> {
+    let pref: BackendPreference = backend.parse().map_err(to_py)?;
+    let device = DeviceConfig { adapter, ..Default::default() };
+    let (b, reason) = occlude_gpu::open_backend(map, fusion, pref, &device).map_err(to_py)?;
+    Ok((pref, b, reason))
+}
+
 impl Reconstruction {
+    fn wrap(
+        inner: occlude_core::Reconstruction,
+        requested: BackendPreference,
+        adapter: Option<String>,
+        fallback_reason: Option<String>,
+        pose_guard: PoseGuard,
+    ) -> Self {
+        Reconstruction {
+            inner,
+            requested,
+            adapter,
+            fallback_reason,
+            u16_buf: Vec::new(),
+            f32_buf: Vec::new(),
+            points_buf: Vec::new(),
+            pose_guard,
+        }
+    }
+
     #[allow(clippy::too_many_arguments)]
     fn integrate_depth_inner<'py>(
         &mut self,
@@ -625,7 +663,7 @@ impl Reconstruction {
     #[new]
     #[pyo3(signature = (*, voxel_size=0.02, sector_bricks=8, truncation_voxels=4.0, max_weight=64.0,
         min_weight_for_mesh=1.0, max_depth=5.0, min_depth=0.1, depth_weighting=false, allocation_stride=4,
-        carve_weight=0.0, pose_check="warn"))]
+        carve_weight=0.0, pose_check="warn", backend="cpu", adapter=None))]
     #[allow(clippy::too_many_arguments)]
     fn new(
         voxel_size: f32,
@@ -639,6 +677,8 @@ impl Reconstruction {
         allocation_stride: u32,
         carve_weight: f32,
         pose_check: &str,
+        backend: &str,
+        adapter: Option<String>,
     ) -> PyResult<Self> {
         let pose_guard = PoseGuard::new(PoseCheckMode::parse(pose_check)?);
         let map = MapConfig { voxel_size_m: voxel_size, sector_bricks };
@@ -653,13 +693,9 @@ impl Reconstruction {
             carve_weight,
             ..Default::default()
         };
-        Ok(Reconstruction {
-            inner: occlude_core::Reconstruction::new(map, fusion).map_err(to_py)?,
-            u16_buf: Vec::new(),
-            f32_buf: Vec::new(),
-            points_buf: Vec::new(),
-            pose_guard,
-        })
+        let (requested, b, reason) = open_recon_backend(map, fusion, backend, adapter.clone())?;
+        let inner = occlude_core::Reconstruction::with_backend(b).map_err(to_py)?;
+        Ok(Self::wrap(inner, requested, adapter, reason, pose_guard))
     }
 
     /// Fuse one z-depth image (HxW `uint16` with `depth_scale` metres per unit, default
@@ -718,7 +754,7 @@ impl Reconstruction {
     /// `{"updated": [(x, y, z), ...], "removed": [...], "ms": float}` (sorted sector keys).
     fn update_mesh<'py>(&mut self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let inner = &mut self.inner;
-        let up = py.detach(|| inner.update_mesh());
+        let up = py.detach(|| inner.update_mesh()).map_err(to_py)?;
         let d = PyDict::new(py);
         let updated = PyList::empty(py);
         for k in &up.updated {
@@ -742,12 +778,12 @@ impl Reconstruction {
     /// distances that are not finite, >= 0 and increasing, or a non-finite viewpoint.
     #[pyo3(signature = (*, lod_viewpoint=None, lod_distances=(3.0, 6.0)))]
     fn mesh<'py>(
-        &self,
+        &mut self,
         py: Python<'py>,
         lod_viewpoint: Option<&Bound<'py, PyAny>>,
         lod_distances: (f32, f32),
     ) -> PyResult<Bound<'py, PyTuple>> {
-        let inner = &self.inner;
+        let inner = &mut self.inner;
         let mesh = match lod_viewpoint {
             None => py.detach(|| inner.mesh()),
             Some(v) => {
@@ -770,13 +806,14 @@ impl Reconstruction {
     /// NaN/infinite/zero ray or a bad parameter; an empty map gives no hits.
     #[pyo3(signature = (origins, directions, *, max_distance=10.0, min_weight=None))]
     fn raycast<'py>(
-        &self,
+        &mut self,
         py: Python<'py>,
         origins: &Bound<'py, PyAny>,
         directions: &Bound<'py, PyAny>,
         max_distance: f32,
         min_weight: Option<f32>,
     ) -> PyResult<Bound<'py, PyDict>> {
+        self.inner.sync_map().map_err(to_py)?;
         queries::raycast(py, &self.inner, origins, directions, max_distance, min_weight)
     }
 
@@ -787,30 +824,33 @@ impl Reconstruction {
     /// non-finite point.
     #[pyo3(signature = (points, *, min_weight=None))]
     fn distance<'py>(
-        &self,
+        &mut self,
         py: Python<'py>,
         points: &Bound<'py, PyAny>,
         min_weight: Option<f32>,
     ) -> PyResult<Bound<'py, PyDict>> {
+        self.inner.sync_map().map_err(to_py)?;
         queries::distance(py, &self.inner, points, min_weight)
     }
 
     /// The merged mesh as a `trimesh.Trimesh` (needs `pip install trimesh`).
     fn to_trimesh<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let mesh = self.mesh(py, None, (3.0, 6.0))?;
+        let inner = &self.inner;
+        let mesh = mesh_arrays(py, py.detach(|| inner.mesh()))?;
         convert(py, "to_trimesh", mesh)
     }
 
     /// The merged mesh as an `open3d.geometry.TriangleMesh` (needs `pip install open3d`).
     fn to_open3d<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
-        let mesh = self.mesh(py, None, (3.0, 6.0))?;
+        let inner = &self.inner;
+        let mesh = mesh_arrays(py, py.detach(|| inner.mesh()))?;
         convert(py, "to_open3d", mesh)
     }
 
     /// One sector's mesh as `(vertices, faces, normals)`, or `None` when it has none.
     fn sector_mesh<'py>(&self, py: Python<'py>, key: (i32, i32, i32)) -> PyResult<Option<Bound<'py, PyTuple>>> {
         let key = SectorKey(glam::IVec3::new(key.0, key.1, key.2));
-        match self.inner.mesher.sector_mesh(key) {
+        match self.inner.meshes().sector_mesh(key) {
             Some(m) => Ok(Some(mesh_arrays(py, m.clone())?)),
             None => Ok(None),
         }
@@ -818,7 +858,7 @@ impl Reconstruction {
 
     /// Keys of the sectors that have a mesh, sorted.
     fn sector_keys(&self) -> Vec<(i32, i32, i32)> {
-        self.inner.mesher.sector_keys().into_iter().map(|k| (k.0.x, k.0.y, k.0.z)).collect()
+        self.inner.meshes().sector_keys().into_iter().map(|k| (k.0.x, k.0.y, k.0.z)).collect()
     }
 
     /// Save the map (voxels and configuration) atomically to a map file, the same format
@@ -836,11 +876,29 @@ impl Reconstruction {
     /// settings come from the file. The whole file is verified before anything is built;
     /// call `update_mesh()` to mesh it.
     #[staticmethod]
-    #[pyo3(signature = (path, *, pose_check="warn"))]
-    fn load(py: Python<'_>, path: std::path::PathBuf, pose_check: &str) -> PyResult<Self> {
+    #[pyo3(signature = (path, *, pose_check="warn", backend="cpu", adapter=None))]
+    fn load(
+        py: Python<'_>,
+        path: std::path::PathBuf,
+        pose_check: &str,
+        backend: &str,
+        adapter: Option<String>,
+    ) -> PyResult<Self> {
         let pose_guard = PoseGuard::new(PoseCheckMode::parse(pose_check)?);
-        let inner = py.detach(|| occlude_core::Reconstruction::load(&path)).map_err(persist_to_py)?;
-        Ok(Reconstruction { inner, u16_buf: Vec::new(), f32_buf: Vec::new(), points_buf: Vec::new(), pose_guard })
+        let requested: BackendPreference = backend.parse().map_err(to_py)?;
+        let mut opened = None;
+        let asked = adapter.clone();
+        let inner = py
+            .detach(|| {
+                occlude_core::Reconstruction::load_with(&path, |map, fusion| {
+                    let device = DeviceConfig { adapter, ..Default::default() };
+                    let (b, reason) = occlude_gpu::open_backend(map, fusion, requested, &device)?;
+                    opened = reason;
+                    Ok(b)
+                })
+            })
+            .map_err(persist_to_py)?;
+        Ok(Self::wrap(inner, requested, asked, opened, pose_guard))
     }
 
     /// Write the merged mesh; format from the extension (`.ply`, `.obj`, `.glb`).
@@ -858,8 +916,8 @@ impl Reconstruction {
         d.set_item("mesh_bytes", m.mesh_bytes)?;
         d.set_item("overhead_bytes", m.overhead_bytes)?;
         d.set_item("total_bytes", m.voxels_bytes + m.mesh_bytes + m.overhead_bytes)?;
-        d.set_item("bricks", self.inner.map.brick_count())?;
-        d.set_item("sectors", self.inner.map.sector_keys().len())?;
+        d.set_item("bricks", self.inner.brick_count())?;
+        d.set_item("sectors", self.inner.sector_keys().len())?;
         Ok(d)
     }
 
@@ -867,7 +925,7 @@ impl Reconstruction {
     /// `{stage: {"p50", "p95", "p99", "max", "count"}}`.
     fn timings<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
         let d = PyDict::new(py);
-        for (stage, p) in self.inner.times.summary() {
+        for (stage, p) in self.inner.all_times().summary() {
             let s = PyDict::new(py);
             s.set_item("p50", p.p50)?;
             s.set_item("p95", p.p95)?;
@@ -882,31 +940,43 @@ impl Reconstruction {
     /// Bricks allocated in the map.
     #[getter]
     fn brick_count(&self) -> usize {
-        self.inner.map.brick_count()
+        self.inner.brick_count()
     }
     /// Frames (and point clouds) integrated.
     #[getter]
     fn frames(&self) -> usize {
-        self.inner.frames
+        self.inner.frames()
     }
     /// Triangles in the current sector meshes.
     #[getter]
     fn triangle_count(&self) -> usize {
-        self.inner.mesher.triangle_count()
+        self.inner.meshes().triangle_count()
     }
     /// Voxel edge, metres.
     #[getter]
     fn voxel_size(&self) -> f32 {
-        self.inner.map.voxel_size_m()
+        self.inner.map_config().voxel_size_m
     }
-    /// Order-independent digest of the map's voxel contents (changes whenever any voxel does).
-    fn content_digest(&self) -> u64 {
-        self.inner.map.content_digest()
+    /// The backend that runs: `"cpu"` or `"gpu"`.
+    #[getter]
+    fn backend(&self) -> &'static str {
+        self.inner.backend().name()
     }
-    /// The effective configuration, with the constructor's keyword names.
+    /// Why `backend="auto"` runs on the CPU (`None`: it does not, or the CPU was asked for).
+    #[getter]
+    fn fallback_reason(&self) -> Option<String> {
+        self.fallback_reason.clone()
+    }
+    /// Order-independent digest of the map's voxel contents (changes whenever any voxel
+    /// does; on the GPU backend the voxels are read back first).
+    fn content_digest(&mut self) -> PyResult<u64> {
+        Ok(self.inner.sync_map().map_err(to_py)?.content_digest())
+    }
+    /// The effective configuration, with the constructor's keyword names (`backend` as
+    /// asked for; the `backend` attribute says what runs).
     fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyDict>> {
-        let m = self.inner.map.config();
-        let f = self.inner.integrator.config();
+        let m = self.inner.map_config();
+        let f = self.inner.fusion_config();
         let d = PyDict::new(py);
         d.set_item("voxel_size", m.voxel_size_m)?;
         d.set_item("sector_bricks", m.sector_bricks)?;
@@ -919,16 +989,19 @@ impl Reconstruction {
         d.set_item("allocation_stride", f.allocation_stride_px)?;
         d.set_item("carve_weight", f.carve_weight)?;
         d.set_item("pose_check", self.pose_guard.mode.name())?;
+        d.set_item("backend", self.requested.name())?;
+        d.set_item("adapter", self.adapter.as_deref())?;
         Ok(d)
     }
 
     fn __repr__(&self) -> String {
         format!(
-            "Reconstruction(voxel_size={}, frames={}, bricks={}, triangles={})",
-            self.inner.map.voxel_size_m(),
-            self.inner.frames,
-            self.inner.map.brick_count(),
-            self.inner.mesher.triangle_count()
+            "Reconstruction(voxel_size={}, frames={}, bricks={}, triangles={}, backend={:?})",
+            self.inner.map_config().voxel_size_m,
+            self.inner.frames(),
+            self.inner.brick_count(),
+            self.inner.meshes().triangle_count(),
+            self.inner.backend().name()
         )
     }
 }

@@ -76,7 +76,7 @@ pub(crate) fn raycast<'py>(
 ) -> PyResult<Bound<'py, PyDict>> {
     let dirs = read_rows(py, directions, None, "directions")?;
     let origins = read_rows(py, origins, Some(dirs.len()), "origins")?;
-    let min_weight = min_weight.unwrap_or(recon.integrator.config().min_weight_for_mesh);
+    let min_weight = min_weight.unwrap_or(recon.fusion_config().min_weight_for_mesh);
     let rays: Vec<(Vec3, Vec3)> = origins.into_iter().zip(dirs).collect();
     let q = recon.query();
     let hits = py.detach(|| q.raycast_batch(&rays, max_distance, min_weight)).map_err(to_py)?;
@@ -109,7 +109,7 @@ pub(crate) fn distance<'py>(
     min_weight: Option<f32>,
 ) -> PyResult<Bound<'py, PyDict>> {
     let points = read_rows(py, points, None, "points")?;
-    let min_weight = min_weight.unwrap_or(recon.integrator.config().min_weight_for_mesh);
+    let min_weight = min_weight.unwrap_or(recon.fusion_config().min_weight_for_mesh);
     let q = recon.query();
     let samples = py.detach(|| q.distance_batch(&points, min_weight)).map_err(to_py)?;
     let known: Vec<bool> = samples.iter().map(Option::is_some).collect();

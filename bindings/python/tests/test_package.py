@@ -46,7 +46,7 @@ def test_stub_signature_matches_defaults():
     actual = occlude.Reconstruction().config()
     assert stubbed.keys() == actual.keys()
     for k, v in actual.items():
-        if isinstance(v, str):
+        if v is None or isinstance(v, str):
             assert stubbed[k] == v, k
         else:
             assert abs(stubbed[k] - v) < 1e-6, k

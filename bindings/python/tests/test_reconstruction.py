@@ -34,6 +34,8 @@ def test_defaults_mirror_rust():
         max_depth=5.0, min_depth=0.1, depth_weighting=False, allocation_stride=4, carve_weight=0.0,
     )
     assert cfg.pop("pose_check") == "warn"  # Python-only: no Rust counterpart
+    assert cfg.pop("backend") == "cpu"
+    assert cfg.pop("adapter") is None
     assert cfg.keys() == expected.keys()
     for k, v in expected.items():
         assert cfg[k] == pytest.approx(v), k
@@ -172,3 +174,31 @@ def test_memory_and_timings(wall):
     for s in t.values():
         assert 0.0 <= s["p50"] <= s["p95"] <= s["p99"] <= s["max"]
     assert r.frames == 2
+
+
+def test_backend_choice_goes_through_the_one_rule(tmp_path, monkeypatch):
+    monkeypatch.delenv("OCCLUDE_ADAPTER", raising=False)
+    pose = look_at((0.05, 0.02, -1.0), (0.05, 0.02, 0.3))
+    depth = plane_depth(pose, np.array([0.0, 0.0, 1.0]), 0.3)
+    cpu = occlude.Reconstruction(voxel_size=VOXEL)
+    assert (cpu.backend, cpu.fallback_reason) == ("cpu", None)
+    with pytest.raises(occlude.InvalidConfig):
+        occlude.Reconstruction(backend="tpu")
+    # No such adapter: "auto" runs on the CPU and says why, "gpu" raises the reason.
+    auto = occlude.Reconstruction(voxel_size=VOXEL, backend="auto", adapter="no-such-adapter-4711")
+    assert auto.backend == "cpu" and "no-such-adapter-4711" in auto.fallback_reason
+    assert auto.config()["backend"] == "auto"
+    with pytest.raises(occlude.BackendError, match="no-such-adapter-4711"):
+        occlude.Reconstruction(backend="gpu", adapter="no-such-adapter-4711")
+    # Wherever it runs, "auto" fuses what the CPU fuses (bit for bit on the CPU).
+    auto = occlude.Reconstruction(voxel_size=VOXEL, backend="auto")
+    for r in (cpu, auto):
+        r.integrate_depth(depth, intrinsics=K, world_from_camera=pose)
+        r.update_mesh()
+    if auto.backend == "cpu":
+        assert auto.content_digest() == cpu.content_digest()
+    hits = auto.raycast((0.05, 0.02, -1.0), [(0.0, 0.0, 1.0)])
+    assert hits["hit"][0] and abs(hits["positions"][0][2] - 0.3) < TOL
+    auto.save(tmp_path / "m.occl")
+    back = occlude.Reconstruction.load(tmp_path / "m.occl", backend="cpu")
+    assert back.content_digest() == auto.content_digest()

@@ -8,8 +8,7 @@ use anyhow::{bail, Context, Result};
 use clap::{Args, ValueEnum};
 use glam::Vec3;
 use occlude_core::stats::{percentiles, Percentiles};
-use occlude_core::{DepthData, DepthFrame, FusionConfig, MapConfig, MemoryReport, Pose};
-use occlude_gpu::Backend;
+use occlude_core::{DepthData, DepthFrame, FusionConfig, MapConfig, MemoryReport, Pose, Reconstruction};
 use occlude_sim::datasets::{replica_poses, write_depth_png, write_replica_cam_params, Dataset, DatasetFormat};
 use occlude_sim::eval::{evaluate, Coverage, MeshScene, SurfaceMetrics};
 use occlude_sim::mesh_io::TriMesh;
@@ -192,16 +191,16 @@ fn machine() -> String {
     )
 }
 
-fn measured(recon: &mut Backend, surface: Option<SurfaceMetrics>) -> Result<Measured> {
-    let mesh = recon.mesh()?;
+fn measured(recon: &Reconstruction, surface: Option<SurfaceMetrics>) -> Result<Measured> {
+    let mesh = recon.mesh();
     let area = mesh.area_m2();
-    let (mem, _) = recon.memory();
+    let mem = recon.memory();
     Ok(Measured {
         frames: recon.frames(),
-        voxel_size_m: recon.map().voxel_size_m(),
-        timings_ms: recon.times().summary().into_iter().collect(),
+        voxel_size_m: recon.map_config().voxel_size_m,
+        timings_ms: recon.all_times().summary().into_iter().collect(),
         memory_bytes: mem,
-        bricks: recon.map().brick_count(),
+        bricks: recon.brick_count(),
         triangles: mesh.triangle_count(),
         surface_area_m2: area,
         voxel_bytes_per_m2: if area > 0.0 { mem.live_voxels_bytes as f64 / area } else { 0.0 },
@@ -215,11 +214,11 @@ fn fuse(
     map: MapConfig,
     fusion: FusionConfig,
     mesh_every: usize,
-) -> Result<Backend> {
+) -> Result<Reconstruction> {
     let mut recon = open_backend(b, map, fusion)?;
     for (i, f) in frames.iter().enumerate() {
         match recon.integrate(f) {
-            Ok(_) | Err(occlude_gpu::GpuError::Core(occlude_core::Error::NoValidDepth { .. })) => {}
+            Ok(_) | Err(occlude_core::Error::NoValidDepth { .. }) => {}
             Err(e) => return Err(e.into()),
         }
         if mesh_every > 0 && (i + 1) % mesh_every == 0 {
@@ -382,8 +381,8 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             r.description = format!("7-Scenes RedKitchen frames 0–{}, 640×480, {:.0} cm voxels, truncation 4 voxels, mesh after every frame", n - 1, voxel * 100.0);
             let frames = ctx.seven_scenes(n)?.to_vec();
             let cfg = fusion_cfg(5.0);
-            let mut recon = fuse(be, &frames, MapConfig::with_voxel_size(voxel), cfg, 1)?;
-            let m = measured(&mut recon, None)?;
+            let recon = fuse(be, &frames, MapConfig::with_voxel_size(voxel), cfg, 1)?;
+            let m = measured(&recon, None)?;
             if ctx.args.open3d {
                 let json = out.join(format!("open3d_{}.json", s.name()));
                 let v = open3d(&[
@@ -418,9 +417,9 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                 voxel * 100.0
             );
             let cfg = fusion_cfg(10.0);
-            let mut recon = fuse(be, frames, MapConfig::with_voxel_size(voxel), cfg, 10)?;
-            let surface = evaluate(&recon.mesh()?, gt, coverage, voxel);
-            let m = measured(&mut recon, Some(surface))?;
+            let recon = fuse(be, frames, MapConfig::with_voxel_size(voxel), cfg, 10)?;
+            let surface = evaluate(&recon.mesh(), gt, coverage, voxel);
+            let m = measured(&recon, Some(surface))?;
             if args.open3d {
                 let json = out.join(format!("open3d_{}.json", s.name()));
                 let mesh_path = out.join(format!("open3d_{}.ply", s.name()));
@@ -471,8 +470,8 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                 }
                 recon.update_mesh()?;
             }
-            let surface = evaluate(&recon.mesh()?, &scene, &coverage, 0.02);
-            r.measured = Some(measured(&mut recon, Some(surface))?);
+            let surface = evaluate(&recon.mesh(), &scene, &coverage, 0.02);
+            r.measured = Some(measured(&recon, Some(surface))?);
         }
         Scenario::Rays => {
             r.description = "ray sensor (random rays through a 640×480 view) in the synthetic room, 30 clouds per second for 1 s, 2 cm; x = rays per second".into();
@@ -501,8 +500,8 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             let frames = ctx.seven_scenes(n)?.to_vec();
             let voxels: &[f32] = if q { &[0.01, 0.02, 0.04] } else { &[0.005, 0.01, 0.02, 0.04] };
             for &v in voxels {
-                let mut recon = fuse(be, &frames, MapConfig::with_voxel_size(v), fusion_cfg(5.0), 1)?;
-                let m = measured(&mut recon, None)?;
+                let recon = fuse(be, &frames, MapConfig::with_voxel_size(v), fusion_cfg(5.0), 1)?;
+                let m = measured(&recon, None)?;
                 let x = (v as f64 * 1e4).round() / 10.0;
                 push(&mut r, "fusion_ms_p50", x, m.timings_ms["fusion"].p50);
                 push(&mut r, "meshing_ms_p50", x, m.timings_ms["meshing"].p50);
@@ -517,8 +516,8 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             let frames = ctx.seven_scenes(n)?.to_vec();
             for f in [4u32, 2, 1] {
                 let small: Vec<DepthFrame> = frames.iter().map(|fr| downscale(fr, f)).collect();
-                let mut recon = fuse(be, &small, MapConfig::with_voxel_size(0.01), fusion_cfg(5.0), 1)?;
-                let m = measured(&mut recon, None)?;
+                let recon = fuse(be, &small, MapConfig::with_voxel_size(0.01), fusion_cfg(5.0), 1)?;
+                let m = measured(&recon, None)?;
                 let x = (640 / f) as f64;
                 push(&mut r, "fusion_ms_p50", x, m.timings_ms["fusion"].p50);
                 push(&mut r, "meshing_ms_p50", x, m.timings_ms["meshing"].p50);
@@ -555,11 +554,10 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
             r.description = format!("7-Scenes frames 0–{}, 2 cm: x = sector edge in bricks", n - 1);
             let frames = ctx.seven_scenes(n)?.to_vec();
             for sb in [2, 4, 8, 16] {
-                let mut recon =
-                    fuse(be, &frames, MapConfig { voxel_size_m: 0.02, sector_bricks: sb }, fusion_cfg(5.0), 1)?;
-                let m = measured(&mut recon, None)?;
+                let recon = fuse(be, &frames, MapConfig { voxel_size_m: 0.02, sector_bricks: sb }, fusion_cfg(5.0), 1)?;
+                let m = measured(&recon, None)?;
                 push(&mut r, "meshing_ms_p50", sb as f64, m.timings_ms["meshing"].p50);
-                push(&mut r, "sectors", sb as f64, recon.map().sector_keys().len() as f64);
+                push(&mut r, "sectors", sb as f64, recon.sector_keys().len() as f64);
             }
         }
         Scenario::IngestLatency => {
@@ -582,7 +580,7 @@ fn run_scenario(ctx: &mut Ctx, s: Scenario) -> Result<ScenarioResult> {
                 let x = (i + 1) as f64;
                 push(&mut r, "fusion_ms", x, st.allocate_ms + st.integrate_ms);
                 push(&mut r, "meshing_ms", x, up.ms);
-                let (mem, _) = recon.memory();
+                let mem = recon.memory();
                 push(&mut r, "voxel_mib", x, mem.live_voxels_bytes as f64 / 1048576.0);
                 push(&mut r, "mesh_mib", x, mem.mesh_bytes as f64 / 1048576.0);
             }

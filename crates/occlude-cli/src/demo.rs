@@ -116,7 +116,7 @@ pub fn run(a: DemoArgs) -> Result<()> {
         pb.inc(1);
     }
     pb.finish_and_clear();
-    let mesh = recon.mesh()?;
+    let mesh = recon.mesh();
     let metrics = evaluate(&mesh, &scene, &coverage, a.voxel_size);
     let mut report = RunReport::new("demo", &recon, &mesh, Some(metrics));
     let ply = a.out.join("demo.ply");

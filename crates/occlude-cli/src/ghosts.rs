@@ -2,12 +2,11 @@
 //! with change detection on, beside static-only reference runs: ghost area per frame,
 //! time-to-clear per vacated spot, static completeness and accuracy. Runs on either
 //! backend (the GPU has the moving-object kernels too); the CPU run is
-//! `DynamicWorld::run`, the GPU run the same loop over [`Backend`].
+//! `DynamicWorld::run`, the GPU run the same loop over a [`Reconstruction`] on the GPU backend.
 
 use crate::report::{open_backend, BackendArg};
 use anyhow::Result;
-use occlude_core::{DynamicConfig, FusionConfig, MapConfig, Mesh};
-use occlude_gpu::Backend;
+use occlude_core::{DynamicConfig, FusionConfig, MapConfig, Mesh, Reconstruction};
 use occlude_sim::dynamic::{DynamicWorld, GhostTracker, View, GHOST_DIST_VOXELS};
 use occlude_sim::eval::{evaluate, Coverage, SurfaceMetrics};
 use occlude_sim::sensor::{DepthCamera, NoiseModel};
@@ -46,7 +45,7 @@ struct WorldRun {
     mesh: Mesh,
 }
 
-/// `DynamicWorld::run` plus `DynamicWorld::static_metrics` on a [`Backend`]: scan at
+/// `DynamicWorld::run` plus `DynamicWorld::static_metrics` on any backend: scan at
 /// 30 Hz, re-mesh after every frame, ghost area per frame, time-to-clear per vacated
 /// spot, static quality away from where the movers went.
 fn scan(
@@ -55,7 +54,7 @@ fn scan(
     map: MapConfig,
     fusion: FusionConfig,
     with_movers: bool,
-    backend: &mut Backend,
+    backend: &mut Reconstruction,
 ) -> Result<WorldRun> {
     let mut coverage = Coverage::new(&world.static_scene, 60_000, 11);
     let mut ghosts = GhostTracker::new(world, map.voxel_size_m);
@@ -70,11 +69,11 @@ fn scan(
         if with_movers {
             let view = View { intrinsics: &camera.intrinsics, world_from_camera: &pose, clean_depth: &clean };
             // Unwelded: the ghost metric sums triangle areas.
-            ghosts.observe(world, t, &backend.merged_unwelded()?, &truth, view);
+            ghosts.observe(world, t, &backend.meshes().merged(), &truth, view);
         }
     }
     let (ghost_series, time_to_clear_s) = ghosts.finish(world);
-    let mesh = backend.mesh()?;
+    let mesh = backend.mesh();
     let margin = GHOST_DIST_VOXELS * map.voxel_size_m;
     for (p, o) in coverage.samples.iter().zip(coverage.observed.iter_mut()) {
         *o = *o && world.swept_distance(*p) > margin;
@@ -97,7 +96,7 @@ fn scan_on(
     if choice == BackendArg::Gpu {
         let mut b = open_backend(choice, map, fusion)?;
         let r = scan(world, camera, map, fusion, with_movers, &mut b)?;
-        return Ok((r, b.name()));
+        return Ok((r, b.backend().name()));
     }
     let run = world.run(camera, map, fusion, with_movers)?;
     let static_metrics = world.static_metrics(&run);

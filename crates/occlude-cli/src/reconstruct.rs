@@ -176,15 +176,13 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
         } else {
             None
         };
-        let result = match (&colour, &mut recon) {
-            (Some(c), occlude_gpu::Backend::Cpu(r)) => {
-                r.integrate_with_colour(&frame, &c.view()).map_err(occlude_gpu::GpuError::Core)
-            }
-            (_, recon) => recon.integrate(&frame),
+        let result = match &colour {
+            Some(c) => recon.integrate_with_colour(&frame, &c.view()),
+            None => recon.integrate(&frame),
         };
         match result {
             Ok(_) => fused += 1,
-            Err(occlude_gpu::GpuError::Core(occlude_core::Error::NoValidDepth { .. })) => {
+            Err(occlude_core::Error::NoValidDepth { .. }) => {
                 no_depth += 1;
                 warn(&pb, format!("frame {i}: no valid depth, skipped"));
             }
@@ -204,7 +202,7 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
         if a.mesh_every > 0 && (n + 1) % a.mesh_every == 0 {
             recon.update_mesh()?;
             if let Some(s) = &gt {
-                ghosts.push((n + 1, ghost_area_against(&recon.mesh()?, s, ghost_dist)));
+                ghosts.push((n + 1, ghost_area_against(&recon.mesh(), s, ghost_dist)));
             }
         }
         pb.inc(1);
@@ -232,7 +230,7 @@ pub fn run(a: ReconstructArgs) -> Result<()> {
         );
     }
     recon.update_mesh()?;
-    let mesh = recon.mesh()?;
+    let mesh = recon.mesh();
     let metrics = gt.as_ref().zip(coverage.as_ref()).map(|(s, c)| evaluate(&mesh, s, c, a.voxel_size));
     let mut report = RunReport::new("reconstruct", &recon, &mesh, metrics);
     report.ghost_area_m2 = gt.as_ref().map(|s| ghost_area_against(&mesh, s, ghost_dist));

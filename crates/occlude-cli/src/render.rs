@@ -442,7 +442,7 @@ fn dataset_scenario(a: &RenderArgs, format: DatasetFormat, input: &Path) -> Resu
             anchors.push((Camera::new(frame.intrinsics, frame.world_from_camera), depth_metres(&frame)));
         }
     }
-    recon.update_mesh();
+    recon.update_mesh()?;
     let holograms = place_holograms(&anchors);
     if holograms.is_empty() {
         bail!("no valid depth near the image centre of the anchor frames to place holograms on");

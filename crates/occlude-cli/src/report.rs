@@ -1,8 +1,8 @@
 //! The run summary shared by `demo` and `reconstruct`: a JSON report and a table.
 
 use occlude_core::stats::Percentiles;
-use occlude_core::{MemoryReport, Mesh};
-use occlude_gpu::Backend;
+use occlude_core::{MemoryReport, Mesh, Reconstruction};
+use occlude_gpu::BackendPreference;
 use occlude_sim::eval::SurfaceMetrics;
 use serde::Serialize;
 use std::collections::BTreeMap;
@@ -54,30 +54,33 @@ pub struct RunReport {
 }
 
 impl RunReport {
-    pub fn new(command: &str, recon: &Backend, mesh: &Mesh, metrics: Option<SurfaceMetrics>) -> Self {
+    pub fn new(command: &str, recon: &Reconstruction, mesh: &Mesh, metrics: Option<SurfaceMetrics>) -> Self {
         let area = mesh.area_m2();
-        let (mem, gpu_bytes) = recon.memory();
+        let mem = recon.memory();
+        let backend = recon.backend();
+        let gpu_bytes = backend.device_resident().then(|| backend.memory().device_bytes as u64);
         let mut timings_ms = BTreeMap::new();
         let mut samples_ms = BTreeMap::new();
-        for (stage, p) in recon.times().summary() {
-            samples_ms.insert(stage.clone(), recon.times().samples(&stage).to_vec());
+        let times = recon.all_times();
+        for (stage, p) in times.summary() {
+            samples_ms.insert(stage.clone(), times.samples(&stage).to_vec());
             timings_ms.insert(stage, p);
         }
-        let map = recon.map();
+        let map = recon.map_config();
         RunReport {
             command: command.to_string(),
-            backend: recon.name().to_string(),
-            adapter: recon.adapter(),
+            backend: backend.name().to_string(),
+            adapter: backend.adapter(),
             gpu_bytes,
             frames: recon.frames(),
-            voxel_size_m: map.voxel_size_m(),
-            truncation_m: recon.fusion_config().truncation_m(map.config()),
+            voxel_size_m: map.voxel_size_m,
+            truncation_m: recon.fusion_config().truncation_m(&map),
             threads: rayon::current_num_threads(),
             timings_ms,
             samples_ms,
             memory_bytes: mem,
-            bricks: map.brick_count(),
-            sectors: map.sector_keys().len(),
+            bricks: recon.brick_count(),
+            sectors: recon.sector_keys().len(),
             vertices: mesh.positions.len(),
             triangles: mesh.triangle_count(),
             surface_area_m2: area,
@@ -178,12 +181,27 @@ pub enum BackendArg {
     Gpu,
 }
 
-/// Open the chosen backend (GPU falls back to CPU with a printed reason).
+impl BackendArg {
+    /// What `occlude_gpu::open_backend` is asked for: `gpu` falls back to the CPU.
+    pub fn preference(self) -> BackendPreference {
+        match self {
+            BackendArg::Cpu => BackendPreference::Cpu,
+            BackendArg::Gpu => BackendPreference::Auto,
+        }
+    }
+}
+
+/// A reconstruction on the chosen backend (through `occlude_gpu::open_backend`; GPU falls
+/// back to the CPU with a printed reason).
 pub fn open_backend(
     choice: BackendArg,
     map: occlude_core::MapConfig,
     fusion: occlude_core::FusionConfig,
-) -> anyhow::Result<Backend> {
-    let (b, _fallback) = Backend::open(map, fusion, &occlude_gpu::DeviceConfig::default(), choice == BackendArg::Gpu)?;
-    Ok(b)
+) -> anyhow::Result<Reconstruction> {
+    let (b, fallback) =
+        occlude_gpu::open_backend(map, fusion, choice.preference(), &occlude_gpu::DeviceConfig::default())?;
+    if let Some(reason) = fallback {
+        eprintln!("occlude: falling back to the CPU backend: {reason}");
+    }
+    Ok(Reconstruction::with_backend(b)?)
 }

@@ -1,8 +1,10 @@
-//! The backend seam: everything a front end (the engine, the CLI) needs from a map
+//! The backend seam: everything a front end (the engine, the synchronous
+//! [`crate::Reconstruction`] that the CLI, Python and C use) needs from a map
 //! implementation, kept small so a GPU backend is a matter of implementing one trait.
-//! The engine owns scheduling, residency, LoD choice and events; a backend owns voxels
-//! and kernels. [`CpuBackend`] is the implementation here; `occlude_gpu::GpuBackend` the
-//! wgpu one, and `occlude_gpu::open_backend` the one GPU-or-CPU rule.
+//! Front ends own scheduling, residency, LoD choice, mesh caches and events; a backend
+//! owns voxels and kernels. [`CpuBackend`] is the implementation here;
+//! `occlude_gpu::GpuBackend` the wgpu one, and `occlude_gpu::open_backend` the one
+//! GPU-or-CPU rule.
 //!
 //! Contract for implementors:
 //! - Sector and brick keys, voxel words (see [`crate::voxel`]) and mesh output must
@@ -13,7 +15,8 @@
 //! - `read_sector` / `write_sector` move a sector's voxels bit-exactly; `write_sector`
 //!   is only called for sectors that hold no bricks, and marks what it wrote changed.
 //! - `remove_sector` frees a sector's bricks and forgets its dirty state.
-
+//! - `host_map` is the live map where the voxels are in host memory; a device-resident
+//!   backend returns `None` and front ends read sectors back instead.
 //! - A device that can no longer be used (lost, out of memory, pool full) is reported as
 //!   [`Error::Device`], which tells a front end to move to the CPU backend.
 
@@ -25,7 +28,8 @@ pub use crate::lod::{MeshJob, MeshedSector};
 use crate::map::{Consumer, TsdfMap};
 use crate::mesh::Mesh;
 pub use crate::persist::SectorVoxels;
-use crate::types::{DepthFrame, PointCloud};
+use crate::stats::StageTimes;
+use crate::types::{DepthView, PointCloud};
 use rayon::prelude::*;
 
 /// Memory held by a backend, bytes.
@@ -56,20 +60,22 @@ pub enum InjectedFault {
 }
 
 /// A map plus its fusion and meshing kernels. See the module docs for the contract.
-pub trait Backend: Send + std::fmt::Debug {
+pub trait Backend: Send + Sync + std::fmt::Debug {
     /// Short name for reports ("cpu", "gpu").
     fn name(&self) -> &'static str;
     /// Map geometry.
     fn map_config(&self) -> MapConfig;
-    /// Fuse a validated depth frame.
-    fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats>;
+    /// Fusion parameters.
+    fn fusion_config(&self) -> FusionConfig;
+    /// Fuse a depth frame (validated here; the map is untouched on error).
+    fn integrate_depth(&mut self, frame: DepthView<'_>) -> Result<IntegrateStats>;
     /// Fuse a validated point cloud.
     fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats>;
     /// Start fusing a depth frame in slices (time-sliced ticks). Returns the stats when
     /// the frame is already complete; otherwise [`Self::fuse_pending`] integrates the
     /// rest. A pending frame is finished before the next one starts. The default fuses
     /// the whole frame at once (a backend that cannot slice).
-    fn begin_depth(&mut self, frame: &DepthFrame) -> Result<Option<IntegrateStats>> {
+    fn begin_depth(&mut self, frame: DepthView<'_>) -> Result<Option<IntegrateStats>> {
         self.integrate_depth(frame).map(Some)
     }
     /// Integrate up to `max_bricks` (at least one) bricks of the pending frame; the
@@ -111,6 +117,20 @@ pub trait Backend: Send + std::fmt::Debug {
     /// Default false (host memory).
     fn device_resident(&self) -> bool {
         false
+    }
+    /// The live map where the voxels are in host memory (the CPU); `None` on a
+    /// device-resident backend, whose voxels are read back with [`Self::read_sectors`].
+    fn host_map(&self) -> Option<&TsdfMap> {
+        None
+    }
+    /// The backend's own stage timings beyond what front ends measure (device kernel
+    /// times), if it keeps any.
+    fn stage_times(&self) -> Option<&StageTimes> {
+        None
+    }
+    /// The device it runs on, for reports (`None` on the CPU).
+    fn adapter(&self) -> Option<String> {
+        None
     }
     /// Allocate and fill a sector's bricks (the sector must hold none).
     fn write_sector(&mut self, data: &SectorVoxels) -> Result<()>;
@@ -200,13 +220,16 @@ impl Backend for CpuBackend {
     fn map_config(&self) -> MapConfig {
         *self.map.config()
     }
-    fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats> {
+    fn fusion_config(&self) -> FusionConfig {
+        *self.integrator.config()
+    }
+    fn integrate_depth(&mut self, frame: DepthView<'_>) -> Result<IntegrateStats> {
         self.integrator.integrate_depth(&mut self.map, frame)
     }
     fn integrate_points(&mut self, cloud: &PointCloud) -> Result<IntegrateStats> {
         self.integrator.integrate_points(&mut self.map, cloud)
     }
-    fn begin_depth(&mut self, frame: &DepthFrame) -> Result<Option<IntegrateStats>> {
+    fn begin_depth(&mut self, frame: DepthView<'_>) -> Result<Option<IntegrateStats>> {
         self.integrator.begin_depth(&mut self.map, frame)?;
         // An empty band (every sample beyond range, nothing to carve) is done already.
         Ok(if self.integrator.pending_bricks() == 0 { self.integrator.fuse_pending(&mut self.map, 1) } else { None })
@@ -264,6 +287,9 @@ impl Backend for CpuBackend {
     }
     fn read_sector(&self, key: SectorKey) -> Result<Option<SectorVoxels>> {
         Ok(self.map.sector_voxels(key))
+    }
+    fn host_map(&self) -> Option<&TsdfMap> {
+        Some(&self.map)
     }
     fn write_sector(&mut self, data: &SectorVoxels) -> Result<()> {
         check_sector_data(data, self.map.config().sector_bricks, "cpu", self.sector_bricks(data.key))?;

@@ -508,7 +508,7 @@ mod tests {
         for f in frames() {
             r.integrate_with_colour(&f, &img.view()).unwrap();
         }
-        r.update_mesh();
+        r.update_mesh().unwrap();
         let m = r.mesh();
         assert!(m.has_colours() && m.triangle_count() > 0);
         let neg_left = left_is_negative_x(&frames()[0].world_from_camera);
@@ -555,7 +555,7 @@ mod tests {
         };
         let mut r = recon();
         r.integrate_with_colour(f, &view).unwrap();
-        r.update_mesh();
+        r.update_mesh().unwrap();
         let m = r.mesh();
         let mut checked = 0;
         for (p, c) in m.positions.iter().zip(&m.colours) {
@@ -577,40 +577,42 @@ mod tests {
             plain.integrate(&f).unwrap();
             coloured.integrate_with_colour(&f, &img.view()).unwrap();
         }
-        assert_eq!(plain.map.content_digest(), coloured.map.content_digest(), "colour never touches the TSDF");
-        plain.update_mesh();
-        coloured.update_mesh();
+        assert_eq!(plain.map().content_digest(), coloured.map().content_digest(), "colour never touches the TSDF");
+        plain.update_mesh().unwrap();
+        coloured.update_mesh().unwrap();
         let (a, b) = (plain.mesh(), coloured.mesh());
-        assert!(a.colours.is_empty() && plain.colour.is_none());
+        assert!(a.colours.is_empty() && plain.colour().is_none());
         assert_eq!(a.positions, b.positions);
         // A short buffer or a wrong size is an error before anything is fused.
-        let digest = coloured.map.content_digest();
+        let digest = coloured.map().content_digest();
         let short = ColourView { rgb: &img.rgb[..img.rgb.len() - 1], ..img.view() };
         assert!(matches!(coloured.integrate_with_colour(&frames()[0], &short), Err(Error::BufferSize { .. })));
         let wrong = ColourView { width: 32, height: 24, rgb: &img.rgb[..32 * 24 * 3], camera: None };
         assert!(matches!(coloured.integrate_with_colour(&frames()[0], &wrong), Err(Error::InvalidConfig(_))));
-        assert_eq!(coloured.map.content_digest(), digest);
-        assert_eq!(coloured.frames, 3);
+        assert_eq!(coloured.map().content_digest(), digest);
+        assert_eq!(coloured.frames(), 3);
     }
 
     #[test]
     fn a_reused_slot_forgets_the_old_bricks_colour() {
-        let mut r = recon();
+        // On a bare map (a Reconstruction's map is its backend's, read-only).
+        let fusion = FusionConfig::default();
+        let mut map = TsdfMap::new(MapConfig::with_voxel_size(0.02)).unwrap();
+        let frame = &frames()[0];
+        crate::fusion::Integrator::new(fusion).unwrap().integrate_depth(&mut map, frame).unwrap();
         let img = halves(&K);
-        r.integrate_with_colour(&frames()[0], &img.view()).unwrap();
-        let layer = r.colour.as_ref().unwrap();
-        let (key, local) = r
-            .map
+        let mut layer = ColourLayer::new();
+        layer.fuse(&map, &frame.view(), &img.view(), &fusion).unwrap();
+        let (key, local) = map
             .brick_keys()
             .into_iter()
-            .find_map(|k| (0..BRICK_VOXELS).find(|&i| layer.voxel(&r.map, k, i).is_some()).map(|i| (k, i)))
+            .find_map(|k| (0..BRICK_VOXELS).find(|&i| layer.voxel(&map, k, i).is_some()).map(|i| (k, i)))
             .unwrap();
-        assert!(r.map.remove(key));
+        assert!(map.remove(key));
         let other = BrickKey(IVec3::new(1000, 1000, 1000));
-        let (slot, _) = r.map.allocate(other);
-        let layer = r.colour.as_ref().unwrap();
-        assert_eq!(r.map.slot(other), Some(slot));
-        assert!(layer.voxel(&r.map, other, local).is_none(), "stale colour read through a reused slot");
-        assert!(layer.voxel(&r.map, key, local).is_none());
+        let (slot, _) = map.allocate(other);
+        assert_eq!(map.slot(other), Some(slot));
+        assert!(layer.voxel(&map, other, local).is_none(), "stale colour read through a reused slot");
+        assert!(layer.voxel(&map, key, local).is_none());
     }
 }

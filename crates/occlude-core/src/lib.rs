@@ -19,7 +19,7 @@
 //! };
 //! let mut recon = Reconstruction::new(MapConfig::with_voxel_size(0.02), FusionConfig::default())?;
 //! recon.integrate(&frame)?;
-//! recon.update_mesh();
+//! recon.update_mesh()?;
 //! let mesh = recon.mesh();
 //! assert!(mesh.triangle_count() > 0);
 //! // Every vertex lies on the wall plane z = 0.
@@ -57,7 +57,7 @@ pub use keys::{BrickKey, SectorKey, VoxelIndex};
 pub use lod::{LodConfig, MeshJob, MeshedSector};
 pub use map::{BrickIndex, Consumer, MapMemory, TsdfMap};
 pub use mesh::{Mesh, MeshUpdate, Mesher};
-pub use pipeline::{MemoryReport, Reconstruction, SaveReport};
+pub use pipeline::{MemoryReport, Reconstruction, SaveReport, SectorMeshes};
 pub use pose_check::{PoseConventionCheck, PoseVerdict};
 pub use query::{DistanceSample, MapQuery, QueryError, RayHit};
 pub use types::{DepthData, DepthFrame, DepthSamples, DepthView, Intrinsics, PixelCentre, PointCloud, Pose};

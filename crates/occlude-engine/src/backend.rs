@@ -14,5 +14,5 @@ pub fn open_backend(
     device: &occlude_gpu::DeviceConfig,
 ) -> crate::Result<(Box<dyn FusionBackend>, Option<String>)> {
     config.validate()?;
-    Ok(occlude_gpu::open_backend(config.map, config.fusion, device)?)
+    Ok(occlude_gpu::open_backend(config.map, config.fusion, occlude_gpu::BackendPreference::Auto, device)?)
 }

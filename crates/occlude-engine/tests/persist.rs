@@ -342,12 +342,12 @@ fn reconstruction_and_engine_read_each_others_map_files() {
     let from_engine = dir.path().join("engine.occl");
     e.save(&from_engine).unwrap();
     let mut r = occlude_core::Reconstruction::load(&from_engine).unwrap();
-    assert_eq!(r.frames as u64, e.totals().frames_fused);
-    assert_eq!(sorted(r.map.sector_keys()), sorted(e.all_sectors()));
+    assert_eq!(r.frames() as u64, e.totals().frames_fused);
+    assert_eq!(sorted(r.map().sector_keys()), sorted(e.all_sectors()));
     for k in e.all_sectors() {
-        assert_eq!(r.map.sector_voxels(k), e.sector_voxels(k).unwrap(), "sector {k:?}");
+        assert_eq!(r.map().sector_voxels(k), e.sector_voxels(k).unwrap(), "sector {k:?}");
     }
-    r.update_mesh();
+    r.update_mesh().unwrap();
     assert_eq!(r.mesh().triangle_count(), e.merged_mesh().triangle_count());
 
     let mut r2 = occlude_core::Reconstruction::new(cfg.map, cfg.fusion).unwrap();
@@ -356,11 +356,11 @@ fn reconstruction_and_engine_read_each_others_map_files() {
     }
     let from_core = dir.path().join("core.occl");
     let rep = r2.save(&from_core).unwrap();
-    assert_eq!(rep.sectors as usize, r2.map.sector_keys().len());
+    assert_eq!(rep.sectors as usize, r2.map().sector_keys().len());
     let e2 = Engine::load_cpu(&from_core, cfg).unwrap();
-    assert_eq!(sorted(e2.all_sectors()), sorted(r2.map.sector_keys()));
-    for k in r2.map.sector_keys() {
-        assert_eq!(e2.sector_voxels(k).unwrap(), r2.map.sector_voxels(k), "sector {k:?}");
+    assert_eq!(sorted(e2.all_sectors()), sorted(r2.map().sector_keys()));
+    for k in r2.map().sector_keys() {
+        assert_eq!(e2.sector_voxels(k).unwrap(), r2.map().sector_voxels(k), "sector {k:?}");
     }
     // The same frames give the same voxels either way.
     assert_eq!(e2.content_digest().unwrap(), e.content_digest().unwrap());

@@ -14,7 +14,7 @@ mod common;
 
 use occlude_core::keys::SectorKey;
 use occlude_core::Error as CoreError;
-use occlude_core::{DepthFrame, IntegrateStats, PointCloud};
+use occlude_core::{DepthView, IntegrateStats, PointCloud};
 use occlude_engine::{
     BackendMemory, CpuBackend, Engine, EngineError, FusionBackend, MeshJob, MeshedSector, SectorVoxels,
 };
@@ -50,7 +50,10 @@ impl FusionBackend for FaultyBackend {
     fn map_config(&self) -> occlude_core::MapConfig {
         self.inner.map_config()
     }
-    fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats, CoreError> {
+    fn fusion_config(&self) -> occlude_core::FusionConfig {
+        self.inner.fusion_config()
+    }
+    fn integrate_depth(&mut self, frame: DepthView<'_>) -> Result<IntegrateStats, CoreError> {
         self.lost()?;
         self.inner.integrate_depth(frame)
     }

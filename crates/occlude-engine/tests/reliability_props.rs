@@ -394,7 +394,7 @@ proptest! {
             e.submit(f.clone()).unwrap();
             e.tick(f64::INFINITY);
             let _ = rec.integrate(&f);
-            rec.update_mesh();
+            rec.update_mesh().unwrap();
         }
         let res = e.resident_sectors();
         if let Some(&k) = res.first() {
@@ -411,12 +411,12 @@ proptest! {
         prop_assert_eq!(e.content_digest().unwrap(), digest, "the tick after a rejection changed the map");
         prop_assert_eq!(e.totals().frames_rejected, 2);
 
-        let core_digest = rec.map.content_digest();
+        let core_digest = rec.map().content_digest();
         let core_mesh = rec.mesh();
         prop_assert!(rec.integrate(&frame).is_err());
         prop_assert!(rec.integrate_points(&bad_cloud).is_err());
-        prop_assert_eq!(rec.map.content_digest(), core_digest);
-        rec.update_mesh();
+        prop_assert_eq!(rec.map().content_digest(), core_digest);
+        rec.update_mesh().unwrap();
         prop_assert_eq!(rec.mesh(), core_mesh);
     }
 
@@ -460,8 +460,8 @@ proptest! {
         let (mi, mb) = (inc.merged_mesh(), batch.merged_mesh());
         prop_assert_eq!(&mi, &mb, "incremental mesh differs from batch mesh");
         // The core's incremental mesher agrees with its own full extraction.
-        rec.update_mesh();
-        let full = occlude_core::mesh::Mesher::mesh_all(&rec.map, config.fusion.min_weight_for_mesh);
+        rec.update_mesh().unwrap();
+        let full = occlude_core::mesh::Mesher::mesh_all(rec.map(), config.fusion.min_weight_for_mesh);
         prop_assert_eq!(rec.mesh().triangle_count(), full.triangle_count());
         prop_assert_eq!(mi.triangle_count(), full.triangle_count());
     }
@@ -548,7 +548,7 @@ fn far_input_is_rejected_not_overflowed() {
     e.submit(good.clone()).unwrap();
     e.tick(f64::INFINITY);
     rec.integrate(&good).unwrap();
-    let (d, dc) = (e.content_digest().unwrap(), rec.map.content_digest());
+    let (d, dc) = (e.content_digest().unwrap(), rec.map().content_digest());
     for far in [3e9f32, -1e6, 4.2e4] {
         let mut f = good.clone();
         f.world_from_camera.translation = Vec3::new(far, 1.0, 0.0);
@@ -562,7 +562,7 @@ fn far_input_is_rejected_not_overflowed() {
         assert!(rec.integrate_points(&cloud).is_err());
     }
     e.tick(f64::INFINITY);
-    assert_eq!((e.content_digest().unwrap(), rec.map.content_digest()), (d, dc));
+    assert_eq!((e.content_digest().unwrap(), rec.map().content_digest()), (d, dc));
     // Just inside the extent still works (4 cm voxels: ±41.9 km).
     let mut f = good.clone();
     f.world_from_camera.translation = Vec3::new(4.0e4, 1.0, 0.0);

@@ -1,5 +1,6 @@
 //! The GPU implementation of [`occlude_core::Backend`] over [`GpuReconstruction`], and
-//! [`open_backend`], the one GPU-or-CPU rule every front end calls.
+//! [`open_backend`], the one GPU-or-CPU rule every front end calls (the engine, the CLI,
+//! Python and C, directly or through `occlude_core::Reconstruction::with_backend`).
 //!
 //! - Fusion and full-resolution meshing run in the WGSL kernels; the map's brick keys,
 //!   slots and dirty bits stay on the CPU (the reconstruction's authoritative map).
@@ -16,8 +17,9 @@ use crate::{GpuError, GpuReconstruction};
 use glam::IVec3;
 use occlude_core::backend::{check_sector_data, Backend, BackendMemory, InjectedFault, SectorVoxels};
 use occlude_core::keys::{BrickKey, SectorKey, BRICK_VOXELS};
+use occlude_core::stats::StageTimes;
 use occlude_core::{
-    Consumer, CpuBackend, DepthFrame, Error, FusionConfig, IntegrateStats, MapConfig, Mesh, MeshJob, MeshedSector,
+    Consumer, CpuBackend, DepthView, Error, FusionConfig, IntegrateStats, MapConfig, Mesh, MeshJob, MeshedSector,
     PointCloud, Result,
 };
 use rayon::prelude::*;
@@ -101,7 +103,17 @@ impl Backend for GpuBackend {
     fn map_config(&self) -> MapConfig {
         *self.recon.map.config()
     }
-    fn integrate_depth(&mut self, frame: &DepthFrame) -> Result<IntegrateStats> {
+    fn fusion_config(&self) -> FusionConfig {
+        *self.recon.fusion_config()
+    }
+    fn stage_times(&self) -> Option<&StageTimes> {
+        Some(&self.recon.times)
+    }
+    fn adapter(&self) -> Option<String> {
+        let i = self.recon.adapter_info();
+        Some(format!("{} ({:?}, {:?})", i.name, i.device_type, i.backend))
+    }
+    fn integrate_depth(&mut self, frame: DepthView<'_>) -> Result<IntegrateStats> {
         self.check_fault(true)?;
         self.recon.integrate(frame).map_err(gpu_err)
     }
@@ -254,21 +266,65 @@ impl Backend for GpuBackend {
     }
 }
 
-/// The GPU backend for `map` and `fusion` on `device`, or the CPU backend with the reason
-/// when no usable adapter exists (no adapter, device creation failed, a missing
-/// capability). The one GPU-or-CPU rule: the engine (`Engine::gpu`), the CLI and the
-/// Python and C front ends all call it. Config errors are returned, never hidden behind a
+/// Which backend a front end asks [`open_backend`] for.
+#[derive(Copy, Clone, Debug, Default, PartialEq, Eq)]
+pub enum BackendPreference {
+    /// The CPU backend (the oracle).
+    #[default]
+    Cpu,
+    /// The GPU when an adapter can be used, else the CPU with the reason.
+    Auto,
+    /// The GPU, or an error with the reason it cannot be used.
+    Gpu,
+}
+
+impl BackendPreference {
+    /// "cpu", "auto" or "gpu".
+    pub fn name(self) -> &'static str {
+        match self {
+            BackendPreference::Cpu => "cpu",
+            BackendPreference::Auto => "auto",
+            BackendPreference::Gpu => "gpu",
+        }
+    }
+}
+
+impl std::str::FromStr for BackendPreference {
+    type Err = Error;
+    fn from_str(s: &str) -> Result<Self> {
+        match s {
+            "cpu" => Ok(BackendPreference::Cpu),
+            "auto" => Ok(BackendPreference::Auto),
+            "gpu" => Ok(BackendPreference::Gpu),
+            _ => Err(Error::InvalidConfig(format!("backend must be \"auto\", \"cpu\" or \"gpu\", got {s:?}"))),
+        }
+    }
+}
+
+/// The backend `preference` asks for, for `map` and `fusion` (GPU on `device`): the one
+/// GPU-or-CPU rule, which the engine (`Engine::gpu`), the CLI and the Python and C front
+/// ends all call. `Auto` opens the GPU backend, or the CPU backend with the reason when no
+/// usable adapter exists (no adapter, device creation failed, a config the kernels lack);
+/// `Gpu` returns that reason as an error instead. The second value is the reason for a
+/// fallback (`None`: none happened). Config errors are returned, never hidden behind a
 /// fallback.
 pub fn open_backend(
     map: MapConfig,
     fusion: FusionConfig,
+    preference: BackendPreference,
     device: &DeviceConfig,
 ) -> Result<(Box<dyn Backend>, Option<String>)> {
     map.validate()?;
     fusion.validate()?;
+    if preference == BackendPreference::Cpu {
+        return Ok((Box::new(CpuBackend::new(map, fusion)?), None));
+    }
     match GpuReconstruction::new(map, fusion, device) {
         Ok(g) => Ok((Box::new(GpuBackend::new(g)), None)),
         Err(e @ (GpuError::NoAdapter(_) | GpuError::Device(_) | GpuError::Unsupported(_))) => {
+            if preference == BackendPreference::Gpu {
+                return Err(Error::Backend { backend: "gpu", message: e.to_string() });
+            }
             Ok((Box::new(CpuBackend::new(map, fusion)?), Some(e.to_string())))
         }
         Err(e) => Err(gpu_err(e)),

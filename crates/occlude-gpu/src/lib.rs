@@ -7,9 +7,8 @@
 //!
 //! Every kernel mirrors the CPU oracle's arithmetic, so parity tests can be tight (see
 //! `tests/parity.rs`). On machines without a GPU, lavapipe (Mesa's Vulkan CPU driver)
-//! runs the same shaders; without any adapter [`Backend::open`] falls back to the CPU.
+//! runs the same shaders; without any adapter [`open_backend`] falls back to the CPU.
 
-mod backend;
 mod buffers;
 mod counters;
 pub mod device;
@@ -19,10 +18,9 @@ mod pool;
 mod recon;
 pub mod shaders;
 
-pub use backend::Backend;
 pub use counters::GpuCounters;
 pub use device::{open_device, Capabilities, DeviceConfig, GpuContext, Tier, ADAPTER_ENV};
-pub use gpu_backend::{open_backend, GpuBackend};
+pub use gpu_backend::{open_backend, BackendPreference, GpuBackend};
 pub use layout::GpuVertex;
 pub use pool::MeshBufferConfig;
 pub use recon::{GpuMemoryReport, GpuReconstruction, GpuStats};

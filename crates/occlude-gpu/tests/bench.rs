@@ -46,7 +46,7 @@ fn bench_stages_at(frames: &[occlude_core::DepthFrame], w: occlude_core::Intrins
     let t = Instant::now();
     for f in frames {
         cpu.integrate(f).unwrap();
-        cpu.update_mesh();
+        cpu.update_mesh().unwrap();
     }
     let cpu_s = t.elapsed().as_secs_f64();
     let mut gpu = match GpuReconstruction::new(map, fusion, &DeviceConfig::default()) {
@@ -72,11 +72,11 @@ fn bench_stages_at(frames: &[occlude_core::DepthFrame], w: occlude_core::Intrins
         frames.len(),
         w.width,
         w.height,
-        cpu.map.brick_count(),
-        cpu.mesher.triangle_count()
+        cpu.map().brick_count(),
+        cpu.meshes().triangle_count()
     );
     println!("adapter: {} ({:?})", gpu.adapter_info().name, gpu.adapter_info().device_type);
-    for (name, times) in [("cpu", &cpu.times), ("gpu", &gpu.times)] {
+    for (name, times) in [("cpu", cpu.times()), ("gpu", &gpu.times)] {
         for (stage, p) in times.summary() {
             println!(
                 "{name} {stage:<26} p50 {:>9.3} ms  p95 {:>9.3} ms  max {:>9.3} ms  (n={})",
@@ -90,7 +90,7 @@ fn bench_stages_at(frames: &[occlude_core::DepthFrame], w: occlude_core::Intrins
     for stage in ["fusion", "meshing"] {
         let p50 =
             |t: &occlude_core::stats::StageTimes| t.summary().into_iter().find(|(s, _)| s == stage).map(|(_, p)| p.p50);
-        if let (Some(c), Some(g)) = (p50(&cpu.times), p50(&gpu.times)) {
+        if let (Some(c), Some(g)) = (p50(cpu.times()), p50(&gpu.times)) {
             println!("ratio {stage:<8} gpu/cpu p50 = {:.2} ({g:.3} ms / {c:.3} ms)", g / c);
         }
     }
@@ -140,10 +140,10 @@ fn bench_dynamic_fusion_cpu_vs_gpu() {
         frames.len(),
         w.width,
         w.height,
-        cpu.map.brick_count()
+        cpu.map().brick_count()
     );
     println!("adapter: {} ({:?})", gpu.adapter_info().name, gpu.adapter_info().device_type);
-    for (name, times) in [("cpu", &cpu.times), ("gpu", &gpu.times)] {
+    for (name, times) in [("cpu", cpu.times()), ("gpu", &gpu.times)] {
         for (stage, p) in times.summary() {
             if stage.starts_with("fusion") {
                 println!("{name} {stage:<26} p50 {:>9.3} ms  p95 {:>9.3} ms  (n={})", p.p50, p.p95, p.count);

@@ -11,7 +11,7 @@
 #![allow(clippy::unwrap_used)] // unwrap is fine in tests (DESIGN: conventions)
 
 use occlude_core::{DepthData, DepthFrame, DynamicConfig, FusionConfig, MapConfig, Mesh, Reconstruction, Weighting};
-use occlude_gpu::{Backend, DeviceConfig, GpuReconstruction};
+use occlude_gpu::{open_backend, BackendPreference, DeviceConfig, GpuReconstruction};
 use occlude_sim::dynamic::{ghost_area_m2, DynamicWorld, GhostTracker, View, GHOST_DIST_VOXELS};
 use occlude_sim::sensor::{DepthCamera, NoiseModel};
 use std::time::Instant;
@@ -92,11 +92,11 @@ fn weight_i(v: u32) -> i32 {
 /// Slot-indexed voxel words of the CPU map and of the GPU pool, brick by brick in key
 /// order (both backends allocate the same keys).
 fn words_by_key(cpu: &Reconstruction, g: &mut GpuReconstruction) -> (Vec<u32>, Vec<u32>) {
-    assert_eq!(cpu.map.brick_keys(), g.index().brick_keys(), "both backends allocate the same bricks");
+    assert_eq!(cpu.map().brick_keys(), g.index().brick_keys(), "both backends allocate the same bricks");
     let gw = g.download_voxels().unwrap();
     let (mut a, mut b) = (Vec::new(), Vec::new());
-    for key in cpu.map.brick_keys() {
-        a.extend_from_slice(cpu.map.brick(key).unwrap());
+    for key in cpu.map().brick_keys() {
+        a.extend_from_slice(cpu.map().brick(key).unwrap());
         let s = g.index().slot(key).unwrap() as usize;
         b.extend_from_slice(&gw[s * 512..(s + 1) * 512]);
     }
@@ -213,7 +213,7 @@ fn fuse_both(
         );
         let cd = (sc.bricks_changed as f64 - sg.bricks_changed as f64).abs() / sc.bricks_changed.max(1) as f64;
         t.worst_changed_diff = t.worst_changed_diff.max(cd);
-        let keys = cpu.map.brick_keys();
+        let keys = cpu.map().brick_keys();
         let (a, b) = words_by_key(&cpu, &mut g);
         let d = compare(&a, &b);
         let held = d.held.max(1) as f64;
@@ -275,7 +275,7 @@ fn person_change_detection_matches_cpu() {
         return;
     };
     assert!(t.reset_voxels > 100, "the person's ghost must be reset or cleared ({})", t.reset_voxels);
-    cpu.update_mesh();
+    cpu.update_mesh().unwrap();
     g.update_mesh().unwrap();
     let (mc, mg) = (cpu.mesh(), g.mesh().unwrap());
     check_mesh("person", &mc, &mg);
@@ -315,7 +315,7 @@ fn door_decay_carving_and_far_returns_match_cpu() {
         return;
     };
     assert!(t.reset_voxels > 100, "carving, decay and resets must lower weights ({})", t.reset_voxels);
-    cpu.update_mesh();
+    cpu.update_mesh().unwrap();
     g.update_mesh().unwrap();
     check_mesh("door", &cpu.mesh(), &g.mesh().unwrap());
 }
@@ -342,7 +342,7 @@ type GhostRun = (Vec<(f64, f64)>, Vec<(String, Option<f64>)>);
 
 /// What `DynamicWorld::run` measures (ghost area per frame, time-to-clear per vacated
 /// spot), on either backend: the same loop at 30 Hz with a re-mesh after every frame.
-fn run_on(world: &DynamicWorld, cam: &DepthCamera, map: MapConfig, backend: &mut Backend) -> GhostRun {
+fn run_on(world: &DynamicWorld, cam: &DepthCamera, map: MapConfig, backend: &mut Reconstruction) -> GhostRun {
     let mut ghosts = GhostTracker::new(world, map.voxel_size_m);
     for i in 0..(world.duration_s * 30.0) as usize {
         let t = i as f64 / 30.0;
@@ -352,12 +352,12 @@ fn run_on(world: &DynamicWorld, cam: &DepthCamera, map: MapConfig, backend: &mut
         backend.integrate(&frame).unwrap();
         backend.update_mesh().unwrap();
         let view = View { intrinsics: &cam.intrinsics, world_from_camera: &pose, clean_depth: &clean };
-        ghosts.observe(world, t, &backend.mesh().unwrap(), &truth, view);
+        ghosts.observe(world, t, &backend.mesh(), &truth, view);
     }
     ghosts.finish(world)
 }
 
-/// The ghost metric on the GPU backend: `Backend::open` no longer falls back for dynamic
+/// The ghost metric on the GPU backend: `open_backend` no longer falls back for dynamic
 /// configs, and time-to-clear per vacated spot and the ghost area over the run match the
 /// CPU's (the CPU side also equals `DynamicWorld::run`).
 #[test]
@@ -366,14 +366,15 @@ fn ghost_metric_on_gpu_matches_cpu() {
     let fusion = FusionConfig { dynamic: DynamicConfig::on(), ..Default::default() };
     let cam = camera(4);
     for world in [DynamicWorld::person(), DynamicWorld::hand()] {
-        let (mut gb, reason) = Backend::open(map, fusion, &DeviceConfig::default(), true).unwrap();
+        let (gb, reason) = open_backend(map, fusion, BackendPreference::Auto, &DeviceConfig::default()).unwrap();
         if gb.name() != "gpu" {
             assert!(!require_gpu(), "OCCLUDE_REQUIRE_GPU=1 but the dynamic config fell back: {reason:?}");
             eprintln!("skipping: no GPU adapter ({reason:?})");
             return;
         }
         assert!(reason.is_none());
-        let mut cb = Backend::open(map, fusion, &DeviceConfig::default(), false).unwrap().0;
+        let mut gb = Reconstruction::with_backend(gb).unwrap();
+        let mut cb = Reconstruction::new(map, fusion).unwrap();
         let (cs, ct) = run_on(&world, &cam, map, &mut cb);
         let (gs, gt) = run_on(&world, &cam, map, &mut gb);
         let oracle = world.run(&cam, map, fusion, true).unwrap();

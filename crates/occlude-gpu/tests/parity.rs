@@ -9,7 +9,7 @@
 use glam::Vec3;
 use occlude_core::mesh::Mesher;
 use occlude_core::{voxel, FusionConfig, MapConfig, Mesh, Reconstruction};
-use occlude_gpu::{Backend, DeviceConfig, GpuReconstruction, MeshBufferConfig};
+use occlude_gpu::{open_backend, BackendPreference, DeviceConfig, GpuBackend, GpuReconstruction, MeshBufferConfig};
 use occlude_sim::eval::{evaluate, Coverage};
 use occlude_sim::scene::{Scene, Shape, ShapeScene};
 use occlude_sim::sensor::{DepthCamera, NoiseModel, RaySensor};
@@ -66,11 +66,11 @@ fn room_frames(n: usize) -> Vec<occlude_core::DepthFrame> {
 /// Per-voxel comparison of the GPU voxels against the CPU map: (compared, mismatched,
 /// max tsdf diff among matched, max weight diff among matched).
 fn compare_voxels(cpu: &Reconstruction, g: &mut GpuReconstruction) -> (usize, usize, f32, f32) {
-    assert_eq!(cpu.map.brick_keys(), g.index().brick_keys(), "both backends allocate the same bricks");
+    assert_eq!(cpu.map().brick_keys(), g.index().brick_keys(), "both backends allocate the same bricks");
     let words = g.download_voxels().unwrap();
     let (mut n, mut bad, mut dt, mut dw) = (0, 0, 0.0f32, 0.0f32);
-    for key in cpu.map.brick_keys() {
-        let c = cpu.map.brick(key).unwrap();
+    for key in cpu.map().brick_keys() {
+        let c = cpu.map().brick(key).unwrap();
         let s = g.index().slot(key).unwrap() as usize;
         let gv = &words[s * 512..(s + 1) * 512];
         for (a, b) in c.iter().zip(gv) {
@@ -233,7 +233,7 @@ fn mesh_matches_cpu_on_identical_voxels_and_end_to_end() {
     for f in room_frames(4) {
         cpu.integrate(&f).unwrap();
         g.integrate(&f).unwrap();
-        cpu.update_mesh();
+        cpu.update_mesh().unwrap();
         g.update_mesh().unwrap();
     }
     let gm = g.mesh().unwrap();
@@ -270,7 +270,7 @@ fn point_cloud_fusion_matches_cpu() {
     let frac = bad as f64 / n.max(1) as f64;
     eprintln!("point fusion: {n} voxels, {bad} beyond tolerance ({frac:.2e}), max tsdf diff {dt:.2e}, max weight diff {dw:.3}");
     assert!(n > 10_000 && frac <= MISMATCH_FRACTION);
-    cpu.update_mesh();
+    cpu.update_mesh().unwrap();
     g.update_mesh().unwrap();
     let gm = g.mesh().unwrap();
     assert_mesh_parity("point-cloud mesh", &cpu.mesh(), &gm, voxel);
@@ -368,9 +368,9 @@ fn analytic_accuracy_on_both_backends() {
     };
     let map = MapConfig::with_voxel_size(voxel);
     let fusion = FusionConfig::default();
-    let mut backends = vec![Backend::Cpu(Box::new(Reconstruction::new(map, fusion).unwrap()))];
+    let mut backends = vec![Reconstruction::new(map, fusion).unwrap()];
     if let Some(g) = gpu(map, fusion) {
-        backends.push(Backend::Gpu(Box::new(g)));
+        backends.push(Reconstruction::with_backend(Box::new(GpuBackend::new(g))).unwrap());
     }
     let cam = DepthCamera { intrinsics: DepthCamera::kinect().intrinsics.downscaled(2), ..camera() };
     let poses = orbit(Vec3::new(0.0, 0.2, 0.0), 1.4, 1.1, 12, 30.0, 1.0);
@@ -385,22 +385,81 @@ fn analytic_accuracy_on_both_backends() {
             b.integrate(f).unwrap();
         }
         b.update_mesh().unwrap();
-        let mesh = b.mesh().unwrap();
+        let mesh = b.mesh();
         let m = evaluate(&mesh, &scene, &cov, voxel);
-        eprintln!("{}: {m:?}", b.name());
-        assert!(m.accuracy_mean_m <= (0.1 * voxel) as f64, "{}: mean error {} m", b.name(), m.accuracy_mean_m);
-        assert!(m.completeness > 0.97, "{}: completeness {}", b.name(), m.completeness);
+        let name = b.backend().name();
+        eprintln!("{name}: {m:?}");
+        assert!(m.accuracy_mean_m <= (0.1 * voxel) as f64, "{name}: mean error {} m", m.accuracy_mean_m);
+        assert!(m.completeness > 0.97, "{name}: completeness {}", m.completeness);
     }
 }
 
 #[test]
 fn missing_adapter_falls_back_to_cpu_with_reason() {
     let cfg = DeviceConfig { adapter: Some("no-such-adapter-4711".into()), ignore_env: true, ..Default::default() };
-    let (b, reason) = Backend::open(MapConfig::default(), FusionConfig::default(), &cfg, true).unwrap();
+    let (map, fusion) = (MapConfig::default(), FusionConfig::default());
+    let (b, reason) = open_backend(map, fusion, BackendPreference::Auto, &cfg).unwrap();
     assert_eq!(b.name(), "cpu");
     let reason = reason.expect("a fallback says why");
     assert!(reason.contains("no GPU adapter"), "{reason}");
+    // Asking for the GPU alone gives the reason as an error; the CPU needs no adapter.
+    let e = open_backend(map, fusion, BackendPreference::Gpu, &cfg).unwrap_err();
+    assert!(e.to_string().contains("no GPU adapter"), "{e}");
+    let (b, reason) = open_backend(map, fusion, BackendPreference::Cpu, &cfg).unwrap();
+    assert_eq!((b.name(), reason), ("cpu", None));
     // Bad config is an error, not a fallback.
     let bad = FusionConfig { max_weight: 1e6, ..Default::default() };
-    assert!(Backend::open(MapConfig::default(), bad, &cfg, true).is_err());
+    for pref in [BackendPreference::Cpu, BackendPreference::Auto, BackendPreference::Gpu] {
+        assert!(open_backend(map, bad, pref, &cfg).is_err(), "{pref:?}");
+    }
+}
+
+/// `Reconstruction` over the GPU backend: its meshes are the GPU's own (bit for bit), its
+/// host copy of the map (`sync_map`, read back per changed sector) equals the GPU's voxels,
+/// and a map it saves loads on the CPU with the same voxels.
+#[test]
+fn reconstruction_over_the_gpu_backend_reads_back_exactly() {
+    let voxel = 0.04;
+    let map = MapConfig { voxel_size_m: voxel, sector_bricks: 4 };
+    let fusion = FusionConfig::default();
+    let Some(mut g) = gpu(map, fusion) else { return };
+    let Some(inner) = gpu(map, fusion) else { return };
+    let mut r = Reconstruction::with_backend(Box::new(GpuBackend::new(inner))).unwrap();
+    assert!(r.backend().host_map().is_none() && r.backend().device_resident());
+    let frames = room_frames(4);
+    for (i, f) in frames.iter().enumerate() {
+        g.integrate(f).unwrap();
+        r.integrate(f).unwrap();
+        g.update_mesh().unwrap();
+        let up = r.update_mesh().unwrap();
+        assert!(!up.updated.is_empty(), "frame {i} changes sectors");
+        assert_eq!(r.mesh(), g.mesh().unwrap(), "frame {i}: welded mesh");
+        // The copy follows the GPU after every frame (changed sectors re-read).
+        assert_eq!(
+            r.sync_map().unwrap().content_digest(),
+            g.read_map().unwrap().content_digest(),
+            "frame {i}: host copy"
+        );
+    }
+    assert_eq!(r.brick_count(), g.index().brick_count());
+    assert_eq!(r.frames(), frames.len());
+    // Level 0 everywhere through the copy is the CPU mesher's mesh of the copy: the GPU's
+    // triangles, in the CPU's order.
+    let near = occlude_core::LodConfig { distances_m: [100.0, 200.0], leave_factor: 0.9 };
+    let lod = r.mesh_lod(&near, Vec3::ZERO).unwrap();
+    assert_eq!(lod, Mesher::mesh_all(r.map(), fusion.min_weight_for_mesh).welded());
+    assert_eq!(lod.triangle_count(), r.mesh().triangle_count());
+    let dir = std::env::temp_dir().join(format!("occlude-gpu-recon-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let path = dir.join("gpu.occl");
+    r.save(&path).unwrap();
+    let mut back = Reconstruction::load(&path).unwrap();
+    assert_eq!(
+        back.map().content_digest(),
+        g.read_map().unwrap().content_digest(),
+        "saved from the GPU, loaded on the CPU"
+    );
+    back.update_mesh().unwrap();
+    assert_eq!(back.mesh().triangle_count(), r.mesh().triangle_count());
+    std::fs::remove_dir_all(&dir).unwrap();
 }

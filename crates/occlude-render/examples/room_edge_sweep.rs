@@ -73,7 +73,7 @@ fn main() {
             let (frame, _) = scan.capture(&scene, shift(pose), i as f64 / 30.0, 0, 1000 + i as u64);
             recon.integrate(&frame).expect("integrate");
         }
-        recon.update_mesh();
+        recon.update_mesh().expect("mesh");
         if cabinet {
             print_cabinet_column(&recon, off);
         }
@@ -116,7 +116,7 @@ fn main() {
 /// TSDF (normalised) / weight of the voxels from 3 below to 2 above the cabinet top at a
 /// few points of it (the back edge is local z = −0.3).
 fn print_cabinet_column(recon: &Reconstruction, off: Vec3) {
-    let vs = recon.map.voxel_size_m();
+    let vs = recon.map().voxel_size_m();
     let rot = glam::Mat3::from_rotation_y(0.5);
     for lz in [-0.25f32, -0.1, 0.1, 0.25] {
         for lx in [-0.2f32, 0.0, 0.2] {
@@ -127,7 +127,7 @@ fn print_cabinet_column(recon: &Reconstruction, off: Vec3) {
                 let key = BrickKey::of_voxel(VoxelIndex(vi));
                 let l = vi - key.origin_voxel().0;
                 let y = vi.y as f32 * vs - off.y;
-                line += &match recon.map.brick(key) {
+                line += &match recon.map().brick(key) {
                     Some(b) => {
                         let v = b[brick_local_index(l.x as usize, l.y as usize, l.z as usize)];
                         format!(" y{y:.2} {:+.2}/{:.0}", occlude_core::voxel::tsdf(v), occlude_core::voxel::weight(v))

@@ -177,10 +177,10 @@ pub struct Occluder {
 impl Occluder {
     /// One occluder per meshed sector of a CPU reconstruction, sorted by sector.
     pub fn from_reconstruction(recon: &Reconstruction) -> Vec<Occluder> {
-        let mut keys = recon.mesher.sector_keys();
+        let mut keys = recon.meshes().sector_keys();
         keys.sort_unstable();
         keys.into_iter()
-            .filter_map(|k| recon.mesher.sector_mesh(k).map(|m| (k, m)))
+            .filter_map(|k| recon.meshes().sector_mesh(k).map(|m| (k, m)))
             .filter(|(_, m)| m.triangle_count() > 0)
             .map(|(k, m)| Occluder { mesh: m.clone(), sector: Some(k), lod: 0 })
             .collect()

@@ -50,7 +50,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
         }
         let wall = t0.elapsed().as_secs_f64() * 1e3 / n as f64;
         if colour {
-            let sum = |stage: &str| r.times.samples(stage).iter().sum::<f64>() / n as f64;
+            let sum = |stage: &str| r.times().samples(stage).iter().sum::<f64>() / n as f64;
             println!(
                 "  stages: fusion {:.2} ms/frame, fusion.colour {:.2} ms/frame",
                 sum("fusion"),
@@ -58,7 +58,7 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
             );
         }
         let cpu = (cpu_s().unwrap_or(0.0) - c0) * 1e3 / n as f64;
-        Ok((wall, cpu, r.map.brick_count()))
+        Ok((wall, cpu, r.map().brick_count()))
     };
     let (mut depth, mut both, mut depth_cpu, mut both_cpu) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     run(true)?; // warm-up

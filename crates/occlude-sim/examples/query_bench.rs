@@ -77,7 +77,7 @@ fn main() {
          {:.2} us CPU per ray (medians of {repeats}; the CPU time is what a loaded machine distorts least)",
         rays.len(),
         100.0 * hits as f64 / rays.len() as f64,
-        recon.map.brick_count(),
+        recon.map().brick_count(),
         r_all / 1e6,
         all.current_num_threads(),
         r_one / 1e6,
@@ -123,7 +123,7 @@ fn esdf(repeats: usize) {
         "ESDF {nx}x{ny}x{nz} cells at 5 cm over a {} brick map, {} threads: full build {:.1} ms ({:.1} ms CPU, median of \
          {repeats}); incremental per frame of the walk {:.2} ms (of which seeding {:.2} ms; {:.1} ms CPU; {:.0} sectors, {:.0} cells changed; \
          medians of {} frames)",
-        recon.map.brick_count(),
+        recon.map().brick_count(),
         rayon::current_num_threads(),
         median(&mut full_ms),
         median(&mut full_cpu),

@@ -370,10 +370,10 @@ impl DynamicWorld {
             let (frame, clean) = camera.capture(&truth, pose, t, 0, i as u64);
             recon.integrate(&frame)?;
             coverage.observe(&camera.intrinsics, &pose, &clean, fusion.max_depth_m, 0.01);
-            recon.update_mesh();
+            recon.update_mesh()?;
             if with_movers {
                 let view = View { intrinsics: &camera.intrinsics, world_from_camera: &pose, clean_depth: &clean };
-                ghosts.observe(self, t, &recon.mesher.merged(), &truth, view);
+                ghosts.observe(self, t, &recon.meshes().merged(), &truth, view);
             }
         }
         let (ghost_series, time_to_clear_s) = ghosts.finish(self);
@@ -383,7 +383,7 @@ impl DynamicWorld {
     /// Static-scene quality of a run: the mesh away from where movers went (2 voxels
     /// margin) against the static ground truth, over observed samples away from it too.
     pub fn static_metrics(&self, run: &DynamicRun) -> crate::eval::SurfaceMetrics {
-        let voxel = run.recon.map.voxel_size_m();
+        let voxel = run.recon.map().voxel_size_m();
         let margin = GHOST_DIST_VOXELS * voxel;
         let mesh = self.static_part_of(&run.recon.mesh(), margin);
         let mut coverage = run.coverage.clone();

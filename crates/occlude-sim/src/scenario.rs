@@ -147,7 +147,7 @@ pub fn room_ar_scan(
         let (frame, _) = cam.capture(&scene, pose, i as f64 / 30.0, 0, 1000 + i as u64);
         recon.integrate(&frame)?;
     }
-    recon.update_mesh();
+    recon.update_mesh()?;
     Ok(recon)
 }
 

@@ -128,7 +128,7 @@ fn fuse(ds: &Dataset, colours: &[ColourImage]) -> Mesh {
     for (i, c) in colours.iter().enumerate() {
         recon.integrate_with_colour(&ds.load_frame(i).unwrap(), &c.view()).unwrap();
     }
-    recon.update_mesh();
+    recon.update_mesh().unwrap();
     recon.mesh()
 }
 

@@ -38,7 +38,7 @@ fn fused(scene: &ShapeScene) -> Reconstruction {
         let (frame, _) = cam.capture(scene, tp.pose, tp.t_s, 0, i as u64);
         recon.integrate(&frame).unwrap();
     }
-    recon.update_mesh();
+    recon.update_mesh().unwrap();
     recon
 }
 
@@ -102,7 +102,7 @@ fn hit_tests_match_the_exact_raycast() {
                 assert!((h.normal.length() - 1.0).abs() < 1e-3, "normal {:?}", h.normal);
                 let truth_normal = sdf_normal(&scene, o + d * t);
                 normal_deg.push(h.normal.dot(truth_normal).clamp(-1.0, 1.0).acos().to_degrees());
-                meshed += recon.mesher.sector_mesh(h.sector).is_some() as usize;
+                meshed += recon.meshes().sector_mesh(h.sector).is_some() as usize;
             }
             (Some(_), None) => truth_hits += 1,
             (None, Some(_)) => spurious += 1,
@@ -202,7 +202,7 @@ fn planes_of_the_room_floor_and_table_top() {
         let pose = occlude_core::Pose::look_at(Vec3::from(eye), Vec3::new(0.8, 0.5, 0.6), Vec3::Y);
         recon.integrate(&cam.capture(&scene, pose, i as f64, 0, i as u64).0).unwrap();
     }
-    recon.update_mesh();
+    recon.update_mesh().unwrap();
     let planes = detect_planes(&recon.mesh(), &PlaneConfig::default());
     let up: Vec<_> = planes.iter().filter(|p| p.kind == PlaneKind::HorizontalUp).collect();
     let angle = |n: Vec3| n.dot(Vec3::Y).clamp(-1.0, 1.0).acos().to_degrees();

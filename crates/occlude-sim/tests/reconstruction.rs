@@ -44,7 +44,7 @@ fn scan(
         let (frame, clean) = cam.capture(scene, tp.pose, tp.t_s, 0, i as u64);
         recon.integrate(&frame).unwrap();
         cov.observe(&cam.intrinsics, &tp.pose, &clean, 5.0, 0.01);
-        recon.update_mesh();
+        recon.update_mesh().unwrap();
     }
     (recon, cov)
 }
@@ -104,8 +104,8 @@ fn fused_floating_sphere_is_closed_across_brick_and_sector_borders() {
         let (frame, _) = cam.capture(&scene, Pose::look_at(c + dir, c, up), i as f64, 0, i as u64);
         recon.integrate(&frame).unwrap();
     }
-    recon.update_mesh();
-    assert!(recon.mesher.sector_keys().len() >= 8, "sphere spans several sectors");
+    recon.update_mesh().unwrap();
+    assert!(recon.meshes().sector_keys().len() >= 8, "sphere spans several sectors");
     let mesh = recon.mesh();
     assert!(mesh.triangle_count() > 1000);
     assert_closed_manifold(&mesh);
@@ -118,10 +118,10 @@ fn fused_floating_sphere_is_closed_across_brick_and_sector_borders() {
 fn incremental_meshing_equals_batch() {
     let scene = ShapeScene::room();
     let (mut recon, _) = scan(&scene, Vec3::new(0.0, 0.8, 0.0), 1.5, 1.5, 12, 0.04);
-    recon.update_mesh();
-    let batch = Mesher::mesh_all(&recon.map, recon.integrator.config().min_weight_for_mesh);
+    recon.update_mesh().unwrap();
+    let batch = Mesher::mesh_all(recon.map(), recon.fusion_config().min_weight_for_mesh);
     assert!(batch.triangle_count() > 1000);
-    assert_eq!(recon.mesher.merged(), batch, "union of incrementally updated sectors == full re-mesh");
+    assert_eq!(recon.meshes().merged(), batch, "union of incrementally updated sectors == full re-mesh");
 }
 
 #[test]
@@ -131,7 +131,7 @@ fn one_and_many_threads_give_identical_maps_and_meshes() {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| {
             let (recon, _) = scan(&scene, Vec3::new(0.0, 0.8, 0.0), 1.5, 1.5, 6, 0.04);
-            (recon.map.content_digest(), recon.mesh())
+            (recon.map().content_digest(), recon.mesh())
         })
     };
     let (d1, m1) = run(1);
@@ -153,10 +153,10 @@ fn stereo_rig_and_point_clouds_fuse_into_one_map() {
     let rays = RaySensor { camera: small_camera(), rays_per_second: 3.0e6, rate_hz: 30.0 };
     let cloud =
         rays.capture(&scene, &Pose::look_at(Vec3::new(-1.0, 1.5, 1.0), Vec3::new(-2.2, 0.6, -1.6), Vec3::Y), 0.0, 9);
-    let before = recon.map.brick_count();
+    let before = recon.map().brick_count();
     let s = recon.integrate_points(&cloud).unwrap();
-    assert!(s.bricks_allocated > 0 && recon.map.brick_count() > before);
-    recon.update_mesh();
+    assert!(s.bricks_allocated > 0 && recon.map().brick_count() > before);
+    recon.update_mesh().unwrap();
     let mesh = recon.mesh();
     let mean = mesh.positions.iter().map(|p| scene.distance(*p)).sum::<f32>() / mesh.positions.len() as f32;
     assert!(mean < 0.004, "mean error {mean}");
@@ -172,7 +172,7 @@ fn point_cloud_sphere_accuracy() {
         let cloud = rays.capture(&scene, &tp.pose, tp.t_s, i as u64);
         recon.integrate_points(&cloud).unwrap();
     }
-    recon.update_mesh();
+    recon.update_mesh().unwrap();
     let mesh = recon.mesh();
     assert!(mesh.triangle_count() > 500);
     let mean = mesh.positions.iter().map(|p| scene.distance(*p)).sum::<f32>() / mesh.positions.len() as f32;
@@ -189,8 +189,8 @@ fn frame_with(k: Intrinsics, depth: DepthData, pose: Pose) -> DepthFrame {
 fn bad_input_is_rejected_and_leaves_the_map_unchanged() {
     let scene = ShapeScene::room();
     let (mut recon, _) = scan(&scene, Vec3::new(0.0, 0.8, 0.0), 1.5, 1.5, 2, 0.04);
-    let digest = recon.map.content_digest();
-    let bricks = recon.map.brick_count();
+    let digest = recon.map().content_digest();
+    let bricks = recon.map().brick_count();
     let cam = small_camera();
     let good_pose = Pose::look_at(Vec3::new(0.0, 1.5, 0.0), Vec3::new(1.0, 1.0, 1.0), Vec3::Y);
     let (good, _) = cam.capture(&scene, good_pose, 0.0, 0, 1);
@@ -215,22 +215,22 @@ fn bad_input_is_rejected_and_leaves_the_map_unchanged() {
         ("all beyond range", far),
     ] {
         assert!(recon.integrate(&f).is_err(), "{name} accepted");
-        assert_eq!(recon.map.content_digest(), digest, "{name} changed the map");
-        assert_eq!(recon.map.brick_count(), bricks, "{name} allocated bricks");
+        assert_eq!(recon.map().content_digest(), digest, "{name} changed the map");
+        assert_eq!(recon.map().brick_count(), bricks, "{name} allocated bricks");
     }
     let bad_cloud = PointCloud { points: vec![Vec3::new(f32::NAN, 0.0, 0.0)], origin: Vec3::ZERO, timestamp_s: 0.0 };
     assert!(recon.integrate_points(&bad_cloud).is_err());
-    assert_eq!(recon.map.content_digest(), digest);
+    assert_eq!(recon.map().content_digest(), digest);
     // An unreadable depth file is an error naming the file, before anything is fused.
     let garbage = std::env::temp_dir().join(format!("occlude-garbage-{}.png", std::process::id()));
     std::fs::write(&garbage, b"not a png at all").unwrap();
     let e = occlude_sim::datasets::read_depth_png(&garbage).unwrap_err().to_string();
     assert!(e.contains("occlude-garbage"), "{e}");
     let _ = std::fs::remove_file(&garbage);
-    assert_eq!(recon.map.content_digest(), digest);
+    assert_eq!(recon.map().content_digest(), digest);
     // A good frame still works afterwards.
     recon.integrate(&good).unwrap();
-    assert_ne!(recon.map.content_digest(), digest);
+    assert_ne!(recon.map().content_digest(), digest);
 }
 
 #[test]
@@ -249,10 +249,10 @@ fn replica_office0_100_views_at_2cm() {
         recon.integrate(&frame).unwrap();
         cov.observe(&cam.intrinsics, pose, &clean, 5.0, 0.01);
         if i % 10 == 9 {
-            recon.update_mesh();
+            recon.update_mesh().unwrap();
         }
     }
-    recon.update_mesh();
+    recon.update_mesh().unwrap();
     let m = evaluate(&recon.mesh(), &gt, &cov, voxel);
     eprintln!("replica 2 cm: {m:?}");
     // Open3D 0.20 on full-resolution renders: 1.4 mm and 98.6 %; reduced resolution
@@ -274,7 +274,7 @@ fn seven_scenes_frames_give_a_plausible_kitchen() {
     for i in (0..ds.frames.len()).step_by(30) {
         recon.integrate(&ds.load_frame(i).unwrap()).unwrap();
     }
-    recon.update_mesh();
+    recon.update_mesh().unwrap();
     let mesh = recon.mesh();
     let (lo, hi) = mesh.bounds().unwrap();
     let ext = hi - lo;
@@ -345,7 +345,7 @@ fn shipped_replica_renders_fuse_to_the_ground_truth() {
     for i in 0..ds.frames.len() {
         recon.integrate(&ds.load_frame(i).unwrap()).unwrap();
     }
-    recon.update_mesh();
+    recon.update_mesh().unwrap();
     let mesh = recon.mesh();
     let ours = mean_accuracy(&mesh.positions, &gt);
     eprintln!("shipped Replica renders, 1 cm: {} vertices, accuracy mean {:.3} mm", mesh.positions.len(), ours * 1e3);

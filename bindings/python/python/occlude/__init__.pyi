@@ -18,6 +18,7 @@ Mesh = Tuple[
 # width, height and intrinsic_matrix (Open3D's PinholeCameraIntrinsic)
 IntrinsicsLike = Union[Sequence[float], npt.ArrayLike, object]
 PoseCheck = Literal["warn", "error", "off"]
+BackendChoice = Literal["auto", "cpu", "gpu"]  # auto: the GPU if usable, else the CPU
 
 class IntegrateStats(TypedDict):
     valid: int
@@ -63,6 +64,8 @@ class Config(TypedDict):
     allocation_stride: int
     carve_weight: float
     pose_check: PoseCheck
+    backend: BackendChoice  # as asked for; Reconstruction.backend says what runs
+    adapter: Optional[str]  # adapter name substring as asked for
 
 class RaycastResult(TypedDict):
     hit: npt.NDArray[np.bool_]  # N
@@ -121,6 +124,8 @@ class Reconstruction:
         allocation_stride: int = 4,
         carve_weight: float = 0.0,
         pose_check: PoseCheck = "warn",
+        backend: BackendChoice = "cpu",  # "gpu": BackendError when no adapter can be used
+        adapter: Optional[str] = None,  # adapter name substring (GPU)
     ) -> None: ...
     def integrate_depth(
         self,
@@ -156,7 +161,13 @@ class Reconstruction:
     def save_mesh(self, path: Union[str, os.PathLike[str]]) -> None: ...
     def save(self, path: Union[str, os.PathLike[str]]) -> "SaveReport": ...  # same format as Engine.save
     @staticmethod
-    def load(path: Union[str, os.PathLike[str]], *, pose_check: PoseCheck = "warn") -> "Reconstruction": ...
+    def load(
+        path: Union[str, os.PathLike[str]],
+        *,
+        pose_check: PoseCheck = "warn",
+        backend: BackendChoice = "cpu",
+        adapter: Optional[str] = None,
+    ) -> "Reconstruction": ...
     def memory(self) -> Memory: ...
     def timings(self) -> Dict[str, StageTiming]: ...
     def content_digest(self) -> int: ...
@@ -169,6 +180,10 @@ class Reconstruction:
     def triangle_count(self) -> int: ...
     @property
     def voxel_size(self) -> float: ...
+    @property
+    def backend(self) -> Literal["cpu", "gpu"]: ...  # what runs (after an "auto" fallback: "cpu")
+    @property
+    def fallback_reason(self) -> Optional[str]: ...  # why "auto" runs on the CPU
 
 PathLike = Union[str, os.PathLike[str]]
 Bounds = Tuple[Tuple[float, float, float], Tuple[float, float, float]]  # (min, max) corners, metres

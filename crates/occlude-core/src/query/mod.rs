@@ -167,11 +167,12 @@ impl<'a> MapQuery<'a> {
 }
 
 impl Reconstruction {
-    /// Query view of this reconstruction's map (hit tests, distances).
+    /// Query view of this reconstruction's map (hit tests, distances): on a GPU
+    /// reconstruction the host copy [`Reconstruction::sync_map`] last read back.
     pub fn query(&self) -> MapQuery<'_> {
         MapQuery {
-            map: &self.map,
-            truncation_voxels: self.integrator.config().truncation_voxels,
+            map: self.map(),
+            truncation_voxels: self.fusion_config().truncation_voxels,
             occupancy: OnceLock::new(),
         }
     }
@@ -313,7 +314,7 @@ mod tests {
         // Far outside the addressable map: no hit, no panic.
         assert_eq!(q.raycast(Vec3::splat(3e38), Vec3::ONE, f32::INFINITY, 1.0).unwrap(), None);
         assert_eq!(q.distance(Vec3::splat(-3e38), 1.0).unwrap(), None);
-        assert!(MapQuery::new(&r.map, f32::NAN).is_err());
+        assert!(MapQuery::new(r.map(), f32::NAN).is_err());
 
         let empty = Reconstruction::new(MapConfig::default(), FusionConfig::default()).unwrap();
         let q = empty.query();

@@ -49,8 +49,8 @@ impl Engine {
 
     fn fuse_input(&mut self, input: &Input, slicing: bool) -> Result<Option<occlude_core::IntegrateStats>> {
         match input {
-            Input::Depth(f) if slicing => Ok(self.backend.begin_depth(f)?),
-            Input::Depth(f) => Ok(Some(self.backend.integrate_depth(f)?)),
+            Input::Depth(f) if slicing => Ok(self.backend.begin_depth(f.view())?),
+            Input::Depth(f) => Ok(Some(self.backend.integrate_depth(f.view())?)),
             Input::Points { cloud, .. } => Ok(Some(self.backend.integrate_points(cloud)?)),
         }
     }
