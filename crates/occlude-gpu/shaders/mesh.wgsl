@@ -24,12 +24,6 @@ struct MeshParams {
     min_weight: f32,
     brick_count: u32,
     sector_count: u32,
-    // Bit 0: count keeps each gathered block in brick_data from word block_base on
-    // (1331 words per brick) and emit reads it instead of gathering again.
-    flags: u32,
-    block_base: u32,
-    pad0: u32,
-    pad1: u32,
 }
 
 struct MeshBrick {
@@ -80,7 +74,6 @@ struct ChunkParams {
 
 const BRICK_WORDS: u32 = 68u;
 const SECTOR_SKIP: u32 = 1u;
-const KEEP_BLOCKS: u32 = 1u;
 const MISSING: f32 = 8.0;
 const NO_SLOT: u32 = 0xffffffffu;
 
@@ -226,12 +219,6 @@ fn count(
         }
         return;
     }
-    if (P.flags & KEEP_BLOCKS) != 0u {
-        let at = P.block_base + b * 1331u;
-        for (var i = li; i < 1331u; i += 64u) {
-            brick_data[at + i] = bitcast<u32>(block[i]);
-        }
-    }
     let n = column_triangles(i32(lid.x), i32(lid.y));
     wg_counts[li] = n;
     brick_data[b * BRICK_WORDS + 4u + li] = n;
@@ -297,13 +284,7 @@ fn emit(
     let slot = br.slot;
     let x = i32(lid.x);
     let y = i32(lid.y);
-    // Count's gathered block when it kept it (a brick with triangles has a sign change).
-    if (P.flags & KEEP_BLOCKS) != 0u {
-        let at = P.block_base + b * 1331u;
-        for (var i = li; i < 1331u; i += 64u) {
-            block[i] = bitcast<f32>(brick_data_in[at + i]);
-        }
-    } else if load_block(slot, li) != 3u {
+    if load_block(slot, li) != 3u {
         return;
     }
     wg_counts[li] = brick_data_in[base + 4u + li];

@@ -110,18 +110,9 @@ pub struct MeshParams {
     pub min_weight: f32,
     pub brick_count: u32,
     pub sector_count: u32,
-    /// [`MESH_KEEP_BLOCKS`] or 0.
-    pub flags: u32,
-    /// Word of the mesh brick data where count's kept blocks start.
-    pub block_base: u32,
-    pub pad: [u32; 2],
 }
-/// [`MeshParams::flags`] bit: count keeps its gathered blocks for emit.
-pub const MESH_KEEP_BLOCKS: u32 = 1;
-/// Words of one kept block (the brick and its one-voxel apron, 11³).
-pub const BLOCK_WORDS: u64 = 1331;
 const _: () = {
-    assert!(size_of::<MeshParams>() == 32);
+    assert!(size_of::<MeshParams>() == 16);
     assert!(offset_of!(MeshParams, brick_count) == 8);
 };
 

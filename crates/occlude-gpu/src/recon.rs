@@ -122,9 +122,6 @@ pub struct GpuReconstruction {
     frame_index: u32,
     /// Counters at the last [`Self::take_counters`].
     counters_taken: GpuCounters,
-    /// Let count keep its gathered blocks for emit when they fit (off: emit gathers
-    /// itself, the path of updates too large for the binding limit; tests compare both).
-    keep_blocks: bool,
 }
 
 impl GpuReconstruction {
@@ -162,7 +159,6 @@ impl GpuReconstruction {
             change_until: Vec::new(),
             frame_index: 0,
             counters_taken: GpuCounters::default(),
-            keep_blocks: true,
             ctx,
         })
     }

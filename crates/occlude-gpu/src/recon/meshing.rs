@@ -4,7 +4,7 @@
 
 use super::{GpuReconstruction, SectorMesh, BRICK_WORDS, NEIGHBOURS};
 use crate::buffers::{grid, read_mapped};
-use crate::layout::{MeshBrick, MeshParams, SectorParams, BLOCK_WORDS, MESH_KEEP_BLOCKS, SECTOR_SKIP};
+use crate::layout::{MeshBrick, MeshParams, SectorParams, SECTOR_SKIP};
 use crate::pool::MeshEntry;
 use crate::GpuError;
 use occlude_core::{BrickKey, Consumer, MeshUpdate, SectorKey};
@@ -115,14 +115,9 @@ impl GpuReconstruction {
         let d = &self.ctx;
         let nb = bricks.len() as u64;
         let ns = dirty.len() as u64;
-        // Count keeps its gathered blocks for emit unless they would pass the binding
-        // limit; then emit gathers again.
-        let limit = d.caps.max_storage_binding_bytes.min(d.caps.max_buffer_bytes);
-        let keep = self.keep_blocks && nb * (BRICK_WORDS + BLOCK_WORDS) * 4 <= limit.min(u32::MAX as u64);
-        let data_words = nb * (BRICK_WORDS + if keep { BLOCK_WORDS } else { 0 });
         let r = self.bufs.bricks.ensure(d, nb * 16)
             | self.bufs.ranges.ensure(d, ns * 8)
-            | self.bufs.brick_data.ensure(d, data_words * 4)
+            | self.bufs.brick_data.ensure(d, nb * BRICK_WORDS * 4)
             | self.bufs.sectors.ensure(d, ns * size_of::<SectorParams>() as u64)
             | self.bufs.sector_counts.ensure(d, ns * 4);
         // The sector counts, then (8-aligned) the count+scan and emit timestamp pairs:
@@ -140,9 +135,6 @@ impl GpuReconstruction {
             min_weight: self.fusion.min_weight_for_mesh,
             brick_count: nb as u32,
             sector_count: ns as u32,
-            flags: if keep { MESH_KEEP_BLOCKS } else { 0 },
-            block_base: (nb * BRICK_WORDS) as u32,
-            pad: [0; 2],
         };
         q.write(&self.bufs.mesh_params, 0, bytemuck::bytes_of(&mp));
 
@@ -280,52 +272,5 @@ impl GpuReconstruction {
             self.times.record("meshing.gpu.emit", gpu[1]);
         }
         Ok(up)
-    }
-}
-
-#[cfg(test)]
-mod tests {
-    use crate::{DeviceConfig, GpuReconstruction};
-    use glam::Vec3;
-    use occlude_core::{FusionConfig, MapConfig};
-    use occlude_sim::scene::ShapeScene;
-    use occlude_sim::sensor::{DepthCamera, NoiseModel};
-    use occlude_sim::trajectory::orbit;
-
-    /// Emit from count's kept blocks and emit gathering again give the same meshes, bit
-    /// for bit (the second is the path of updates past the binding limit).
-    #[test]
-    fn kept_blocks_and_own_gather_emit_the_same_meshes() {
-        let map = MapConfig { voxel_size_m: 0.04, sector_bricks: 4 };
-        let open = || GpuReconstruction::new(map, FusionConfig::default(), &DeviceConfig::default());
-        let (mut a, mut b) = match (open(), open()) {
-            (Ok(a), Ok(b)) => (a, b),
-            (Err(e), _) | (_, Err(e)) => {
-                assert!(std::env::var("OCCLUDE_REQUIRE_GPU").map_or(true, |v| v != "1"), "no GPU: {e}");
-                return;
-            }
-        };
-        b.keep_blocks = false;
-        let scene = ShapeScene::room();
-        let cam = DepthCamera {
-            intrinsics: DepthCamera::kinect().intrinsics.downscaled(4),
-            noise: NoiseModel::None,
-            max_range_m: 10.0,
-        };
-        for (i, tp) in orbit(Vec3::new(0.3, 0.8, 0.0), 1.6, 1.4, 2, 30.0, 0.5).iter().enumerate() {
-            let f = cam.capture(&scene, tp.pose, tp.t_s, 0, i as u64).0;
-            for g in [&mut a, &mut b] {
-                g.integrate(&f).unwrap();
-                g.update_mesh().unwrap();
-            }
-        }
-        let (ma, mb) = (a.sector_meshes().unwrap(), b.sector_meshes().unwrap());
-        assert!(ma.iter().map(|(_, m)| m.triangle_count()).sum::<usize>() > 1000);
-        assert_eq!(ma.len(), mb.len());
-        for ((ka, x), (kb, y)) in ma.iter().zip(&mb) {
-            assert_eq!(ka, kb);
-            assert_eq!(x.positions, y.positions, "sector {ka:?}");
-            assert_eq!(x.normals, y.normals, "sector {ka:?}");
-        }
     }
 }
