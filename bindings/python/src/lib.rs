@@ -9,7 +9,9 @@
 //! `numpy.asarray`. Output arrays take ownership of the Rust vectors without copying.
 
 use glam::Vec3;
-use numpy::{PyArray1, PyArray2, PyArrayDescrMethods, PyArrayMethods, PyReadonlyArray2, PyUntypedArrayMethods};
+use numpy::{
+    PyArray1, PyArray2, PyArrayDescrMethods, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods,
+};
 use occlude_core::{
     export, DepthData, DepthFrame, DepthSamples, DepthView, Error, FusionConfig, IntegrateStats, Intrinsics, MapConfig,
     Mesh, PointCloud, Pose, SectorKey, Weighting,
@@ -325,6 +327,42 @@ fn parse_vec3(py: Python<'_>, o: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec3
     Ok(Vec3::new(v[[0]] as f32, v[[1]] as f32, v[[2]] as f32))
 }
 
+/// A colour image as tightly packed RGB bytes: an HxWx3 `uint8` array (read in place
+/// when C-contiguous, else gathered into `buf`). Returns `(bytes, width, height)`.
+fn read_colour<'a>(
+    colour: &'a Option<PyReadonlyArray3<'_, u8>>,
+    buf: &'a mut Vec<u8>,
+) -> PyResult<Option<(&'a [u8], u32, u32)>> {
+    let Some(a) = colour else { return Ok(None) };
+    let shape = a.shape();
+    if shape[2] != 3 {
+        return Err(BufferSizeError::new_err(format!("colour must be HxWx3 uint8 (RGB), got shape {shape:?}")));
+    }
+    let (h, w) = (shape[0] as u32, shape[1] as u32);
+    if a.is_c_contiguous() {
+        if let Ok(s) = a.as_slice() {
+            return Ok(Some((s, w, h)));
+        }
+    }
+    buf.clear();
+    buf.extend(a.as_array().iter().copied());
+    Ok(Some((buf.as_slice(), w, h)))
+}
+
+/// Fuse `view`, with the colour image when there is one.
+fn fuse_view(
+    inner: &mut occlude_core::Reconstruction,
+    view: DepthView<'_>,
+    colour: Option<(&[u8], u32, u32)>,
+) -> Result<IntegrateStats, Error> {
+    match colour {
+        None => inner.integrate(view),
+        Some((rgb, width, height)) => {
+            inner.integrate_with_colour(view, &occlude_core::ColourView { width, height, rgb, camera: None })
+        }
+    }
+}
+
 /// The array when it is C-contiguous (row-major in memory).
 fn c_order<T: numpy::Element>(a: PyReadonlyArray2<'_, T>) -> Result<PyReadonlyArray2<'_, T>, ()> {
     if a.is_c_contiguous() {
@@ -541,6 +579,7 @@ struct Reconstruction {
     u16_buf: Vec<u16>,
     f32_buf: Vec<f32>,
     points_buf: Vec<Vec3>,
+    colour_buf: Vec<u8>,
     /// Watches depth frames for `camera_from_world` poses.
     pose_guard: PoseGuard,
 }
@@ -586,6 +625,7 @@ impl Reconstruction {
             u16_buf: Vec::new(),
             f32_buf: Vec::new(),
             points_buf: Vec::new(),
+            colour_buf: Vec::new(),
             pose_guard,
         }
     }
@@ -601,6 +641,36 @@ impl Reconstruction {
         timestamp: f64,
         camera_id: u32,
         image_size: Option<(usize, usize)>,
+        colour: Option<PyReadonlyArray3<'py, u8>>,
+    ) -> PyResult<Bound<'py, PyDict>> {
+        let mut colour_buf = std::mem::take(&mut self.colour_buf);
+        let result = self.integrate_depth_colour(
+            py,
+            depth,
+            intrinsics,
+            world_from_camera,
+            depth_scale,
+            timestamp,
+            camera_id,
+            image_size,
+            read_colour(&colour, &mut colour_buf)?,
+        );
+        self.colour_buf = colour_buf;
+        result
+    }
+
+    #[allow(clippy::too_many_arguments)]
+    fn integrate_depth_colour<'py>(
+        &mut self,
+        py: Python<'py>,
+        depth: &Bound<'py, PyAny>,
+        intrinsics: &Bound<'py, PyAny>,
+        world_from_camera: &Bound<'py, PyAny>,
+        depth_scale: Option<f32>,
+        timestamp: f64,
+        camera_id: u32,
+        image_size: Option<(usize, usize)>,
+        colour: Option<(&[u8], u32, u32)>,
     ) -> PyResult<Bound<'py, PyDict>> {
         let parsed = parse_intrinsics(py, intrinsics)?;
         let [fx, fy, cx, cy] = parsed.k;
@@ -621,7 +691,7 @@ impl Reconstruction {
                     DepthView { depth: DepthSamples::U16 { data, scale_m: depth_scale.unwrap_or(0.001) }, ..f.view() };
                 self.pose_guard.observe(py, &view)?;
                 let inner = &mut self.inner;
-                let stats = py.detach(|| inner.integrate(view)).map_err(to_py)?;
+                let stats = py.detach(|| fuse_view(inner, view, colour)).map_err(to_py)?;
                 return stats_dict(py, &stats, false, false);
             }
         }
@@ -632,7 +702,7 @@ impl Reconstruction {
                     let view = DepthView { depth: DepthSamples::F32(data), ..f.view() };
                     self.pose_guard.observe(py, &view)?;
                     let inner = &mut self.inner;
-                    let stats = py.detach(|| inner.integrate(view)).map_err(to_py)?;
+                    let stats = py.detach(|| fuse_view(inner, view, colour)).map_err(to_py)?;
                     return stats_dict(py, &stats, false, false);
                 }
             }
@@ -646,7 +716,7 @@ impl Reconstruction {
         let result = match checked {
             Ok(()) => {
                 let inner = &mut self.inner;
-                py.detach(|| inner.integrate(&frame)).map_err(to_py)
+                py.detach(|| fuse_view(inner, frame.view(), colour)).map_err(to_py)
             }
             Err(e) => Err(e),
         };
@@ -702,9 +772,11 @@ impl Reconstruction {
     /// 0.001, or `float32` metres; other dtypes are converted). `intrinsics` is
     /// `(fx, fy, cx, cy)`, `(width, height, fx, fy, cx, cy)`, a 3x3 K or an Open3D
     /// `PinholeCameraIntrinsic`; `image_size=(width, height)` checks the array's shape.
+    /// `colour`: an HxWx3 `uint8` RGB image registered to the depth (same size and
+    /// intrinsics); the first one creates the colour layer and meshes get vertex colours.
     /// Validated first: on error the map is unchanged. Returns a dict of stats.
     #[pyo3(signature = (depth, intrinsics, world_from_camera, depth_scale=None, *, timestamp=0.0, camera_id=0,
-        image_size=None))]
+        image_size=None, colour=None))]
     #[allow(clippy::too_many_arguments)]
     fn integrate_depth<'py>(
         &mut self,
@@ -716,6 +788,7 @@ impl Reconstruction {
         timestamp: f64,
         camera_id: u32,
         image_size: Option<(usize, usize)>,
+        colour: Option<PyReadonlyArray3<'py, u8>>,
     ) -> PyResult<Bound<'py, PyDict>> {
         self.integrate_depth_inner(
             py,
@@ -726,6 +799,7 @@ impl Reconstruction {
             timestamp,
             camera_id,
             image_size,
+            colour,
         )
         .map_err(|e| depth_scale_hint(e, py, depth_scale))
     }
@@ -776,13 +850,21 @@ impl Reconstruction {
     /// `lod_distances[0]` metres away, 4 voxels from `lod_distances[1]`, crack-free at
     /// level borders (rebuilt from the map on each call). Raises `InvalidConfig` for
     /// distances that are not finite, >= 0 and increasing, or a non-finite viewpoint.
-    #[pyo3(signature = (*, lod_viewpoint=None, lod_distances=(3.0, 6.0)))]
+    /// With `colours=True` a fourth array follows: vertex colours Nx3 `uint8` RGB (raises
+    /// `InvalidConfig` when no colour was fused).
+    #[pyo3(signature = (*, lod_viewpoint=None, lod_distances=(3.0, 6.0), colours=false))]
     fn mesh<'py>(
         &mut self,
         py: Python<'py>,
         lod_viewpoint: Option<&Bound<'py, PyAny>>,
         lod_distances: (f32, f32),
+        colours: bool,
     ) -> PyResult<Bound<'py, PyTuple>> {
+        if colours && self.inner.colour().is_none() {
+            return Err(InvalidConfig::new_err(
+                "mesh(colours=True): no colour was fused (integrate_depth(colour=...))",
+            ));
+        }
         let inner = &mut self.inner;
         let mesh = match lod_viewpoint {
             None => py.detach(|| inner.mesh()),
@@ -793,6 +875,12 @@ impl Reconstruction {
                 py.detach(|| inner.mesh_lod(&cfg, eye)).map_err(to_py)?
             }
         };
+        if colours {
+            let nv = mesh.colours.len();
+            let c: Bound<'py, PyArray2<u8>> = PyArray1::from_vec(py, mesh.colours.concat()).reshape([nv, 3])?;
+            let t = mesh_arrays(py, mesh)?;
+            return PyTuple::new(py, [t.get_item(0)?, t.get_item(1)?, t.get_item(2)?, c.into_any()]);
+        }
         mesh_arrays(py, mesh)
     }
 

@@ -202,3 +202,36 @@ def test_backend_choice_goes_through_the_one_rule(tmp_path, monkeypatch):
     auto.save(tmp_path / "m.occl")
     back = occlude.Reconstruction.load(tmp_path / "m.occl", backend="cpu")
     assert back.content_digest() == auto.content_digest()
+
+
+def test_colour_frames_give_vertex_colours_in_rgb_order():
+    r = occlude.Reconstruction(voxel_size=VOXEL)
+    pose = look_at((0.05, 0.02, -1.0), (0.05, 0.02, 0.3))
+    depth = plane_depth(pose, np.array([0.0, 0.0, 1.0]), 0.3)
+    h, w = depth.shape
+    colour = np.zeros((h, w, 3), np.uint8)
+    colour[..., 0], colour[..., 1], colour[..., 2] = 200, 40, 10
+    with pytest.raises(occlude.InvalidConfig):
+        r.mesh(colours=True)  # nothing fused in colour yet
+    with pytest.raises(occlude.BufferSizeError):
+        r.integrate_depth(depth, intrinsics=K, world_from_camera=pose, colour=colour[:, :, :2])
+    r.integrate_depth(depth, intrinsics=K, world_from_camera=pose, colour=colour)
+    # A strided (non-contiguous) view of the same colour is read through its strides.
+    wide = np.zeros((h, w, 6), np.uint8)
+    wide[..., ::2] = colour
+    r.integrate_depth(depth, intrinsics=K, world_from_camera=pose, colour=wide[..., ::2])
+    r.update_mesh()
+    v, f, n, c = r.mesh(colours=True)
+    assert c.dtype == np.uint8 and c.shape == v.shape and len(f) > 1000
+    # Every vertex with an observed colour has exactly it (a few at the image border may
+    # have none and get the unseen grey).
+    exact = (c == [200, 40, 10]).all(axis=1)
+    assert exact.mean() > 0.99 and ((c[~exact] == 128).all())
+    v2, f2, _ = r.mesh()
+    assert np.array_equal(v, v2) and np.array_equal(f, f2)
+    # The colour layer is keyed by host brick slots: a GPU backend refuses colour, typed.
+    g = occlude.Reconstruction(voxel_size=VOXEL, backend="auto")
+    if g.backend == "gpu":
+        with pytest.raises(occlude.BackendError, match="colour"):
+            g.integrate_depth(depth, intrinsics=K, world_from_camera=pose, colour=colour)
+        assert g.frames == 0

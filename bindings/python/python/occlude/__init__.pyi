@@ -1,7 +1,7 @@
 """Type stubs for occlude (the native module is ``occlude._occlude``)."""
 
 import os
-from typing import Dict, List, Literal, Optional, Sequence, Tuple, TypedDict, Union
+from typing import Dict, List, Literal, Optional, Sequence, Tuple, TypedDict, Union, overload
 
 import numpy as np
 import numpy.typing as npt
@@ -137,6 +137,7 @@ class Reconstruction:
         timestamp: float = 0.0,
         camera_id: int = 0,
         image_size: Optional[Tuple[int, int]] = None,  # (width, height): checks the array
+        colour: Optional[npt.NDArray[np.uint8]] = None,  # HxWx3 RGB registered to the depth
     ) -> IntegrateStats: ...
     def integrate_points(
         self, points: npt.ArrayLike, origin: npt.ArrayLike, *, timestamp: float = 0.0
@@ -151,9 +152,22 @@ class Reconstruction:
         min_weight: Optional[float] = None,  # default: min_weight_for_mesh
     ) -> RaycastResult: ...
     def distance(self, points: npt.ArrayLike, *, min_weight: Optional[float] = None) -> DistanceResult: ...
+    @overload
     def mesh(
-        self, *, lod_viewpoint: Optional[npt.ArrayLike] = None, lod_distances: Tuple[float, float] = (3.0, 6.0)
+        self,
+        *,
+        lod_viewpoint: Optional[npt.ArrayLike] = None,
+        lod_distances: Tuple[float, float] = (3.0, 6.0),
+        colours: Literal[False] = False,
     ) -> Mesh: ...
+    @overload
+    def mesh(
+        self,
+        *,
+        lod_viewpoint: Optional[npt.ArrayLike] = None,
+        lod_distances: Tuple[float, float] = (3.0, 6.0),
+        colours: Literal[True],
+    ) -> Tuple[npt.NDArray[np.float32], npt.NDArray[np.uint32], npt.NDArray[np.float32], npt.NDArray[np.uint8]]: ...
     def to_trimesh(self) -> "trimesh.Trimesh": ...  # type: ignore[name-defined]  # noqa: F821
     def to_open3d(self) -> "open3d.geometry.TriangleMesh": ...  # type: ignore[name-defined]  # noqa: F821
     def sector_mesh(self, key: SectorKey) -> Optional[Mesh]: ...
