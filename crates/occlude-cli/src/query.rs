@@ -1,9 +1,11 @@
 //! `occlude query`: hit tests and signed distances against a saved map file (the
-//! engine's save format), printed as one JSON document on stdout.
+//! engine's save format), printed as one JSON document on stdout. Beyond the truncation
+//! band, distances can come from an ESDF over the points' surroundings (`--esdf-cell`).
 
 use anyhow::{Context, Result};
 use clap::Args;
 use occlude_core::keys::BRICK_VOXELS;
+use occlude_core::query::Esdf;
 use occlude_core::{FusionConfig, MapQuery, TsdfMap};
 use occlude_engine::{codec, persist};
 use serde_json::json;
@@ -28,6 +30,14 @@ pub struct QueryArgs {
     /// map's `min_weight_for_mesh`).
     #[arg(long, value_parser = crate::args::f32_in(0.0, 255.0))]
     min_weight: Option<f32>,
+    /// Answer `--point`s beyond the truncation band from an ESDF with cells of this size,
+    /// metres (0.01 to 1), over the points' bounding box grown by `--esdf-margin`.
+    #[arg(long, value_parser = crate::args::f32_in(0.01, 1.0))]
+    esdf_cell: Option<f32>,
+    /// How far the ESDF's box reaches past the points, metres (0 to 50): surfaces
+    /// farther than this from every point are not seen.
+    #[arg(long, default_value_t = 2.0, value_parser = crate::args::f32_in(0.0, 50.0))]
+    esdf_margin: f32,
 }
 
 /// `N` comma-separated numbers. NaN and infinities parse, so that the query itself
@@ -66,6 +76,28 @@ pub fn run(a: QueryArgs) -> Result<()> {
     let hits = q.raycast_batch(&rays, a.max_distance, min_weight)?;
     let points: Vec<_> = a.points.iter().map(|p| glam::Vec3::from_array(*p)).collect();
     let dists = q.distance_batch(&points, min_weight)?;
+    // Points outside the band, answered from an ESDF when asked for.
+    let mut esdf_json = serde_json::Value::Null;
+    let mut far = vec![None; points.len()];
+    if let Some(cell) = a.esdf_cell.filter(|_| dists.iter().any(Option::is_none)) {
+        let lo = points.iter().fold(glam::Vec3::INFINITY, |m, p| m.min(*p)) - a.esdf_margin;
+        let hi = points.iter().fold(glam::Vec3::NEG_INFINITY, |m, p| m.max(*p)) + a.esdf_margin;
+        // A box of one point with no margin still needs a cell.
+        let mut esdf = Esdf::new(lo, hi.max(lo + cell), cell)
+            .and_then(|e| e.with_min_weight(min_weight))
+            .context("--esdf-cell / --esdf-margin")?;
+        let stats = esdf.update(&q)?;
+        for ((p, d), f) in points.iter().zip(&dists).zip(far.iter_mut()) {
+            if d.is_none() {
+                if let Some(dist) = esdf.distance(*p)? {
+                    *f = Some((dist, esdf.gradient(*p)?));
+                }
+            }
+        }
+        esdf_json = json!({
+            "min": lo.to_array(), "cell_m": cell, "dims": esdf.dims(), "build_ms": stats.ms,
+        });
+    }
     let rays_json: Vec<_> = rays
         .iter()
         .zip(&hits)
@@ -81,11 +113,16 @@ pub fn run(a: QueryArgs) -> Result<()> {
     let points_json: Vec<_> = points
         .iter()
         .zip(&dists)
-        .map(|(p, s)| match s {
-            Some(s) => json!({
+        .zip(&far)
+        .map(|((p, s), f)| match (s, f) {
+            (Some(s), _) => json!({
                 "point": p.to_array(), "known": true, "distance_m": s.distance_m, "gradient": s.gradient.to_array(),
             }),
-            None => json!({ "point": p.to_array(), "known": false }),
+            (None, Some((d, g))) => json!({
+                "point": p.to_array(), "known": true, "source": "esdf", "distance_m": d,
+                "gradient": g.map(|g| g.to_array()),
+            }),
+            (None, None) => json!({ "point": p.to_array(), "known": false }),
         })
         .collect();
     let out = json!({
@@ -96,6 +133,7 @@ pub fn run(a: QueryArgs) -> Result<()> {
         "min_weight": min_weight,
         "rays": rays_json,
         "points": points_json,
+        "esdf": esdf_json,
     });
     println!("{}", serde_json::to_string_pretty(&out)?);
     Ok(())

@@ -96,6 +96,21 @@ fn hit_tests_and_distances_from_a_saved_map() {
     let d = pts[0]["distance_m"].as_f64().unwrap() as f32;
     assert!((d - scene.sdf(near)).abs() < 0.5 * VOXEL, "distance {d}, scene {}", scene.sdf(near));
     assert_eq!(pts[1]["known"], false);
+    // Half a metre before the hit, beyond the band: the ESDF answers, no nearer than the
+    // scene's surfaces and no farther than the surface the ray saw.
+    let far = f(&last.0["origin"]) + f(&last.0["direction"]) * (last.1 - 0.5);
+    let out = Command::new(env!("CARGO_BIN_EXE_occlude"))
+        .args(["query", "--map"])
+        .arg(&map)
+        .args(["--point", &csv(&far.to_array()), "--esdf-cell", "0.05"])
+        .output()
+        .unwrap();
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+    let v: serde_json::Value = serde_json::from_slice(&out.stdout).unwrap();
+    let p = &v["points"][0];
+    assert_eq!((&p["known"], &p["source"]), (&serde_json::json!(true), &serde_json::json!("esdf")), "{p}");
+    let d = p["distance_m"].as_f64().unwrap() as f32;
+    assert!(d >= scene.sdf(far) - 0.05 - VOXEL && d <= 0.5 + 0.05 + VOXEL, "ESDF {d}, scene {}", scene.sdf(far));
 
     // Bad input: a clear error naming the ray, exit status 1.
     let st = Command::new(env!("CARGO_BIN_EXE_occlude"))
