@@ -248,6 +248,8 @@ impl OccludeEngineConfig {
             },
             allocation_stride_px: self.allocation_stride_px,
             carve_weight: self.carve_weight,
+            // Not in the C struct yet: C callers get the default (the projective band).
+            normal_band_min_cos: FusionConfig::default().normal_band_min_cos,
             dynamic: if flag(self.dynamic, "dynamic")? { DynamicConfig::on() } else { DynamicConfig::default() },
         };
         let bytes = |v: u64, what: &str| usize::try_from(v).map_err(|_| invalid(format!("{what} {v} is too large")));

@@ -212,6 +212,7 @@ impl Kw {
             },
             allocation_stride_px: self.allocation_stride.unwrap_or(fusion.allocation_stride_px),
             carve_weight: self.carve_weight.unwrap_or(fusion.carve_weight),
+            normal_band_min_cos: fusion.normal_band_min_cos,
             dynamic: match self.dynamic {
                 Some(true) => DynamicConfig::on(),
                 Some(false) => DynamicConfig::default(),

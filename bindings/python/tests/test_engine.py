@@ -102,6 +102,7 @@ RUST_FIELDS = {
 # fails on any other field that lacks a keyword).
 RUST_ONLY = {
     "colliders": "collision meshes (issue 18) reach Rust mesh events only; Python has no collider arrays yet",
+    "fusion.normal_band_min_cos": "the grazing-angle band (issue 15) is opt-in and Rust-only while it costs accuracy",
 }
 
 

@@ -85,6 +85,17 @@ pub struct FusionConfig {
     /// weight per observation, so surfaces that are no longer there fade. Existing bricks
     /// along the free-space part of each ray are visited too. 0 disables. Default 0.
     pub carve_weight: f32,
+    /// Grazing angles: the truncation band is measured along the surface normal that the
+    /// depth image gives each pixel (central differences, not across depth edges), i.e.
+    /// the projective distance times the cosine between ray and normal, clamped to at
+    /// least this. A surface seen at 10–15° then still gets a band of voxels on both
+    /// sides (the projective band is only a fifth as thick there, leaving holes).
+    /// 1 keeps the plain projective band. In [0.05, 1]; default 1 (off): at 0.2 the room
+    /// scan's sub-voxel sensitivity goes and grazing surfaces close, but the band behind
+    /// grazing surfaces reaches past thin and back edges, which costs Replica accuracy
+    /// (1 cm: 0.68 → 1.1 mm; see README). Map files without the field read as 1.
+    #[serde(default = "projective_band")]
+    pub normal_band_min_cos: f32,
     /// Moving objects: change detection and decay (off by default; see [`DynamicConfig`]).
     pub dynamic: DynamicConfig,
 }
@@ -160,9 +171,14 @@ impl Default for FusionConfig {
             weighting: Weighting::Constant,
             allocation_stride_px: 4,
             carve_weight: 0.0,
+            normal_band_min_cos: 1.0,
             dynamic: DynamicConfig::default(),
         }
     }
+}
+
+fn projective_band() -> f32 {
+    1.0
 }
 
 /// Largest weight representable in the packed voxel (u16 in 8.8 fixed point).
@@ -172,6 +188,14 @@ impl FusionConfig {
     /// Truncation distance in metres for a map.
     pub fn truncation_m(&self, map: &MapConfig) -> f32 {
         self.truncation_voxels * map.voxel_size_m
+    }
+    /// Whether the band is measured along the normal (see `normal_band_min_cos`).
+    pub fn normal_band(&self) -> bool {
+        self.normal_band_min_cos < 1.0
+    }
+    /// Widest band along a ray, metres: the truncation over the smallest cosine.
+    pub fn max_band_m(&self, map: &MapConfig) -> f32 {
+        self.truncation_m(map) / self.normal_band_min_cos.clamp(0.05, 1.0)
     }
     /// Check ranges.
     pub fn validate(&self) -> Result<()> {
@@ -196,6 +220,9 @@ impl FusionConfig {
         }
         if !(self.carve_weight.is_finite() && self.carve_weight >= 0.0) {
             return bad(format!("carve_weight must be >= 0, got {}", self.carve_weight));
+        }
+        if !(0.05..=1.0).contains(&self.normal_band_min_cos) {
+            return bad(format!("normal_band_min_cos must be in [0.05, 1], got {}", self.normal_band_min_cos));
         }
         let d = &self.dynamic;
         if !(d.confident_margin_voxels.is_finite() && d.confident_margin_voxels >= 0.0) {

@@ -16,7 +16,8 @@ struct FuseParams {
     width: u32,
     height: u32,
     brick_count: u32,
-    flags: u32,            // bit 0: carving, bit 1: inverse-depth-squared weighting
+    flags: u32,            // bit 0: carving, bit 1: inverse-depth-squared weighting,
+                           // bit 2: band along the normal (scale image after the depth)
     voxel_size_m: f32,
     trunc_m: f32,
     min_depth_m: f32,
@@ -91,6 +92,7 @@ fn integrate_depth(
     let inv_trunc = 1.0 / trunc;
     let carve = (P.flags & 1u) != 0u;
     let inv_sq = (P.flags & 2u) != 0u;
+    let scaled = (P.flags & 4u) != 0u;
     let hx = lin(ax);
     let hy = lin(ay);
     let hz = lin(az);
@@ -105,12 +107,17 @@ fn integrate_depth(
         let u = c.x * inv;
         let v = c.y * inv;
         var d = 0.0;
+        var s = 1.0;
         if zs > P.min_depth_m && u >= -0.5 && v >= -0.5 && u < wmax && v < hmax {
-            d = depth[u32(v + 0.5) * P.width + u32(u + 0.5)];
+            let pix = u32(v + 0.5) * P.width + u32(u + 0.5);
+            d = depth[pix];
+            if scaled {
+                s = depth[P.width * P.height + pix];
+            }
         }
         let idx = slot * BRICK_VOXELS + x + 8u * (y + 8u * z);
         let old = voxels[idx];
-        let sdf = d - zs;
+        let sdf = (d - zs) * s;
         if d <= 0.0 || sdf < -trunc {
             continue;
         }

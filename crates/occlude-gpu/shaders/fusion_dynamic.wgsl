@@ -114,6 +114,11 @@ fn integrate_depth_dynamic(
         let px = u32(u + 0.5);
         let py = u32(v + 0.5);
         let raw = depth[py * P.width + px];
+        // Band along the normal: the scale image follows the depth image.
+        var s = 1.0;
+        if (P.flags & 4u) != 0u {
+            s = depth[P.width * P.height + py * P.width + px];
+        }
         let far = raw == FAR_DEPTH;
         let d = select(raw, D.max_depth_m, far);
         let idx = slot * BRICK_VOXELS + x + 8u * (y + 8u * z);
@@ -128,7 +133,7 @@ fn integrate_depth_dynamic(
             }
             continue;
         }
-        let sdf = d - q.z;
+        let sdf = (d - q.z) * s;
         // Beyond range says nothing about surfaces, only free space in front of it.
         if sdf < -trunc || (far && sdf <= trunc) {
             continue;

@@ -41,6 +41,9 @@ const _: () = {
 pub const FLAG_CARVE: u32 = 1;
 /// Inverse-depth-squared weighting.
 pub const FLAG_INV_DEPTH_SQ: u32 = 2;
+/// Depth kernels: the band follows the normal; the depth buffer holds the band scale
+/// image after the depth image (`FusionConfig::normal_band`).
+pub const FLAG_NORMAL_BAND: u32 = 4;
 
 /// `DynParams` in fusion_dynamic.wgsl (the moving-object mechanisms; the camera and the
 /// rest of the fusion config come in [`FuseParams`]).

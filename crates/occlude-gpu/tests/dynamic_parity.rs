@@ -286,6 +286,21 @@ fn person_change_detection_matches_cpu() {
     assert!(ghost_close(ac, ag), "ghost areas differ: cpu {ac} gpu {ag}");
 }
 
+/// The dynamic kernel with the band along the normal (the scale image after the depth).
+#[test]
+fn normal_band_change_detection_matches_cpu() {
+    let world = DynamicWorld::person();
+    let map = MapConfig::with_voxel_size(0.04);
+    let fusion = FusionConfig { dynamic: DynamicConfig::on(), normal_band_min_cos: 0.2, ..Default::default() };
+    let frames = (0..105).step_by(7);
+    let Some((_, mut cpu, mut g)) = fuse_both(&world, &camera(4), map, fusion, frames, None, "normal band") else {
+        return;
+    };
+    cpu.update_mesh().unwrap();
+    g.update_mesh().unwrap();
+    check_mesh("normal band", &cpu.mesh(), &g.mesh().unwrap());
+}
+
 /// Every branch of the dynamic kernel: decay (pixels without a return), carving with
 /// 1/z² weighting and a weight cap, beyond-range returns (max depth inside the room),
 /// a higher change threshold and a short change window, on the swinging door; the left

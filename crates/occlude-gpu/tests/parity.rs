@@ -213,6 +213,14 @@ fn depth_fusion_matches_cpu() {
 }
 
 #[test]
+fn normal_band_fusion_matches_cpu() {
+    // The band along the normal: the kernel reads the scale image after the depth.
+    fusion_parity(FusionConfig { normal_band_min_cos: 0.2, ..Default::default() }, "normal band");
+    let carve = FusionConfig { normal_band_min_cos: 0.2, carve_weight: 0.5, ..Default::default() };
+    fusion_parity(carve, "normal band + carving");
+}
+
+#[test]
 fn carving_and_weighting_fusion_matches_cpu() {
     let fusion = FusionConfig {
         carve_weight: 0.5,

@@ -8,6 +8,10 @@
 //! With `--cabinet` it also prints the TSDF column under the cabinet top (y = 1.2 m),
 //! which the scan sees only at grazing angles.
 //!
+//! `--offsets N` runs the first N offsets only, `--mesh-only` skips hybrid occlusion, and
+//! `--min-cos C` fuses with the band measured along the normal (`normal_band_min_cos`,
+//! e.g. 0.2; the default is the projective band). The last line gives each column's minimum and maximum.
+//!
 //! `cargo run --release -p occlude-render --example room_edge_sweep [-- --cabinet]`
 
 use glam::Vec3;
@@ -51,7 +55,13 @@ fn sensor(k: Intrinsics) -> DepthCamera {
 }
 
 fn main() {
-    let cabinet = std::env::args().any(|a| a == "--cabinet");
+    let args: Vec<String> = std::env::args().collect();
+    let flag = |f: &str| args.iter().any(|a| a == f);
+    let cabinet = flag("--cabinet");
+    let mesh_only = flag("--mesh-only");
+    let value = |f: &str| args.iter().position(|a| a == f).and_then(|i| args.get(i + 1));
+    let count = value("--offsets").and_then(|n| n.parse::<usize>().ok());
+    let min_cos = value("--min-cos").and_then(|c| c.parse::<f32>().ok());
     let offsets = [
         Vec3::ZERO,
         Vec3::splat(0.005),
@@ -62,12 +72,18 @@ fn main() {
         Vec3::new(0.003, 0.007, 0.013),
         Vec3::new(0.017, 0.004, 0.009),
     ];
+    let count = count.unwrap_or(offsets.len()).min(offsets.len());
+    // Per column: (min, max) of visibility and edge score.
+    let mut range = [(f64::MAX, f64::MIN, f64::MAX, f64::MIN); 4];
     println!("offset (m)              | mesh 320 corr / edge | mesh 640 corr / edge | hybrid 320 corr / edge | hybrid 640 corr / edge");
-    for off in offsets {
+    for off in offsets.into_iter().take(count) {
         let scene = Shifted { inner: ShapeScene::room(), off };
         let shift = |p: Pose| Pose { translation: p.translation + off, ..p };
         let scan = sensor(kinect(320));
-        let fusion = FusionConfig { max_depth_m: 5.0, ..Default::default() };
+        let mut fusion = FusionConfig { max_depth_m: 5.0, ..Default::default() };
+        if let Some(c) = min_cos {
+            fusion.normal_band_min_cos = c;
+        }
         let mut recon = Reconstruction::new(MapConfig::with_voxel_size(0.02), fusion).expect("config");
         for (i, pose) in room_ar_scan_poses(60).into_iter().enumerate() {
             let (frame, _) = scan.capture(&scene, shift(pose), i as f64 / 30.0, 0, 1000 + i as u64);
@@ -90,6 +106,10 @@ fn main() {
         let mut cells = Vec::new();
         for hybrid in [false, true] {
             for w in [320u32, 640] {
+                if hybrid && mesh_only {
+                    cells.push("-".into());
+                    continue;
+                }
                 let mut total = OcclusionMetrics::default();
                 for (i, eye) in room_ar_eyes().into_iter().enumerate() {
                     let cam = Camera::new(kinect(w), shift(eye));
@@ -103,13 +123,21 @@ fn main() {
                     let (w, h) = (o.width as usize, o.height as usize);
                     total.merge(&OcclusionMetrics::evaluate(&o.hologram_depth, &o.occluder_depth, &truth, w, h));
                 }
-                cells.push(format!("{:.4} / {:.3}", total.visibility_correct, total.edges.within_2px));
+                let (c, e) = (total.visibility_correct, total.edges.within_2px);
+                let r = &mut range[cells.len()];
+                *r = (r.0.min(c), r.1.max(c), r.2.min(e), r.3.max(e));
+                cells.push(format!("{c:.4} / {e:.3}"));
             }
         }
         println!(
             "({:.3}, {:.3}, {:.3})   |    {}   |    {}   |     {}     |     {}",
             off.x, off.y, off.z, cells[0], cells[1], cells[2], cells[3]
         );
+    }
+    let span = |r: (f64, f64, f64, f64)| format!("{:.4}-{:.4} / {:.3}-{:.3}", r.0, r.1, r.2, r.3);
+    println!("min-max: mesh 320 {} | mesh 640 {}", span(range[0]), span(range[1]));
+    if !mesh_only {
+        println!("min-max: hybrid 320 {} | hybrid 640 {}", span(range[2]), span(range[3]));
     }
 }
 

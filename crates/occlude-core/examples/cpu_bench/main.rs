@@ -11,6 +11,7 @@
 //!
 //! Besides wall time it reports CPU time (all threads, from `/proc/self/task/*/schedstat`),
 //! which a loaded machine distorts less. `CPU_BENCH_MESH=0` skips meshing;
+//! `CPU_BENCH_MIN_COS=C` sets `FusionConfig::normal_band_min_cos` (1 = projective band);
 //! `CPU_BENCH_RAYS=N` also fuses, per frame, a cloud of N rays through random valid
 //! pixels into a second map (the ray-sensor path) and reports rays per second.
 
@@ -138,7 +139,12 @@ fn main() {
         PathBuf::from,
     );
     let frames = load(&dir, n);
-    let fcfg = FusionConfig::default();
+    // `CPU_BENCH_MIN_COS=1` fuses with the plain projective band.
+    let min_cos = std::env::var("CPU_BENCH_MIN_COS").ok().map(|v| v.parse().expect("cosine"));
+    let fcfg = FusionConfig {
+        normal_band_min_cos: min_cos.unwrap_or(FusionConfig::default().normal_band_min_cos),
+        ..Default::default()
+    };
     let min_w = fcfg.min_weight_for_mesh;
     let mut map = TsdfMap::new(MapConfig::with_voxel_size(vs)).expect("map");
     let mut integ = Integrator::new(fcfg).expect("integrator");

@@ -7,7 +7,7 @@ use super::{check_frame_extent, fast_floor, traverse_grid, IntegrateStats, Integ
 use crate::error::{Error, Result};
 use crate::keys::{BrickKey, BRICK_SIDE};
 use crate::map::BrickIndex;
-use crate::types::{DepthSamples, DepthView};
+use crate::types::{DepthSamples, DepthView, Intrinsics};
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
 use std::time::Instant;
@@ -53,6 +53,11 @@ impl Integrator {
         if valid == 0 {
             return Err(Error::NoValidDepth { pixels: w * h });
         }
+        if cfg.normal_band() {
+            self.depth_m.resize(2 * w * h, 1.0);
+            let (depth, scale) = self.depth_m.split_at_mut(w * h);
+            band_scale(depth, &k, cfg.normal_band_min_cos, scale);
+        }
         let vs = map.voxel_size_m();
         let trunc = cfg.truncation_m(map.config());
         let pose = frame.world_from_camera;
@@ -63,7 +68,7 @@ impl Integrator {
         self.row_keys.resize_with(chunks, Vec::new);
         let rows: Vec<usize> = (0..h).step_by(stride).collect();
         let per = rows.len().div_ceil(chunks).max(1);
-        let depth = &self.depth_m;
+        let (depth, scale) = self.depth_m.split_at(w * h);
         let band_step = 0.5 * map.config().brick_size_m();
         let inv_vs = 1.0 / vs;
         self.row_keys.par_iter_mut().enumerate().for_each(|(ci, out)| {
@@ -86,8 +91,10 @@ impl Integrator {
                         continue;
                     }
                     let ray_w = pose.rotation * k.unproject(u as f32, v as f32);
-                    let z0 = (d - trunc).max(cfg.min_depth_m);
-                    let z1 = d + trunc;
+                    // The band along the ray: truncation over the pixel's cosine.
+                    let t = scale.get(v * w + u).map_or(trunc, |&s| trunc / s);
+                    let z0 = (d - t).max(cfg.min_depth_m);
+                    let z1 = d + t;
                     let n = ((z1 - z0) / band_step).ceil().max(1.0) as usize;
                     for i in 0..=n {
                         let z = z0 + (z1 - z0) * (i as f32 / n as f32);
@@ -123,7 +130,7 @@ impl Integrator {
                             continue;
                         }
                         let ray_w = pose.rotation * k.unproject(u as f32, v as f32);
-                        let z1 = d - trunc;
+                        let z1 = d - scale.get(v * w + u).map_or(trunc, |&s| trunc / s);
                         if z1 <= cfg.min_depth_m {
                             continue;
                         }
@@ -169,7 +176,7 @@ impl Integrator {
             }
         }
         if cfg.dynamic.change_min_voxels > 0 {
-            min_filter_3x3(&self.depth_m, w, h, cfg.max_depth_m, &mut self.depth_min3);
+            min_filter_3x3(&self.depth_m[..w * h], w, h, cfg.max_depth_m, &mut self.depth_min3);
         }
         // Sorted allocation order makes slot assignment independent of thread count.
         self.sorted[..band_len].sort_unstable();
@@ -190,10 +197,162 @@ impl Integrator {
     }
 }
 
+/// Pixels between the centre and each neighbour of the normal's central differences: 2
+/// halves the effect of depth noise on fronto-parallel surfaces against 1.
+const NORMAL_BASELINE_PX: usize = 2;
+
+/// Per-pixel band scale: |cos| of the angle between the viewing ray and the surface
+/// normal from central differences of the back-projected depth, clamped to
+/// `[min_cos, 1]`. 1 (the projective band) where a neighbour is invalid or the
+/// neighbourhood is not planar: inverse depth is affine in the pixel coordinates on a
+/// plane, so a second difference well above the first marks a depth edge. Rows in
+/// parallel, each pixel on its own: the same bits for any thread count.
+fn band_scale(depth: &[f32], k: &Intrinsics, min_cos: f32, out: &mut [f32]) {
+    let (w, h) = (k.width as usize, k.height as usize);
+    let r = NORMAL_BASELINE_PX;
+    let point = |u: usize, v: usize, d: f32| k.unproject(u as f32, v as f32) * d;
+    out.par_chunks_mut(w).enumerate().for_each(|(v, row)| {
+        for (u, out) in row.iter_mut().enumerate() {
+            *out = 1.0;
+            if u < r || v < r || u + r >= w || v + r >= h {
+                continue;
+            }
+            let at = |u: usize, v: usize| depth[v * w + u];
+            let (d0, dl, dr, dt, db) = (at(u, v), at(u - r, v), at(u + r, v), at(u, v - r), at(u, v + r));
+            // Valid surfaces only (0 = invalid, FAR_DEPTH < 0 = beyond range).
+            if !(d0 > 0.0 && dl > 0.0 && dr > 0.0 && dt > 0.0 && db > 0.0) {
+                continue;
+            }
+            let planar = |a: f32, b: f32| {
+                let (i0, ia, ib) = (1.0 / d0, 1.0 / a, 1.0 / b);
+                (ia + ib - 2.0 * i0).abs() <= 0.25 * (ib - ia).abs() + 0.02 * i0
+            };
+            if !(planar(dl, dr) && planar(dt, db)) {
+                continue;
+            }
+            let tu = point(u + r, v, dr) - point(u - r, v, dl);
+            let tv = point(u, v + r, db) - point(u, v - r, dt);
+            let n = tu.cross(tv);
+            let ray = k.unproject(u as f32, v as f32);
+            let c = n.dot(ray).abs() / (n.length() * ray.length());
+            if c.is_finite() {
+                *out = c.clamp(min_cos, 1.0);
+            }
+        }
+    });
+}
+
 /// Brick holding the voxel nearest to a world point (voxel centres at integer multiples
 /// of the voxel size, so the voxel grid is offset by half a voxel).
 #[inline]
 fn brick_of_point(p: Vec3, inv_voxel: f32) -> BrickKey {
     let q = (p * inv_voxel + 0.5) * (1.0 / BRICK_SIDE as f32);
     BrickKey(IVec3::new(fast_floor(q.x), fast_floor(q.y), fast_floor(q.z)))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::config::{FusionConfig, MapConfig};
+    use crate::map::TsdfMap;
+    use crate::query::MapQuery;
+    use crate::types::{DepthData, DepthFrame, Pose};
+
+    const K: Intrinsics = Intrinsics { width: 160, height: 120, fx: 125.0, fy: 125.0, cx: 79.5, cy: 59.5 };
+
+    /// Camera-frame plane through (0, 0, 2) whose normal meets the optical axis at
+    /// `angle_deg` from the surface plane: depth per pixel (0 where it lies behind or
+    /// beyond 5 m), and the unit normal.
+    fn tilted_plane(angle_deg: f32) -> (Vec<f32>, Vec3) {
+        let a = angle_deg.to_radians();
+        let n = Vec3::new(0.0, a.cos(), -a.sin());
+        let c = n.dot(Vec3::new(0.0, 0.0, 2.0));
+        let depth = (0..K.width * K.height)
+            .map(|i| {
+                let t = c / n.dot(K.unproject((i % K.width) as f32, (i / K.width) as f32));
+                if (0.1..5.0).contains(&t) {
+                    t
+                } else {
+                    0.0
+                }
+            })
+            .collect();
+        (depth, n)
+    }
+
+    #[test]
+    fn band_scale_is_the_ray_normal_cosine_and_one_at_depth_edges() {
+        let (depth, n) = tilted_plane(25.0);
+        let mut scale = vec![0.0; depth.len()];
+        band_scale(&depth, &K, 0.2, &mut scale);
+        let mut checked = 0;
+        for v in 2..K.height as usize - 2 {
+            for u in 2..K.width as usize - 2 {
+                let i = v * K.width as usize + u;
+                let valid = (-2..=2).all(|d: isize| {
+                    depth[(i as isize + d) as usize] > 0.0 && depth[(i as isize + d * K.width as isize) as usize] > 0.0
+                });
+                if valid {
+                    let truth = n.dot(K.unproject(u as f32, v as f32).normalize()).abs().clamp(0.2, 1.0);
+                    assert!((scale[i] - truth).abs() < 1e-3, "pixel ({u}, {v}): {} vs {truth}", scale[i]);
+                    checked += 1;
+                } else {
+                    assert_eq!(scale[i], 1.0, "pixel ({u}, {v}) next to invalid depth");
+                }
+            }
+        }
+        assert!(checked > 5000, "{checked} pixels checked");
+        // A step from 1 m to 2 m: no normal across it.
+        let step: Vec<f32> = (0..K.width * K.height).map(|i| if i % K.width < 80 { 1.0 } else { 2.0 }).collect();
+        band_scale(&step, &K, 0.2, &mut scale);
+        for v in 2..K.height as usize - 2 {
+            // Central differences over ±2 px cross the step from u = 78 to 81.
+            for u in 78..82 {
+                assert_eq!(scale[v * K.width as usize + u], 1.0, "pixel ({u}, {v}) at the step");
+            }
+            assert!((scale[v * K.width as usize + 40] - K.unproject(40.0, v as f32).normalize().z).abs() < 1e-4);
+        }
+    }
+
+    /// Share of the rays through the pixels seeing the plane between 1 and 3 m that hit
+    /// the fused TSDF within a voxel of the plane, after one frame.
+    fn hit_share(angle_deg: f32, min_cos: f32) -> f64 {
+        let (depth, n) = tilted_plane(angle_deg);
+        let vs = 0.02;
+        let mut map = TsdfMap::new(MapConfig { voxel_size_m: vs, ..Default::default() }).unwrap();
+        let cfg = FusionConfig { normal_band_min_cos: min_cos, ..Default::default() };
+        let frame = DepthFrame {
+            intrinsics: K,
+            depth: DepthData::F32(depth.clone()),
+            world_from_camera: Pose::IDENTITY,
+            timestamp_s: 0.0,
+            camera_id: 0,
+        };
+        Integrator::new(cfg).unwrap().integrate_depth(&mut map, &frame).unwrap();
+        let q = MapQuery::new(&map, cfg.truncation_voxels).unwrap();
+        let (mut rays, mut hits) = (0, 0);
+        for (i, &d) in depth.iter().enumerate() {
+            if !(1.0..3.0).contains(&d) {
+                continue;
+            }
+            rays += 1;
+            let ray = K.unproject((i % K.width as usize) as f32, (i / K.width as usize) as f32);
+            if let Some(hit) = q.raycast(Vec3::ZERO, ray, 5.0, 1.0).unwrap() {
+                hits += ((hit.position - ray * d).dot(n).abs() <= vs) as usize;
+            }
+        }
+        assert!(rays > 1000, "{rays} rays");
+        hits as f64 / rays as f64
+    }
+
+    #[test]
+    fn a_plane_seen_at_grazing_angles_fuses_without_holes() {
+        // Measured: the projective band hits 0.69 / 0.86 / 0.84 / 0.92 of the rays at
+        // 10 / 12 / 15 / 30°, the normal band 0.97 / 0.98 / 0.98 / 0.96.
+        for angle in [10.0, 12.0, 15.0, 30.0] {
+            let (proj, normal) = (hit_share(angle, 1.0), hit_share(angle, 0.2));
+            eprintln!("{angle}°: projective band {proj:.4}, normal band {normal:.4}");
+            assert!(normal >= 0.95, "{angle}°: {normal} of the rays hit the plane");
+        }
+    }
 }

@@ -8,7 +8,8 @@ use crate::voxel;
 use glam::Vec3;
 
 /// Projective update of one brick. The camera-space position is stepped incrementally
-/// (one rotation column per voxel) rather than transformed per voxel.
+/// (one rotation column per voxel) rather than transformed per voxel. `depth` is the
+/// masked image, followed by the band scale image when the band follows the normal.
 pub(super) fn integrate_brick(
     vox: &mut [u32],
     key: BrickKey,
@@ -53,6 +54,8 @@ pub(super) fn integrate_brick(
     }
     let inv_trunc = 1.0 / trunc;
     let carve = cfg.carve_weight > 0.0;
+    let (depth, scale) = depth.split_at((p.width * p.height).min(depth.len()));
+    let scaled = !scale.is_empty();
     let (wmax, hmax) = (p.width as f32 - 0.5, p.height as f32 - 0.5);
     // Homogeneous pixel coordinates (u·z, v·z, z) are linear in the voxel position, so
     // stepping one voxel along x adds a constant: one division per voxel remains.
@@ -65,6 +68,7 @@ pub(super) fn integrate_brick(
     let mut changed = false;
     let mut zs = [0.0f32; 8];
     let mut ds = [0.0f32; 8];
+    let mut ss = [1.0f32; 8];
     let mut pix = [0usize; 8];
     let mut seen = [false; 8];
     for z in 0..8 {
@@ -85,9 +89,14 @@ pub(super) fn integrate_brick(
             for i in 0..8 {
                 ds[i] = if seen[i] { depth[pix[i]] } else { 0.0 };
             }
+            if scaled {
+                for i in 0..8 {
+                    ss[i] = if seen[i] { scale[pix[i]] } else { 1.0 };
+                }
+            }
             let row = &mut vox[8 * y + 64 * z..][..8];
             if carve {
-                changed |= fuse_row_carving(row, &ds, &zs, trunc, cfg);
+                changed |= fuse_row_carving(row, &ds, &ss, &zs, trunc, cfg);
                 continue;
             }
             // Branch-free update: every voxel computes its fused value and keeps it only
@@ -96,7 +105,7 @@ pub(super) fn integrate_brick(
             let mut diff = false;
             for i in 0..8 {
                 let (d, old) = (ds[i], row[i]);
-                let sdf = d - zs[i];
+                let sdf = (d - zs[i]) * ss[i];
                 let w = if constant_weight { 1.0 } else { observation_weight(d, cfg.weighting) };
                 let fused = fuse_word(old, (sdf * inv_trunc).min(1.0), w, max_w);
                 let keep = (d > 0.0) & (sdf >= -trunc);
@@ -145,11 +154,18 @@ fn fuse_word(v: u32, obs_tsdf: f32, obs_weight: f32, max_weight: f32) -> u32 {
 }
 
 /// Row update with space carving: free-space voxels lose weight instead of being fused.
-fn fuse_row_carving(row: &mut [u32], ds: &[f32; 8], zs: &[f32; 8], trunc: f32, cfg: &FusionConfig) -> bool {
+fn fuse_row_carving(
+    row: &mut [u32],
+    ds: &[f32; 8],
+    ss: &[f32; 8],
+    zs: &[f32; 8],
+    trunc: f32,
+    cfg: &FusionConfig,
+) -> bool {
     let mut changed = false;
     for (i, cell) in row.iter_mut().enumerate() {
         let d = ds[i];
-        let sdf = d - zs[i];
+        let sdf = (d - zs[i]) * ss[i];
         if d <= 0.0 || sdf < -trunc {
             continue;
         }

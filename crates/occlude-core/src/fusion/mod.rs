@@ -126,7 +126,9 @@ impl Integrator {
 
     /// The last depth frame in metres after masking: 0 = invalid or nearer than
     /// `min_depth_m`, [`FAR_DEPTH`] = a return beyond `max_depth_m` (kernels that only fuse
-    /// surfaces skip every value ≤ 0).
+    /// surfaces skip every value ≤ 0). With [`FusionConfig::normal_band`] the per-pixel
+    /// band scale (cosine between ray and normal) follows as a second image of the same
+    /// size: the kernels multiply the projective distance by it.
     pub fn masked_depth_m(&self) -> &[f32] {
         &self.depth_m
     }
@@ -300,7 +302,7 @@ pub fn check_frame_extent<'f>(
     frame: impl Into<DepthView<'f>>,
 ) -> Result<()> {
     let frame = frame.into();
-    let reach = cfg.max_depth_m + cfg.truncation_m(map) + map.brick_size_m();
+    let reach = cfg.max_depth_m + cfg.max_band_m(map) + map.brick_size_m();
     let t = frame.world_from_camera.translation;
     if map.within_extent(t, reach) {
         Ok(())

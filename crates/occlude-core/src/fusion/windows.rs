@@ -69,6 +69,8 @@ pub(super) fn integrate_brick_dynamic(
     cfg: &FusionConfig,
 ) -> (bool, bool) {
     let dy = cfg.dynamic;
+    // The masked image, then the band scale image when the band follows the normal.
+    let (depth, scale) = depth.split_at((p.width * p.height).min(depth.len()));
     let origin = key.origin_voxel().0.as_vec3() * vs;
     let pc0 = p.rot * origin + p.trans;
     let (ax, ay, az) = (p.rot.x_axis * vs, p.rot.y_axis * vs, p.rot.z_axis * vs);
@@ -96,6 +98,7 @@ pub(super) fn integrate_brick_dynamic(
                     continue;
                 }
                 let pix = (v + 0.5) as usize * p.width + (u + 0.5) as usize;
+                let s = scale.get(pix).copied().unwrap_or(1.0);
                 let far = depth[pix] == FAR_DEPTH;
                 let d = if far { cfg.max_depth_m } else { depth[pix] };
                 let old = vox[i];
@@ -107,7 +110,7 @@ pub(super) fn integrate_brick_dynamic(
                     }
                     continue;
                 }
-                let sdf = d - q.z;
+                let sdf = (d - q.z) * s;
                 // Beyond range says nothing about surfaces, only free space in front of it.
                 if sdf < -trunc || (far && sdf <= trunc) {
                     continue;

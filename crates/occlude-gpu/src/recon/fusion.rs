@@ -3,8 +3,8 @@
 use super::GpuReconstruction;
 use crate::buffers::{grid, read_mapped, wait};
 use crate::layout::{
-    DynParams, FuseParams, PointGroup, PointParams, DYN_FLAG_DETECT, FLAG_CARVE, FLAG_INV_DEPTH_SQ, OUT_CHANGED,
-    OUT_TRIGGERED, VISIT_WINDOW_BIT,
+    DynParams, FuseParams, PointGroup, PointParams, DYN_FLAG_DETECT, FLAG_CARVE, FLAG_INV_DEPTH_SQ, FLAG_NORMAL_BAND,
+    OUT_CHANGED, OUT_TRIGGERED, VISIT_WINDOW_BIT,
 };
 use crate::GpuError;
 use glam::IVec3;
@@ -73,6 +73,9 @@ impl GpuReconstruction {
         }
         if cfg.weighting == Weighting::InverseDepthSquared {
             flags |= FLAG_INV_DEPTH_SQ;
+        }
+        if cfg.normal_band() {
+            flags |= FLAG_NORMAL_BAND;
         }
         let vs = self.map.voxel_size_m();
         let trunc = cfg.truncation_m(self.map.config());
