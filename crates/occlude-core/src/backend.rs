@@ -37,7 +37,8 @@ use rayon::prelude::*;
 pub struct BackendMemory {
     /// Host RAM: voxel storage touched (live and free pool slots) plus bookkeeping.
     pub host_bytes: usize,
-    /// Of `host_bytes`, the voxels of live bricks.
+    /// Of `host_bytes`, the voxels of live bricks held in host memory (none on a
+    /// device-resident backend: see `device_voxel_bytes`).
     pub live_voxel_bytes: usize,
     /// Of `host_bytes`, bookkeeping (hash maps, sector index, slot lists).
     pub overhead_bytes: usize,
@@ -47,6 +48,9 @@ pub struct BackendMemory {
     /// buffers in use); the GPU budget is enforced on this figure, since pools keep their
     /// capacity.
     pub device_live_bytes: usize,
+    /// Of `device_live_bytes`, the voxels of live bricks (device memory, so never counted
+    /// against a RAM budget).
+    pub device_voxel_bytes: usize,
 }
 
 /// A device fault a backend can be told to simulate (tests of the fail-over path).
@@ -317,6 +321,7 @@ impl Backend for CpuBackend {
             overhead_bytes: m.overhead_bytes,
             device_bytes: 0,
             device_live_bytes: 0,
+            device_voxel_bytes: 0,
         }
     }
     fn reserve_voxel_bytes(&mut self, bytes: usize) {

@@ -410,8 +410,8 @@ impl Reconstruction {
         }
         let m = self.backend.memory();
         MemoryReport {
-            voxels_bytes: m.live_voxel_bytes,
-            live_voxels_bytes: m.live_voxel_bytes,
+            voxels_bytes: m.device_voxel_bytes,
+            live_voxels_bytes: m.device_voxel_bytes,
             mesh_bytes,
             overhead_bytes: m.overhead_bytes,
         }

@@ -76,9 +76,17 @@ fn same_script_on_cpu_and_gpu_gives_identical_maps_and_meshes() {
     script(&mut g);
     assert_eq!(c.content_digest().unwrap(), g.content_digest().unwrap(), "bit-identical maps");
     assert_same_meshes(&c, &g);
-    let m = g.memory();
-    assert!(m.device_bytes > 0 && m.live_voxel_bytes > 0, "{m:?}");
-    assert_eq!(c.memory().device_bytes, 0);
+    let (m, cm) = (g.memory(), c.memory());
+    assert!(m.device_bytes > 0 && m.device_voxel_bytes > 0, "{m:?}");
+    assert_eq!((cm.device_bytes, cm.device_voxel_bytes), (0, 0));
+    // The same bricks: the CPU's host voxels are the GPU's device voxels.
+    assert_eq!(m.device_voxel_bytes, cm.live_voxel_bytes);
+    // A GPU engine's RAM accounting holds no voxels: only the host parts add up.
+    assert_eq!(m.live_voxel_bytes, 0, "{m:?}");
+    let host_parts =
+        m.backend_host_bytes + m.mesh_bytes + m.cold_ram_bytes + m.mirror_bytes + m.store_pending_bytes + m.queue_bytes;
+    assert_eq!(m.accounted_ram_bytes, host_parts, "{m:?}");
+    assert!(m.accounted_ram_bytes < cm.accounted_ram_bytes, "{m:?} vs {cm:?}");
 }
 
 #[test]

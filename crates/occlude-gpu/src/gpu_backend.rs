@@ -255,13 +255,14 @@ impl Backend for GpuBackend {
     fn memory(&self) -> BackendMemory {
         let g = self.recon.memory();
         let live = self.recon.map.brick_count() * BRICK_VOXELS * 4;
-        // The host holds only the brick index; the voxels live on the GPU.
+        // The host holds only the brick index; the voxels are device memory.
         BackendMemory {
             host_bytes: g.cpu.overhead_bytes,
-            live_voxel_bytes: live,
+            live_voxel_bytes: 0,
             overhead_bytes: g.cpu.overhead_bytes,
             device_bytes: g.gpu_total_bytes() as usize,
             device_live_bytes: live + g.gpu_mesh_bytes as usize,
+            device_voxel_bytes: live,
         }
     }
 }

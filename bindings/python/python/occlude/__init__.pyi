@@ -242,8 +242,9 @@ class EngineConfig(TypedDict):
 
 class EngineMemory(TypedDict):
     backend_host_bytes: int
-    live_voxel_bytes: int
+    live_voxel_bytes: int  # host voxels (0 on the GPU backend)
     device_bytes: int
+    device_voxel_bytes: int  # GPU voxels, not counted against the RAM budget
     mesh_bytes: int
     cold_ram_bytes: int
     disk_bytes: int

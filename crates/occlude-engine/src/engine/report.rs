@@ -11,10 +11,12 @@ use std::sync::Arc;
 pub struct EngineMemory {
     /// Backend host RAM (voxel pool as touched, plus bookkeeping).
     pub backend_host_bytes: usize,
-    /// Of which: voxels of live bricks.
+    /// Of which: voxels of live bricks in host memory (none on the GPU backend).
     pub live_voxel_bytes: usize,
     /// Backend device memory (GPU).
     pub device_bytes: usize,
+    /// Of which: voxels of live bricks (not counted against the RAM budget).
+    pub device_voxel_bytes: usize,
     /// Sector meshes held by the engine.
     pub mesh_bytes: usize,
     /// Compressed sectors in the RAM tier.
@@ -28,7 +30,7 @@ pub struct EngineMemory {
     /// Host mirror of GPU-resident sectors (compressed; see
     /// `EngineConfig::gpu_mirror_every_ticks`).
     pub mirror_bytes: usize,
-    /// What the RAM budget is enforced on: live voxels + map bookkeeping + meshes +
+    /// What the RAM budget is enforced on: live host voxels + map bookkeeping + meshes +
     /// RAM tier + host mirror + pending store writes + queue. (Free pool slots are reused before the
     /// pool grows, so the pool's touched size tracks the peak of this figure.)
     pub accounted_ram_bytes: usize,

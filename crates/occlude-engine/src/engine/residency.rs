@@ -143,6 +143,7 @@ impl Engine {
             backend_host_bytes: b.host_bytes,
             live_voxel_bytes: b.live_voxel_bytes,
             device_bytes: b.device_bytes,
+            device_voxel_bytes: b.device_voxel_bytes,
             mesh_bytes: self.meshes.mesh_bytes(),
             cold_ram_bytes: self.tiers.ram_bytes(),
             disk_bytes,
@@ -159,6 +160,7 @@ impl Engine {
     /// RAM the budget is enforced on (cheap: no sorting).
     fn accounted_ram(&self) -> usize {
         let b = self.backend.memory();
+        // Host voxels only: a GPU backend's are device memory, under the GPU budget.
         b.live_voxel_bytes
             + b.overhead_bytes
             + self.meshes.mesh_bytes()
