@@ -56,7 +56,7 @@ pub use fusion::{IntegrateStats, Integrator};
 pub use keys::{BrickKey, SectorKey, VoxelIndex};
 pub use lod::{LodConfig, MeshJob, MeshedSector};
 pub use map::{BrickIndex, Consumer, MapMemory, TsdfMap};
-pub use mesh::{Mesh, MeshUpdate, Mesher};
+pub use mesh::{mesh_all, Mesh, MeshUpdate};
 pub use pipeline::{MemoryReport, Reconstruction, SaveReport, SectorMeshes};
 pub use pose_check::{PoseConventionCheck, PoseVerdict};
 pub use query::{DistanceSample, MapQuery, QueryError, RayHit};

@@ -6,14 +6,13 @@
 //! positions match bit for bit and the union is crack-free with no duplicated faces.
 
 use crate::keys::{BrickKey, SectorKey, BRICK_SIDE};
-use crate::map::{Consumer, TsdfMap};
+use crate::map::TsdfMap;
 use crate::mc_tables::{corner_offset, edge_axis, tri_table, EDGE_CORNERS};
 use crate::voxel;
 use glam::{IVec3, Vec3};
 use rayon::prelude::*;
 use rustc_hash::FxHashMap;
 use std::cell::RefCell;
-use std::time::Instant;
 
 /// An indexed triangle mesh.
 #[derive(Clone, Debug, Default, PartialEq)]
@@ -135,13 +134,6 @@ pub struct MeshUpdate {
     pub removed: Vec<SectorKey>,
     /// Wall time, ms.
     pub ms: f64,
-}
-
-/// Per-sector meshes kept in step with the map through its mesh dirty bits.
-#[derive(Debug, Default)]
-pub struct Mesher {
-    min_weight: f32,
-    sectors: FxHashMap<SectorKey, (Mesh, u64)>,
 }
 
 const G: usize = 11; // gathered block edge: voxels −1 ..= 9 around a brick
@@ -278,98 +270,16 @@ fn gi(x: i32, y: i32, z: i32) -> usize {
     ((x + 1) + G as i32 * ((y + 1) + G as i32 * (z + 1))) as usize
 }
 
-impl Mesher {
-    /// A mesher that ignores voxels with weight below `min_weight_for_mesh`.
-    pub fn new(min_weight_for_mesh: f32) -> Self {
-        Mesher { min_weight: min_weight_for_mesh, sectors: FxHashMap::default() }
+/// Mesh every sector of the map from scratch (the batch reference for incremental
+/// updates); the map's dirty bits are left alone.
+pub fn mesh_all(map: &TsdfMap, min_weight_for_mesh: f32) -> Mesh {
+    let keys = map.sector_keys();
+    let parts = mesh_sectors(map, &keys, min_weight_for_mesh);
+    let mut out = Mesh::default();
+    for p in &parts {
+        out.append(p);
     }
-
-    /// Re-mesh the sectors the map marked dirty for meshing (in parallel), and drop the
-    /// meshes of sectors that became empty.
-    pub fn update(&mut self, map: &mut TsdfMap) -> MeshUpdate {
-        let t0 = Instant::now();
-        let dirty = map.take_dirty(Consumer::Mesh);
-        self.remesh(map, dirty, t0)
-    }
-
-    /// Re-mesh only the given sectors (a scheduler's pick under a budget), clearing their
-    /// mesh dirty bits; other dirty sectors stay dirty.
-    pub fn update_sectors(&mut self, map: &mut TsdfMap, keys: &[SectorKey]) -> MeshUpdate {
-        let t0 = Instant::now();
-        let mut keys = keys.to_vec();
-        keys.sort_unstable();
-        keys.dedup();
-        for &k in &keys {
-            map.clear_dirty(k, Consumer::Mesh);
-        }
-        self.remesh(map, keys, t0)
-    }
-
-    fn remesh(&mut self, map: &TsdfMap, dirty: Vec<SectorKey>, t0: Instant) -> MeshUpdate {
-        let min_w = self.min_weight;
-        let map_ref: &TsdfMap = map;
-        let meshes = mesh_sectors(map_ref, &dirty, min_w);
-        let results = dirty.iter().zip(meshes).map(|(&key, mesh)| {
-            let version = map_ref.sector(key).map_or(0, |sec| sec.version);
-            (key, mesh, version)
-        });
-        let mut up = MeshUpdate::default();
-        for (key, mesh, version) in results {
-            if mesh.indices.is_empty() {
-                if self.sectors.remove(&key).is_some() {
-                    up.removed.push(key);
-                }
-            } else {
-                self.sectors.insert(key, (mesh, version));
-                up.updated.push(key);
-            }
-        }
-        up.ms = t0.elapsed().as_secs_f64() * 1e3;
-        up
-    }
-
-    /// Mesh of one sector, if it has triangles.
-    pub fn sector_mesh(&self, key: SectorKey) -> Option<&Mesh> {
-        self.sectors.get(&key).map(|(m, _)| m)
-    }
-    /// Map version the sector's mesh was built from.
-    pub fn sector_version(&self, key: SectorKey) -> Option<u64> {
-        self.sectors.get(&key).map(|(_, v)| *v)
-    }
-    /// Keys of sectors with triangles, sorted.
-    pub fn sector_keys(&self) -> Vec<SectorKey> {
-        let mut v: Vec<SectorKey> = self.sectors.keys().copied().collect();
-        v.sort_unstable();
-        v
-    }
-    /// All sector meshes concatenated in sector order (border vertices duplicated; see
-    /// [`Mesh::welded`]).
-    pub fn merged(&self) -> Mesh {
-        let mut out = Mesh::default();
-        for k in self.sector_keys() {
-            out.append(&self.sectors[&k].0);
-        }
-        out
-    }
-    /// Bytes held by all sector meshes.
-    pub fn bytes(&self) -> usize {
-        self.sectors.values().map(|(m, _)| m.bytes()).sum()
-    }
-    /// Total triangle count.
-    pub fn triangle_count(&self) -> usize {
-        self.sectors.values().map(|(m, _)| m.triangle_count()).sum()
-    }
-    /// Mesh every sector of the map from scratch (the batch reference for incremental
-    /// updates); the map's dirty bits are left alone.
-    pub fn mesh_all(map: &TsdfMap, min_weight_for_mesh: f32) -> Mesh {
-        let keys = map.sector_keys();
-        let parts = mesh_sectors(map, &keys, min_weight_for_mesh);
-        let mut out = Mesh::default();
-        for p in &parts {
-            out.append(p);
-        }
-        out
-    }
+    out
 }
 
 /// Mesh one sector (pure function of the map).
@@ -705,7 +615,7 @@ fn gather(
 
 /// Convenience: the full mesh of a map, welded across sector borders.
 pub fn extract_mesh(map: &TsdfMap, min_weight_for_mesh: f32) -> Mesh {
-    Mesher::mesh_all(map, min_weight_for_mesh).welded()
+    mesh_all(map, min_weight_for_mesh).welded()
 }
 
 #[cfg(test)]
@@ -756,22 +666,6 @@ mod tests {
             assert!(((*p - c).length() - 0.2).abs() < 0.002, "vertex off the sphere");
             assert!(n.dot((*p - c).normalize()) > 0.95, "normal points outward");
         }
-    }
-
-    #[test]
-    fn incremental_equals_batch_and_sectors_clean() {
-        let mut map = TsdfMap::new(MapConfig { voxel_size_m: 0.02, sector_bricks: 2 }).unwrap();
-        let mut mesher = Mesher::new(0.5);
-        let c = Vec3::new(0.3, 0.2, 0.1);
-        fill_sdf(&mut map, c - 0.3, c + 0.3, 0.08, |p| (p - c).length() - 0.2);
-        mesher.update(&mut map);
-        // Change a region, re-mesh only what is dirty.
-        let c2 = Vec3::new(0.5, 0.2, 0.1);
-        fill_sdf(&mut map, c2 - 0.1, c2 + 0.1, 0.08, |p| (p - c2).length() - 0.05);
-        let up = mesher.update(&mut map);
-        assert!(!up.updated.is_empty());
-        assert_eq!(mesher.merged(), Mesher::mesh_all(&map, 0.5));
-        assert!(mesher.update(&mut map).updated.is_empty(), "nothing dirty after update");
     }
 
     /// Deterministic xorshift for random maps.

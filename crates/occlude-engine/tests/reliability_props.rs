@@ -461,7 +461,7 @@ proptest! {
         prop_assert_eq!(&mi, &mb, "incremental mesh differs from batch mesh");
         // The core's incremental mesher agrees with its own full extraction.
         rec.update_mesh().unwrap();
-        let full = occlude_core::mesh::Mesher::mesh_all(rec.map(), config.fusion.min_weight_for_mesh);
+        let full = occlude_core::mesh::mesh_all(rec.map(), config.fusion.min_weight_for_mesh);
         prop_assert_eq!(rec.mesh().triangle_count(), full.triangle_count());
         prop_assert_eq!(mi.triangle_count(), full.triangle_count());
     }

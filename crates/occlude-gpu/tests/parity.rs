@@ -7,7 +7,7 @@
 #![allow(clippy::unwrap_used)] // unwrap is fine in tests (DESIGN: conventions)
 
 use glam::Vec3;
-use occlude_core::mesh::Mesher;
+use occlude_core::mesh::mesh_all;
 use occlude_core::{voxel, FusionConfig, MapConfig, Mesh, Reconstruction};
 use occlude_gpu::{open_backend, BackendPreference, DeviceConfig, GpuBackend, GpuReconstruction, MeshBufferConfig};
 use occlude_sim::eval::{evaluate, Coverage};
@@ -246,7 +246,7 @@ fn mesh_matches_cpu_on_identical_voxels_and_end_to_end() {
     }
     let gm = g.mesh().unwrap();
     // Identical voxels: the GPU's own TSDF meshed by the CPU mesher.
-    let oracle = Mesher::mesh_all(&g.read_map().unwrap(), fusion.min_weight_for_mesh).welded();
+    let oracle = mesh_all(&g.read_map().unwrap(), fusion.min_weight_for_mesh).welded();
     assert_mesh_parity("mesh on identical voxels", &oracle, &gm, voxel);
     assert_eq!(oracle.triangle_count(), gm.triangle_count(), "same voxels give the same triangle count");
     assert_eq!(oracle.positions.len(), gm.positions.len(), "welding finds the same vertices");
@@ -306,7 +306,7 @@ fn overflow_is_detected_and_remeshed_before_publishing() {
     }
     // The published meshes equal the CPU mesher on the same voxels: nothing truncated.
     let gm = g.mesh().unwrap();
-    let oracle = Mesher::mesh_all(&g.read_map().unwrap(), fusion.min_weight_for_mesh).welded();
+    let oracle = mesh_all(&g.read_map().unwrap(), fusion.min_weight_for_mesh).welded();
     assert_eq!(gm.triangle_count(), oracle.triangle_count());
     // More frames: sectors past 80 % fill move up a class; still exact.
     for f in &frames[1..] {
@@ -314,7 +314,7 @@ fn overflow_is_detected_and_remeshed_before_publishing() {
         g.update_mesh().unwrap();
     }
     let gm = g.mesh().unwrap();
-    let oracle = Mesher::mesh_all(&g.read_map().unwrap(), fusion.min_weight_for_mesh).welded();
+    let oracle = mesh_all(&g.read_map().unwrap(), fusion.min_weight_for_mesh).welded();
     assert_eq!(gm.triangle_count(), oracle.triangle_count());
     eprintln!("growth: {:?}", g.stats());
     for k in g.sector_keys() {
@@ -455,7 +455,7 @@ fn reconstruction_over_the_gpu_backend_reads_back_exactly() {
     // triangles, in the CPU's order.
     let near = occlude_core::LodConfig { distances_m: [100.0, 200.0], leave_factor: 0.9 };
     let lod = r.mesh_lod(&near, Vec3::ZERO).unwrap();
-    assert_eq!(lod, Mesher::mesh_all(r.map(), fusion.min_weight_for_mesh).welded());
+    assert_eq!(lod, mesh_all(r.map(), fusion.min_weight_for_mesh).welded());
     assert_eq!(lod.triangle_count(), r.mesh().triangle_count());
     let dir = std::env::temp_dir().join(format!("occlude-gpu-recon-{}", std::process::id()));
     std::fs::create_dir_all(&dir).unwrap();

@@ -3,7 +3,7 @@
 #![allow(clippy::unwrap_used)]
 
 use glam::Vec3;
-use occlude_core::mesh::Mesher;
+use occlude_core::mesh::mesh_all;
 use occlude_core::{DepthData, DepthFrame, FusionConfig, Intrinsics, MapConfig, PointCloud, Pose, Reconstruction};
 use occlude_sim::eval::{evaluate, Coverage, MeshScene};
 use occlude_sim::scene::{Scene, Shape, ShapeScene};
@@ -119,7 +119,7 @@ fn incremental_meshing_equals_batch() {
     let scene = ShapeScene::room();
     let (mut recon, _) = scan(&scene, Vec3::new(0.0, 0.8, 0.0), 1.5, 1.5, 12, 0.04);
     recon.update_mesh().unwrap();
-    let batch = Mesher::mesh_all(recon.map(), recon.fusion_config().min_weight_for_mesh);
+    let batch = mesh_all(recon.map(), recon.fusion_config().min_weight_for_mesh);
     assert!(batch.triangle_count() > 1000);
     assert_eq!(recon.meshes().merged(), batch, "union of incrementally updated sectors == full re-mesh");
 }

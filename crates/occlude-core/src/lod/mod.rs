@@ -299,7 +299,7 @@ mod tests {
         }
         let mesh = mesh_map_lod(&map, &levels, 0.5);
         assert_eq!(mesh.closed_manifold_euler(), Ok(2), "a sphere across three levels is closed");
-        let full = crate::Mesher::mesh_all(&map, 0.5).welded();
+        let full = crate::mesh_all(&map, 0.5).welded();
         assert!(mesh.triangle_count() < full.triangle_count());
         // Level 0 everywhere is the full-resolution mesh; missing sectors are level 0.
         assert_eq!(mesh_map_lod(&map, &FxHashMap::default(), 0.5), full);
