@@ -9,8 +9,8 @@
 //! engine (whose state may then be half-updated) refuses further calls.
 
 use crate::{
-    check_image, depth_scale_hint, mesh_arrays, parse_intrinsics, parse_pose, read_depth, read_points, to_py,
-    BackendError, FormatError, InvalidConfig, IoError, OccludeError, PoseCheckMode, PoseGuard,
+    check_image, depth_scale_hint, map_fusion_items, mesh_arrays, parse_intrinsics, parse_pose, read_depth,
+    read_points, to_py, BackendError, FormatError, InvalidConfig, IoError, OccludeError, PoseCheckMode, PoseGuard,
 };
 use glam::IVec3;
 use numpy::{PyArray1, PyArray2, PyArrayMethods};

@@ -7,7 +7,10 @@ use glam::Vec3;
 use numpy::{
     PyArray1, PyArray2, PyArrayDescrMethods, PyArrayMethods, PyReadonlyArray2, PyReadonlyArray3, PyUntypedArrayMethods,
 };
-use occlude_core::{DepthData, DepthFrame, DepthView, Error, IntegrateStats, Intrinsics, Mesh, Pose, SectorKey};
+use occlude_core::{
+    DepthData, DepthFrame, DepthView, Error, FusionConfig, IntegrateStats, Intrinsics, MapConfig, Mesh, Pose,
+    SectorKey, Weighting,
+};
 use pyo3::exceptions::PyTypeError;
 use pyo3::types::{PyDict, PyTuple};
 
@@ -496,4 +499,20 @@ pub(crate) fn mesh_arrays<'py>(py: Python<'py>, mesh: Mesh) -> PyResult<Bound<'p
     let f: Bound<'py, PyArray2<u32>> = PyArray1::from_vec(py, mesh.indices).reshape([nt, 3])?;
     let n: Bound<'py, PyArray2<f32>> = PyArray1::from_vec(py, normals).reshape([nv, 3])?;
     PyTuple::new(py, [v.into_any(), f.into_any(), n.into_any()])
+}
+
+/// The map and fusion keywords shared by `Reconstruction.config()` and `Engine.config()`,
+/// under the constructors' names.
+pub(crate) fn map_fusion_items(d: &Bound<'_, PyDict>, m: &MapConfig, f: &FusionConfig) -> PyResult<()> {
+    d.set_item("voxel_size", m.voxel_size_m)?;
+    d.set_item("sector_bricks", m.sector_bricks)?;
+    d.set_item("truncation_voxels", f.truncation_voxels)?;
+    d.set_item("max_weight", f.max_weight)?;
+    d.set_item("min_weight_for_mesh", f.min_weight_for_mesh)?;
+    d.set_item("max_depth", f.max_depth_m)?;
+    d.set_item("min_depth", f.min_depth_m)?;
+    d.set_item("depth_weighting", f.weighting == Weighting::InverseDepthSquared)?;
+    d.set_item("allocation_stride", f.allocation_stride_px)?;
+    d.set_item("carve_weight", f.carve_weight)?;
+    Ok(())
 }

@@ -584,16 +584,7 @@ impl Reconstruction {
         let m = self.inner.map_config();
         let f = self.inner.fusion_config();
         let d = PyDict::new(py);
-        d.set_item("voxel_size", m.voxel_size_m)?;
-        d.set_item("sector_bricks", m.sector_bricks)?;
-        d.set_item("truncation_voxels", f.truncation_voxels)?;
-        d.set_item("max_weight", f.max_weight)?;
-        d.set_item("min_weight_for_mesh", f.min_weight_for_mesh)?;
-        d.set_item("max_depth", f.max_depth_m)?;
-        d.set_item("min_depth", f.min_depth_m)?;
-        d.set_item("depth_weighting", f.weighting == Weighting::InverseDepthSquared)?;
-        d.set_item("allocation_stride", f.allocation_stride_px)?;
-        d.set_item("carve_weight", f.carve_weight)?;
+        map_fusion_items(&d, &m, f)?;
         d.set_item("pose_check", self.pose_guard.mode.name())?;
         d.set_item("backend", self.requested.name())?;
         d.set_item("adapter", self.adapter.as_deref())?;
