@@ -179,24 +179,10 @@ pub(super) fn open_replica(root: &Root) -> Result<Dataset> {
     let results = scene.join("results");
     require_dir(&results, "Replica results folder")?;
     root.check(&results)?;
-    let mut frames = Vec::new();
-    for (index, pose) in poses.into_iter().enumerate() {
-        let depth_path = results.join(format!("depth{index:06}.png"));
-        if !depth_path.is_file() {
-            continue;
-        }
-        root.check(&depth_path)?;
-        frames.push(FrameRef {
-            index,
-            color_path: first_existing(
-                root,
-                &[results.join(format!("frame{index:06}.jpg")), results.join(format!("frame{index:06}.png"))],
-            )?,
-            depth_path,
-            world_from_camera: pose,
-            timestamp_s: index as f64 / NOMINAL_FPS,
-        });
-    }
+    let frames = frames_of_poses(root, poses, |i| {
+        let name = |kind: &str, ext: &str| results.join(format!("{kind}{i:06}.{ext}"));
+        (name("depth", "png"), [name("frame", "jpg"), name("frame", "png")])
+    })?;
     Ok(Dataset { format: DatasetFormat::Replica, root: root.dir.clone(), intrinsics, depth_scale_m, frames })
 }
 
@@ -263,24 +249,12 @@ pub(super) fn open_icl(root: &Root) -> Result<Dataset> {
     require_dir(&depth_dir, "depth folder")?;
     root.check(&depth_dir)?;
     let color_dir = dir.join("color");
-    let mut frames = Vec::new();
-    for (index, pose) in poses.into_iter().enumerate() {
-        let depth_path = depth_dir.join(format!("{index:05}.png"));
-        if !depth_path.is_file() {
-            continue;
-        }
-        root.check(&depth_path)?;
-        frames.push(FrameRef {
-            index,
-            color_path: first_existing(
-                root,
-                &[color_dir.join(format!("{index:05}.jpg")), color_dir.join(format!("{index:05}.png"))],
-            )?,
-            depth_path,
-            world_from_camera: pose,
-            timestamp_s: index as f64 / NOMINAL_FPS,
-        });
-    }
+    let frames = frames_of_poses(root, poses, |i| {
+        (
+            depth_dir.join(format!("{i:05}.png")),
+            [color_dir.join(format!("{i:05}.jpg")), color_dir.join(format!("{i:05}.png"))],
+        )
+    })?;
     Ok(Dataset { format: DatasetFormat::Icl, root: dir.to_path_buf(), intrinsics, depth_scale_m: 0.001, frames })
 }
 
@@ -438,4 +412,29 @@ pub(super) fn open_tum(root: &Root) -> Result<Dataset> {
         });
     }
     Ok(Dataset { format: DatasetFormat::Tum, root: dir.to_path_buf(), intrinsics, depth_scale_m: 1.0 / 5000.0, frames })
+}
+
+/// Frames of a layout with one pose per frame index (Replica, ICL): `paths(i)` names frame
+/// i's depth image and its colour candidates; poses without a depth image are skipped.
+fn frames_of_poses(
+    root: &Root,
+    poses: Vec<Pose>,
+    paths: impl Fn(usize) -> (PathBuf, [PathBuf; 2]),
+) -> Result<Vec<FrameRef>> {
+    let mut frames = Vec::new();
+    for (index, pose) in poses.into_iter().enumerate() {
+        let (depth_path, colour) = paths(index);
+        if !depth_path.is_file() {
+            continue;
+        }
+        root.check(&depth_path)?;
+        frames.push(FrameRef {
+            index,
+            color_path: first_existing(root, &colour)?,
+            depth_path,
+            world_from_camera: pose,
+            timestamp_s: index as f64 / NOMINAL_FPS,
+        });
+    }
+    Ok(frames)
 }
